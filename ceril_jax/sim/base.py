@@ -1,0 +1,228 @@
+"""The sub-stepped environment contract shared by every pure-JAX env.
+
+An env is a brax `Env`: `reset(key) -> State`, `step(state, action) -> State`. One `step`
+holds the action for `substeps` sub-steps of length dt / N (the paper's continuous-time
+rollout, section 3.1), renders a frame after every sub-step and returns all N of them.
+Subclasses supply only the physics of one sub-step, the reward density, the termination
+test and the drawing; sub-stepping, time limits, masking and rendering live here once.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from flax import struct
+
+from ceril_jax.sim import render as R
+
+OBS_KINDS = ("pixels", "state")
+
+
+@struct.dataclass
+class PhysicsState:
+    """`State.pipeline_state`: everything brax's auto-reset must put back at reset."""
+
+    q: jax.Array  # internal state, gymnasium's `env.unwrapped.state` layout
+    substep: jax.Array  # int32: sub-steps integrated since reset (simulated clock)
+    terminated: jax.Array  # bool: the episode ended; further steps integrate nothing
+
+
+class SubsteppedEnv(Env, abc.ABC):
+    """Base class of the pure-JAX classic-control envs.
+
+    Class attributes a subclass sets: `name`, `dt` (simulated seconds per gymnasium step;
+    MountainCar uses one time unit per step), `max_steps` (gymnasium's TimeLimit),
+    `discrete`, `num_actions` (discrete envs), `screen` (gymnasium's surface size) and
+    `default_resolution`.
+    """
+
+    name: ClassVar[str]
+    dt: ClassVar[float]
+    max_steps: ClassVar[int]
+    discrete: ClassVar[bool]
+    num_actions: ClassVar[int] = 0
+    screen: ClassVar[tuple[int, int]]
+    default_resolution: ClassVar[tuple[int, int]] = (64, 64)
+    params_cls: ClassVar[type]
+
+    def __init__(
+        self,
+        substeps: int = 5,
+        resolution: int | tuple[int, int] | None = None,
+        obs: str = "pixels",
+        rgb: bool = False,
+        crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0),
+        params: Any = None,
+    ):
+        self.substeps = substeps
+        self.obs_kind = obs
+        height, width = resolution if resolution is not None else self.default_resolution
+        self.viewport = R.Viewport(int(height), int(width), self.screen, tuple(crop), rgb)
+        self.params = params if params is not None else self.params_cls()
+        self._grid = self.viewport.grid()
+        self._background, self._foreground = self._static_layers()
+
+    # ------------------------------------------------------------------ subclass API
+    @abc.abstractmethod
+    def sample_initial(self, key: jax.Array, params) -> jax.Array:
+        """Gymnasium's reset distribution for the internal state q."""
+
+    @abc.abstractmethod
+    def advance(self, q: jax.Array, action: jax.Array, params, fraction: float) -> jax.Array:
+        """Integrate one sub-step covering `fraction` of a gymnasium step."""
+
+    @abc.abstractmethod
+    def reward_rate(self, q: jax.Array, action: jax.Array, params) -> jax.Array:
+        """Reward density per gymnasium step, at the state before the sub-step."""
+
+    @abc.abstractmethod
+    def is_terminal(self, q: jax.Array, params) -> jax.Array:
+        """Gymnasium's termination condition."""
+
+    @abc.abstractmethod
+    def physics_vector(self, q: jax.Array) -> jax.Array:
+        """The paper's physics state mu."""
+
+    @abc.abstractmethod
+    def dynamic_layers(self, q: jax.Array, params, sx, sy, px) -> list:
+        """[(coverage [H, W], colour [C])] of the moving shapes, back to front."""
+
+    def background_layers(self, sx, sy, px) -> list:
+        """Static shapes drawn under the moving ones (computed once)."""
+        return []
+
+    def foreground_layers(self, sx, sy, px) -> list:
+        """Static shapes drawn over the moving ones (computed once)."""
+        return []
+
+    def prepare_action(self, action: jax.Array, params) -> jax.Array:
+        return jnp.asarray(action)
+
+    # ------------------------------------------------------------------ rendering
+    def _static_layers(self):
+        vp = self.viewport
+        sx, sy, px = self._grid
+        white = np.broadcast_to(R.colour(R.WHITE, vp), (vp.height, vp.width, vp.channels))
+        background = R.Overlay.build(vp, self.background_layers(sx, sy, px)).apply(white)
+        return np.asarray(background, np.float32), R.Overlay.build(
+            vp, self.foreground_layers(sx, sy, px)
+        )
+
+    def render(self, q: jax.Array, params=None) -> jax.Array:
+        """One frame of internal state q: [H, W] grey (or [H, W, 3] RGB) in [0, 1]."""
+        params = self.params if params is None else params
+        sx, sy, px = self._grid
+        image = jnp.asarray(self._background)
+        for alpha, rgb in self.dynamic_layers(q, params, sx, sy, px):
+            image = R.over(image, alpha, rgb)
+        return R.finish(self._foreground.apply(image), self.viewport)
+
+    # ------------------------------------------------------------------ brax contract
+    @property
+    def observation_size(self):
+        if self.obs_kind == "state":
+            return int(self.physics_vector(self.sample_initial(jax.random.PRNGKey(0), self.params)).shape[-1])
+        return self.frame_shape
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        vp = self.viewport
+        return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
+
+    @property
+    def action_size(self) -> int:
+        """Continuous: the action vector's size. Discrete: the number of actions."""
+        return self.num_actions if self.discrete else 1
+
+    @property
+    def backend(self) -> str:
+        return "jax"
+
+    @property
+    def substep_dt(self) -> float:
+        return self.dt / self.substeps
+
+    @property
+    def time_limit(self) -> float:
+        """Episode time limit in simulated seconds (time units for MountainCar)."""
+        return self.max_steps * self.dt
+
+    def reset(self, rng: jax.Array, params=None) -> State:
+        params = self.params if params is None else params
+        return self.reset_to(self.sample_initial(rng, params), params)
+
+    def reset_to(self, q: jax.Array, params=None) -> State:
+        """Start an episode from internal state q (gymnasium's `unwrapped.state` layout)."""
+        params = self.params if params is None else params
+        q = jnp.asarray(q, jnp.float32)
+        ps = PhysicsState(q=q, substep=jnp.int32(0), terminated=jnp.bool_(False))
+        n = self.substeps
+        mu = self.physics_vector(q)
+        qs = jnp.broadcast_to(q, (n,) + q.shape)
+        info = self._info(ps, qs, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), truncated=jnp.bool_(False))
+        return State(
+            pipeline_state=ps,
+            obs=self._observe(qs, mu, params),
+            reward=jnp.float32(0.0),
+            done=jnp.float32(0.0),
+            metrics={},
+            info=info,
+        )
+
+    def step(self, state: State, action: jax.Array, params=None) -> State:
+        params = self.params if params is None else params
+        action = self.prepare_action(action, params)
+        ps: PhysicsState = state.pipeline_state
+        n = self.substeps
+        limit = self.max_steps * n  # the time limit, counted in sub-steps
+
+        def substep(carry: PhysicsState, _):
+            alive = ~carry.terminated & (carry.substep < limit)
+            q_next = self.advance(carry.q, action, params, 1.0 / n)
+            # Reward density times the sub-step's duration: N of them sum to the step reward.
+            reward = jnp.where(alive, self.reward_rate(carry.q, action, params) / n, 0.0)
+            q = jnp.where(alive, q_next, carry.q)
+            count = carry.substep + alive.astype(jnp.int32)
+            terminated = carry.terminated | (alive & self.is_terminal(q, params))
+            new = PhysicsState(q=q, substep=count, terminated=terminated)
+            return new, (q, reward, alive, count)
+
+        ps, (qs, rewards, valid, counts) = jax.lax.scan(substep, ps, None, length=n)
+        # As gymnasium's TimeLimit: truncated whenever the limit is reached, even on the
+        # step that also terminates (a terminated episode is never bootstrapped anyway).
+        truncated = ps.substep >= limit
+        mu = self.physics_vector(ps.q)
+        return state.replace(
+            pipeline_state=ps,
+            obs=self._observe(qs, mu, params),
+            reward=jnp.sum(rewards),
+            done=(ps.terminated | truncated).astype(jnp.float32),
+            # Keep keys that wrappers put in info (brax's EpisodeWrapper does).
+            info={**state.info, **self._info(ps, qs, rewards, valid, counts, truncated)},
+        )
+
+    def _observe(self, qs, mu, params):
+        if self.obs_kind == "state":
+            return mu
+        return jax.vmap(lambda q: self.render(q, params))(qs)
+
+    def _info(self, ps: PhysicsState, qs, rewards, valid, counts, truncated) -> dict:
+        return {
+            "time": ps.substep.astype(jnp.float32) * self.substep_dt,
+            "substep": ps.substep,
+            "terminated": ps.terminated,
+            "truncated": truncated,
+            "physics": self.physics_vector(ps.q),
+            # Per frame: its timestamp, whether it was integrated (false once the episode
+            # ended mid-step: the frame repeats the last one), reward and physics state.
+            "frame_time": counts.astype(jnp.float32) * self.substep_dt,
+            "frame_substep": counts,
+            "frame_valid": valid,
+            "substep_reward": rewards.astype(jnp.float32),
+            "frame_physics": jax.vmap(self.physics_vector)(qs),
+        }
