@@ -1,0 +1,173 @@
+"""An event-camera simulator with ESIM semantics, in closed form with fixed shapes.
+
+Per pixel and per pair of frames (log intensities L0 -> L1) ESIM walks the threshold
+levels `ref + k C` and emits one event at each level it crosses, its time linearly
+interpolated between the frame times; the reference follows every crossing. Between two
+frames the crossed levels form an arithmetic sequence, so here each pixel's crossings of
+one interval are described by four numbers: a count, a polarity, the first event's
+fractional time `a` in (0, 1] and the step `b` between consecutive events' fractional
+times. The refractory period keeps every m-th crossing, also a closed form. Nothing is
+looped per event: dense representations are computed from these numbers directly, and
+the event list is materialised only on request, at a fixed capacity.
+
+Noise models: a per-pixel threshold mismatch sampled once at `init` (v2e / Prophesee
+style, `mismatch_sigma` relative to the threshold), per-frame Gaussian threshold noise
+(ESIM style, `threshold_noise` in log units), leak events (the reference drifts down at
+`leak_rate` thresholds per second, v2e style) and shot noise (`shot_noise_rate` events
+per pixel per second, at most one per pixel and interval, random polarity, uniform time;
+the reference does not move). With noise off the events are ESIM's exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ceril_jax.events.representations import Crossings, Events, event_list
+from ceril_jax.events.timestamp import Timestamp
+
+MIN_THRESHOLD = 0.01  # ESIM's floor for noisy thresholds
+NEVER = -(2**30)  # "no event yet" (whole seconds)
+
+
+@dataclass(frozen=True)
+class EventConfig:
+    threshold_pos: float = 0.2
+    threshold_neg: float = 0.2
+    log_eps: float = 1e-3
+    refractory: float = 0.0  # seconds; an event closer than this to the pixel's last is dropped
+    mismatch_sigma: float = 0.0  # relative std of per-pixel thresholds, sampled at init
+    threshold_noise: float = 0.0  # std (log units) of per-frame threshold noise, ESIM style
+    shot_noise_rate: float = 0.0  # events per pixel per second
+    leak_rate: float = 0.0  # reference drift, thresholds per second
+
+    def __post_init__(self):
+        positive = ("threshold_pos", "threshold_neg", "log_eps")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"EventConfig.{f.name}={v!r} is invalid: it must be a finite number")
+            if f.name in positive and v <= 0:
+                raise ValueError(f"EventConfig.{f.name}={v!r} is invalid: allowed values are > 0")
+            if f.name not in positive and v < 0:
+                raise ValueError(f"EventConfig.{f.name}={v!r} is invalid: allowed values are >= 0")
+
+    @property
+    def groups(self) -> int:
+        """Event sources per pixel and interval: threshold crossings, plus shot noise."""
+        return 2 if self.shot_noise_rate > 0 else 1
+
+
+@struct.dataclass
+class SimState:
+    ref: jax.Array  # [H, W] log-intensity reference level
+    c_pos: jax.Array  # [H, W] per-pixel thresholds (mismatch applied)
+    c_neg: jax.Array
+    last: Timestamp  # [H, W] time of each pixel's last event (for the refractory period)
+    key: jax.Array
+
+
+def log_intensity(frame, config: EventConfig):
+    return jnp.log(config.log_eps + jnp.asarray(frame, jnp.float32))
+
+
+def init(frame0, config: EventConfig, key: jax.Array) -> SimState:
+    """Reference levels from the first frame; thresholds with mismatch if configured."""
+    shape = jnp.shape(frame0)
+    key, k_pos, k_neg = jax.random.split(key, 3)
+    c_pos = jnp.full(shape, config.threshold_pos, jnp.float32)
+    c_neg = jnp.full(shape, config.threshold_neg, jnp.float32)
+    if config.mismatch_sigma > 0:
+        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos * (1 + config.mismatch_sigma * jax.random.normal(k_pos, shape)))
+        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg * (1 + config.mismatch_sigma * jax.random.normal(k_neg, shape)))
+    never = Timestamp(sec=jnp.full(shape, NEVER, jnp.int32), frac=jnp.zeros(shape, jnp.float32))
+    return SimState(ref=log_intensity(frame0, config), c_pos=c_pos, c_neg=c_neg, last=never, key=key)
+
+
+def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig):
+    """One interval: the new state and the interval's `Crossings`."""
+    L0, L1 = log_intensity(frame_prev, config), log_intensity(frame_cur, config)
+    dt = t1.minus(t0)
+    key, k_noise_p, k_noise_n, k_shot = jax.random.split(state.key, 4)
+    c_pos, c_neg = state.c_pos, state.c_neg
+    if config.threshold_noise > 0:
+        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos + config.threshold_noise * jax.random.normal(k_noise_p, L0.shape))
+        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg + config.threshold_noise * jax.random.normal(k_noise_n, L0.shape))
+    # Leak: the reference drifts down by `leak` over the interval. Equivalently the
+    # signal rises by `leak` against a fixed reference, so the crossings stay linear.
+    leak = config.leak_rate * dt * c_pos if config.leak_rate > 0 else 0.0
+    L1 = L1 + leak
+
+    diff = L1 - state.ref
+    pol = jnp.where(diff >= 0, 1, -1)
+    c = jnp.where(diff >= 0, c_pos, c_neg)
+    n_cross = jnp.floor(jnp.abs(diff) / c).astype(jnp.int32)
+    span = L1 - L0
+    span = jnp.where(span == 0, 1.0, span)  # only noise crosses without a change
+    a1 = (state.ref + pol * c - L0) / span  # level k=1's interpolated fraction
+    b1 = pol * c / span
+
+    if config.refractory > 0:
+        # Crossing k (1-based) is at a1 + (k - 1) b1. Keep the first one at least
+        # `refractory` after the pixel's last event, then every m-th (ESIM's `>=`).
+        spacing = jnp.maximum(b1 * dt, 1e-12)
+        since = state.last.minus(t0) + config.refractory  # earliest allowed, from t0
+        k0 = jnp.maximum(1, jnp.ceil((since / jnp.maximum(dt, 1e-12) - a1) / jnp.maximum(b1, 1e-12)).astype(jnp.int32) + 1)
+        m = jnp.maximum(1, jnp.ceil(config.refractory / spacing - 1e-6).astype(jnp.int32))
+        count = jnp.where(n_cross >= k0, (n_cross - k0) // m + 1, 0)
+        a, b = a1 + (k0 - 1) * b1, m * b1
+    else:
+        count, a, b = n_cross, a1, b1
+
+    ref = state.ref + pol * n_cross * c - leak
+    crossed = Crossings(count=count[None], pol=pol[None], a=a[None], b=b[None])
+    if config.shot_noise_rate > 0:
+        k_fire, k_pol, k_time = jax.random.split(k_shot, 3)
+        p_fire = 1.0 - jnp.exp(-config.shot_noise_rate * dt)
+        fire = jax.random.uniform(k_fire, L0.shape) < p_fire
+        shot = Crossings(
+            count=fire.astype(jnp.int32)[None],
+            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, L0.shape), 1, -1)[None],
+            a=jax.random.uniform(k_time, L0.shape)[None],
+            b=jnp.zeros((1,) + L0.shape),
+        )
+        crossed = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), crossed, shot)
+
+    # Last event time per pixel, over all groups: the latest fraction that fired.
+    last_frac = jnp.max(jnp.where(crossed.count > 0, crossed.frac(crossed.count - 1), -1.0), axis=0)
+    fired = last_frac >= 0
+    new_last = t0.add(jnp.maximum(last_frac, 0.0) * dt)
+    last = jax.tree.map(lambda n, o: jnp.where(fired, n, o), new_last, state.last)
+    return SimState(ref=ref, c_pos=state.c_pos, c_neg=state.c_neg, last=last, key=key), crossed
+
+
+def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfig):
+    """Crossings of every interval of frames [T, H, W] at times [T]: [T - 1, G, H, W]."""
+
+    def body(state, x):
+        prev, cur, t0, t1 = x
+        return crossings(state, prev, cur, t0, t1, config)
+
+    t0 = jax.tree.map(lambda x: x[:-1], times)
+    t1 = jax.tree.map(lambda x: x[1:], times)
+    return jax.lax.scan(body, state, (frames[:-1], frames[1:], t0, t1))
+
+
+def step(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig, capacity: int):
+    """Streaming form: the events between two frames, as a fixed-capacity list."""
+    state, crossed = crossings(state, frame_prev, frame_cur, t0, t1, config)
+    one = jax.tree.map(lambda x: x[None], (crossed, t0, t1))
+    return state, event_list(*one, capacity)
+
+
+def simulate(frames, times: Timestamp, config: EventConfig, key: jax.Array, capacity: int) -> Events:
+    """Whole-sequence form: every event of frames [T, H, W] taken at `times` [T]."""
+    state = init(frames[0], config, key)
+    _, crossed = scan_crossings(state, frames, times, config)
+    t0 = jax.tree.map(lambda x: x[:-1], times)
+    t1 = jax.tree.map(lambda x: x[1:], times)
+    return event_list(crossed, t0, t1, capacity)
