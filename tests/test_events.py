@@ -162,7 +162,7 @@ def test_refractory_period_matches_esim_and_reference_still_moves():
         free = run(frames, times)
         assert int(events.n_valid) < int(free.n_valid)  # some were dropped
     state = jax.jit(lambda f: ev.scan_crossings(ev.init(f[0], ev.EventConfig(refractory=0.003), jax.random.PRNGKey(0)), f, ev.Timestamp.from_seconds(times), ev.EventConfig(refractory=0.003))[0])(jnp.asarray(frames))
-    np.testing.assert_allclose(state.ref, ref_levels[-1], atol=1e-5)
+    np.testing.assert_allclose(ev.reference_level(state, frames[-1], ev.EventConfig()), ref_levels[-1], atol=1e-5)
 
 
 def test_overflow_is_counted_exactly():
@@ -274,3 +274,43 @@ def test_noise_models():
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         ev.EventConfig(**{field: value})
+
+
+def test_event_env_wrapper_matches_esim_over_an_episode():
+    base = sim.make("cartpole", substeps=4, resolution=(16, 24), crop=(0.25, 0.75, 0.15, 0.75))
+    env = ev.wrap(base, ev.EventConfig(threshold_pos=0.1, threshold_neg=0.1), capacity=1024, keep_frames=True)
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    state = jax.vmap(env.reset)(keys)  # vmapped over environments
+    step = jax.jit(jax.vmap(env.step))
+    frames = [np.asarray(state.pipeline_state.frame)]
+    times, rows, volumes, physics = [np.zeros(3)], [], [], []
+    for k in range(8):
+        state = step(state, jnp.full((3,), 1))  # accelerate: the cart moves several pixels
+        assert state.obs.shape == (3, 4, 16, 24, 2)
+        frames.append(np.asarray(state.info["frames"]).swapaxes(0, 1))
+        times.append(np.asarray(state.info["frame_substep"]).T * base.substep_dt)
+        rows.append(state.info["events"])
+        volumes.append(np.asarray(state.obs))
+        physics.append(np.asarray(state.info["physics"]))
+    assert int(np.sum([np.asarray(r.n_dropped) for r in rows])) == 0
+    np.testing.assert_allclose(physics[-1], np.asarray(state.pipeline_state.env.q), atol=0)
+    for e in range(3):
+        seq = np.concatenate([frames[0][e][None]] + [f[:, e] for f in frames[1:]])
+        ts = np.concatenate([times[0][e : e + 1]] + [t[:, e] for t in times[1:]])
+        ref_events, _ = esim_reference(seq, ts, c_pos=0.1, c_neg=0.1)
+        ours = []
+        for r in rows:
+            one = jax.tree.map(lambda a: a[e], r)
+            ours += ours_as_rows(one)
+        assert len(ref_events) > 10
+        assert_same_events(ours, ref_events)
+        assert sum(v[e].sum() for v in volumes) == len(ref_events)
+
+
+def test_event_env_resets_the_simulator_with_the_env():
+    env = ev.wrap(sim.make("pendulum", substeps=2, resolution=16))
+    state = env.reset(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(state.pipeline_state.sim.offset, 0.0)
+    assert float(state.obs.sum()) == 0.0 and state.obs.shape == (2, 16, 16, 2)
+    with pytest.raises(ValueError, match="grey pixel"):
+        ev.wrap(sim.make("pendulum", obs="state"))

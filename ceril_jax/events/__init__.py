@@ -4,12 +4,13 @@ from ceril_jax.events.representations import (
     TONIC_DTYPE, Crossings, Events, count_volume, event_frame, event_list, voxel_grid,
 )
 from ceril_jax.events.simulator import (
-    EventConfig, SimState, crossings, init, log_intensity, scan_crossings, simulate, step,
+    EventConfig, SimState, crossings, init, log_intensity, reference_level, scan_crossings, simulate, step,
 )
 from ceril_jax.events.timestamp import Timestamp
+from ceril_jax.events.env import EventEnv, EventPipelineState, wrap
 
 __all__ = [
-    "EventConfig", "SimState", "Crossings", "Events", "Timestamp", "TONIC_DTYPE",
-    "init", "step", "simulate", "crossings", "scan_crossings", "log_intensity",
+    "EventConfig", "SimState", "EventEnv", "EventPipelineState", "wrap", "Crossings", "Events", "Timestamp", "TONIC_DTYPE",
+    "init", "step", "reference_level", "simulate", "crossings", "scan_crossings", "log_intensity",
     "event_list", "count_volume", "event_frame", "voxel_grid",
 ]

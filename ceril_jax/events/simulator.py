@@ -64,7 +64,9 @@ class EventConfig:
 
 @struct.dataclass
 class SimState:
-    ref: jax.Array  # [H, W] log-intensity reference level
+    # [H, W] reference level minus the log intensity of the last frame: small numbers
+    # that float32 keeps to ~1e-8, where the level itself (|L| up to 7) would lose 1e-6.
+    offset: jax.Array
     c_pos: jax.Array  # [H, W] per-pixel thresholds (mismatch applied)
     c_neg: jax.Array
     last: Timestamp  # [H, W] time of each pixel's last event (for the refractory period)
@@ -85,31 +87,38 @@ def init(frame0, config: EventConfig, key: jax.Array) -> SimState:
         c_pos = jnp.maximum(MIN_THRESHOLD, c_pos * (1 + config.mismatch_sigma * jax.random.normal(k_pos, shape)))
         c_neg = jnp.maximum(MIN_THRESHOLD, c_neg * (1 + config.mismatch_sigma * jax.random.normal(k_neg, shape)))
     never = Timestamp(sec=jnp.full(shape, NEVER, jnp.int32), frac=jnp.zeros(shape, jnp.float32))
-    return SimState(ref=log_intensity(frame0, config), c_pos=c_pos, c_neg=c_neg, last=never, key=key)
+    return SimState(offset=jnp.zeros(shape, jnp.float32), c_pos=c_pos, c_neg=c_neg, last=never, key=key)
+
+
+def reference_level(state: SimState, last_frame, config: EventConfig):
+    """Each pixel's ESIM reference level, given the frame the state last saw."""
+    return log_intensity(last_frame, config) + state.offset
 
 
 def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig):
     """One interval: the new state and the interval's `Crossings`."""
-    L0, L1 = log_intensity(frame_prev, config), log_intensity(frame_cur, config)
+    I0, I1 = jnp.asarray(frame_prev, jnp.float32), jnp.asarray(frame_cur, jnp.float32)
+    # Everything relative to L0 = log(eps + I0): the log change without the cancellation
+    # of L1 - L0, and the reference as its offset from L0.
+    span = jnp.log1p((I1 - I0) / (config.log_eps + I0))
     dt = t1.minus(t0)
     key, k_noise_p, k_noise_n, k_shot = jax.random.split(state.key, 4)
     c_pos, c_neg = state.c_pos, state.c_neg
     if config.threshold_noise > 0:
-        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos + config.threshold_noise * jax.random.normal(k_noise_p, L0.shape))
-        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg + config.threshold_noise * jax.random.normal(k_noise_n, L0.shape))
+        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos + config.threshold_noise * jax.random.normal(k_noise_p, I0.shape))
+        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg + config.threshold_noise * jax.random.normal(k_noise_n, I0.shape))
     # Leak: the reference drifts down by `leak` over the interval. Equivalently the
     # signal rises by `leak` against a fixed reference, so the crossings stay linear.
     leak = config.leak_rate * dt * c_pos if config.leak_rate > 0 else 0.0
-    L1 = L1 + leak
+    span = span + leak
 
-    diff = L1 - state.ref
+    diff = span - state.offset  # L1 - reference
     pol = jnp.where(diff >= 0, 1, -1)
     c = jnp.where(diff >= 0, c_pos, c_neg)
     n_cross = jnp.floor(jnp.abs(diff) / c).astype(jnp.int32)
-    span = L1 - L0
-    span = jnp.where(span == 0, 1.0, span)  # only noise crosses without a change
-    a1 = (state.ref + pol * c - L0) / span  # level k=1's interpolated fraction
-    b1 = pol * c / span
+    safe_span = jnp.where(span == 0, 1.0, span)  # only noise crosses without a change
+    a1 = (state.offset + pol * c) / safe_span  # level k=1's interpolated fraction
+    b1 = pol * c / safe_span
 
     if config.refractory > 0:
         # Crossing k (1-based) is at a1 + (k - 1) b1. Keep the first one at least
@@ -123,17 +132,17 @@ def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timesta
     else:
         count, a, b = n_cross, a1, b1
 
-    ref = state.ref + pol * n_cross * c - leak
+    offset = state.offset + pol * n_cross * c - span  # the new reference minus L1
     crossed = Crossings(count=count[None], pol=pol[None], a=a[None], b=b[None])
     if config.shot_noise_rate > 0:
         k_fire, k_pol, k_time = jax.random.split(k_shot, 3)
         p_fire = 1.0 - jnp.exp(-config.shot_noise_rate * dt)
-        fire = jax.random.uniform(k_fire, L0.shape) < p_fire
+        fire = jax.random.uniform(k_fire, I0.shape) < p_fire
         shot = Crossings(
             count=fire.astype(jnp.int32)[None],
-            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, L0.shape), 1, -1)[None],
-            a=jax.random.uniform(k_time, L0.shape)[None],
-            b=jnp.zeros((1,) + L0.shape),
+            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, I0.shape), 1, -1)[None],
+            a=jax.random.uniform(k_time, I0.shape)[None],
+            b=jnp.zeros((1,) + I0.shape),
         )
         crossed = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), crossed, shot)
 
@@ -142,7 +151,7 @@ def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timesta
     fired = last_frac >= 0
     new_last = t0.add(jnp.maximum(last_frac, 0.0) * dt)
     last = jax.tree.map(lambda n, o: jnp.where(fired, n, o), new_last, state.last)
-    return SimState(ref=ref, c_pos=state.c_pos, c_neg=state.c_neg, last=last, key=key), crossed
+    return SimState(offset=offset, c_pos=state.c_pos, c_neg=state.c_neg, last=last, key=key), crossed
 
 
 def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfig):
@@ -158,7 +167,9 @@ def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfi
 
 
 def step(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig, capacity: int):
-    """Streaming form: the events between two frames, as a fixed-capacity list."""
+    """Streaming form: the events between two frames, as a fixed-capacity list.
+
+    `frame_prev` is the previous call's `frame_cur` (or `init`'s frame)."""
     state, crossed = crossings(state, frame_prev, frame_cur, t0, t1, config)
     one = jax.tree.map(lambda x: x[None], (crossed, t0, t1))
     return state, event_list(*one, capacity)

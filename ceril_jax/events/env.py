@@ -1,0 +1,92 @@
+"""An env wrapper whose observations are the events of each step's N sub-step frames."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State, Wrapper
+from flax import struct
+
+from ceril_jax.events import representations as rep
+from ceril_jax.events import simulator as esim
+from ceril_jax.events.timestamp import Timestamp
+from ceril_jax.sim.base import SubsteppedEnv
+
+
+@struct.dataclass
+class EventPipelineState:
+    env: object  # the wrapped env's pipeline state
+    sim: esim.SimState
+    frame: jax.Array  # the last frame [H, W], start of the next step's first interval
+    substep: jax.Array  # its sub-step count (episode clock)
+
+
+class EventEnv(Wrapper):
+    """Each `step` returns the count volume [N, H, W, 2] of its N sub-step intervals as
+    `obs` (channel 0 ON, 1 OFF), with `info["events"]` (a fixed-capacity `Events` list)
+    when `capacity` > 0. The simulator state lives in `pipeline_state`, so it is reset
+    with the env, also by brax's auto-reset; `info["physics"]` and the per-frame
+    `info["frame_physics"]` of the wrapped env are kept, and with `keep_frames` the N
+    grey frames too (`info["frames"]`). Timestamps are episode time.
+    """
+
+    def __init__(self, env: SubsteppedEnv, config: esim.EventConfig = esim.EventConfig(), capacity: int = 0, keep_frames: bool = False):
+        base = env.unwrapped
+        if getattr(base, "obs_kind", "pixels") != "pixels" or base.viewport.rgb:
+            raise ValueError("EventEnv needs an env with grey pixel observations (obs='pixels', rgb=False)")
+        if not isinstance(capacity, int) or capacity < 0:
+            raise ValueError(f"capacity={capacity!r} is invalid: allowed values are integers >= 0")
+        super().__init__(env)
+        self.config = config
+        self.capacity = capacity
+        self.keep_frames = keep_frames
+
+    @property
+    def observation_size(self):
+        vp = self.env.unwrapped.viewport
+        return (self.env.unwrapped.substeps, vp.height, vp.width, 2)
+
+    def _times(self, counts):
+        return Timestamp.from_count(counts, self.env.unwrapped.substep_dt)
+
+    def reset(self, rng: jax.Array) -> State:
+        k_env, k_sim = jax.random.split(rng)
+        state = self.env.reset(k_env)
+        frame = state.obs[-1]
+        ps = EventPipelineState(
+            env=state.pipeline_state, sim=esim.init(frame, self.config, k_sim), frame=frame,
+            substep=state.info["substep"],
+        )
+        empty = rep.Crossings(*(jnp.zeros((state.obs.shape[0], self.config.groups) + frame.shape, dt) for dt in (jnp.int32, jnp.int32, jnp.float32, jnp.float32)))
+        t = self._times(state.info["frame_substep"])
+        info = {**state.info, **self._event_info(empty, t, t, state.obs)}
+        return state.replace(pipeline_state=ps, obs=rep.count_volume(empty), info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ps: EventPipelineState = state.pipeline_state
+        inner = self.env.step(state.replace(pipeline_state=ps.env), action)
+        frames = jnp.concatenate([ps.frame[None], inner.obs])
+        times = self._times(jnp.concatenate([ps.substep[None], inner.info["frame_substep"]]))
+        sim, crossed = esim.scan_crossings(ps.sim, frames, times, self.config)
+        t0 = jax.tree.map(lambda x: x[:-1], times)
+        t1 = jax.tree.map(lambda x: x[1:], times)
+        new_ps = EventPipelineState(env=inner.pipeline_state, sim=sim, frame=inner.obs[-1], substep=inner.info["substep"])
+        return inner.replace(
+            pipeline_state=new_ps,
+            obs=rep.count_volume(crossed),
+            info={**inner.info, **self._event_info(crossed, t0, t1, inner.obs)},
+        )
+
+    def _event_info(self, crossed, t0, t1, frames) -> dict:
+        info = {"n_events": jnp.sum(crossed.count)}
+        if self.keep_frames:
+            info["frames"] = frames
+        if self.capacity:
+            events = rep.event_list(crossed, t0, t1, self.capacity)
+            info["events"] = events
+            info["n_dropped"] = events.n_dropped
+        return info
+
+
+def wrap(env: SubsteppedEnv, config: esim.EventConfig | None = None, capacity: int = 0, keep_frames: bool = False) -> EventEnv:
+    return EventEnv(env, config if config is not None else esim.EventConfig(), capacity, keep_frames)
