@@ -57,7 +57,7 @@ class EventEnv(Wrapper):
             env=state.pipeline_state, sim=esim.init(frame, self.config, k_sim), frame=frame,
             substep=state.info["substep"],
         )
-        empty = rep.Crossings(*(jnp.zeros((state.obs.shape[0], self.config.groups) + frame.shape, dt) for dt in (jnp.int32, jnp.int32, jnp.float32, jnp.float32)))
+        empty = rep.Crossings(*(jnp.zeros((state.obs.shape[0], self.config.groups) + frame.shape),) * 4)
         t = self._times(state.info["frame_substep"])
         info = {**state.info, **self._event_info(empty, t, t, state.obs)}
         return state.replace(pipeline_state=ps, obs=rep.count_volume(empty), info=info)

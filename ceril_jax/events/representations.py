@@ -22,8 +22,8 @@ class Crossings:
     """The events of intervals per pixel: [..., G, H, W], G the source groups (threshold
     crossings, then shot noise). Event j of a pixel is at fraction a + j b of its interval."""
 
-    count: jax.Array  # int32
-    pol: jax.Array  # int32, +1 or -1
+    count: jax.Array  # float32 holding whole numbers (no conversions on the hot path)
+    pol: jax.Array  # float32, +1 or -1
     a: jax.Array  # fractional time of the first event
     b: jax.Array  # fractional time between consecutive events
 
@@ -64,7 +64,7 @@ def event_list(crossed: Crossings, t0: Timestamp, t1: Timestamp, capacity: int) 
     of the latest intervals are the ones dropped (and counted in `n_dropped`).
     """
     K, G, H, W = crossed.count.shape
-    counts = crossed.count.reshape(-1)
+    counts = crossed.count.reshape(-1).astype(jnp.int32)
     ends = jnp.cumsum(counts)
     total = ends[-1]
     slot = jnp.arange(capacity, dtype=jnp.int32)
@@ -79,7 +79,7 @@ def event_list(crossed: Crossings, t0: Timestamp, t1: Timestamp, capacity: int) 
     # Intervals are in time order, so (interval, fraction) orders events by time.
     order_k = jnp.where(valid, k, K)
     _, _, x, y, p, sec, tfrac, valid = jax.lax.sort(
-        (order_k, frac, pixel % W, pixel // W, crossed.pol.reshape(-1)[src], t.sec, t.frac, valid),
+        (order_k, frac, pixel % W, pixel // W, crossed.pol.reshape(-1)[src].astype(jnp.int32), t.sec, t.frac, valid),
         num_keys=2,
         is_stable=True,
     )
@@ -91,9 +91,12 @@ def event_list(crossed: Crossings, t0: Timestamp, t1: Timestamp, capacity: int) 
 
 def count_volume(crossed: Crossings) -> jax.Array:
     """Events per interval, pixel and polarity: crossings [K, G, H, W] -> [K, H, W, 2]."""
-    pos = jnp.sum(jnp.where(crossed.pol > 0, crossed.count, 0), axis=-3)
-    neg = jnp.sum(jnp.where(crossed.pol < 0, crossed.count, 0), axis=-3)
-    return jnp.stack([pos, neg], axis=-1).astype(jnp.float32)
+    if crossed.count.shape[-3] == 1:  # one source: select, no reduction (2x faster on CPU)
+        count, pos = crossed.count[..., 0, :, :], crossed.pol[..., 0, :, :] > 0
+        return jnp.stack([jnp.where(pos, count, 0.0), jnp.where(pos, 0.0, count)], axis=-1)
+    pos = jnp.sum(jnp.where(crossed.pol > 0, crossed.count, 0.0), axis=-3)
+    neg = jnp.sum(jnp.where(crossed.pol < 0, crossed.count, 0.0), axis=-3)
+    return jnp.stack([pos, neg], axis=-1)
 
 
 def event_frame(volume, start: int = 0, stop: int | None = None) -> jax.Array:
@@ -124,8 +127,7 @@ def voxel_grid(crossed: Crossings, t0: Timestamp, t1: Timestamp, bins: int) -> j
     expand = lambda v: v[:, None, None, None]
     alpha = scale * (expand(offset) + expand(length) * crossed.a)  # [K, G, H, W]
     beta = scale * expand(length) * crossed.b
-    count = crossed.count.astype(jnp.float32)
-    sign = crossed.pol.astype(jnp.float32)
+    count, sign = crossed.count, crossed.pol
     grids = []
     for n in range(bins):
         n_left, s_left = _ramp_sums(count, alpha, beta, n - 1.0, float(n))

@@ -69,7 +69,7 @@ class SimState:
     offset: jax.Array
     c_pos: jax.Array  # [H, W] per-pixel thresholds (mismatch applied)
     c_neg: jax.Array
-    last: Timestamp  # [H, W] time of each pixel's last event (for the refractory period)
+    last: Timestamp  # [H, W] time of each pixel's last event (kept only with a refractory period)
     key: jax.Array
 
 
@@ -97,25 +97,37 @@ def reference_level(state: SimState, last_frame, config: EventConfig):
 
 def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig):
     """One interval: the new state and the interval's `Crossings`."""
-    I0, I1 = jnp.asarray(frame_prev, jnp.float32), jnp.asarray(frame_cur, jnp.float32)
-    # Everything relative to L0 = log(eps + I0): the log change without the cancellation
-    # of L1 - L0, and the reference as its offset from L0.
-    span = jnp.log1p((I1 - I0) / (config.log_eps + I0))
+    L0, L1 = log_intensity(frame_prev, config), log_intensity(frame_cur, config)
+    return _log_crossings(state, L0, L1, t0, t1, config)
+
+
+def _log_crossings(state: SimState, L0, L1, t0: Timestamp, t1: Timestamp, config: EventConfig):
+    # Everything is relative to L0: the reference is kept as its offset from L0. (log1p
+    # of the intensity ratio would avoid the cancellation in L1 - L0, but it runs 4x
+    # slower than log on XLA's CPU backend, and the float32 error of L1 - L0, 5e-7 at
+    # worst, moves event times by well under a microsecond.)
+    span = L1 - L0
     dt = t1.minus(t0)
-    key, k_noise_p, k_noise_n, k_shot = jax.random.split(state.key, 4)
-    c_pos, c_neg = state.c_pos, state.c_neg
+    key = state.key
+    if config.threshold_noise > 0 or config.shot_noise_rate > 0:  # static: no RNG work otherwise
+        key, k_noise_p, k_noise_n, k_shot = jax.random.split(state.key, 4)
+    uniform = config.mismatch_sigma == 0 and config.threshold_noise == 0
+    # Uniform thresholds are compile-time constants: a multiply instead of a divide.
+    c_pos, c_neg = (config.threshold_pos, config.threshold_neg) if uniform else (state.c_pos, state.c_neg)
     if config.threshold_noise > 0:
-        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos + config.threshold_noise * jax.random.normal(k_noise_p, I0.shape))
-        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg + config.threshold_noise * jax.random.normal(k_noise_n, I0.shape))
+        c_pos = jnp.maximum(MIN_THRESHOLD, c_pos + config.threshold_noise * jax.random.normal(k_noise_p, L0.shape))
+        c_neg = jnp.maximum(MIN_THRESHOLD, c_neg + config.threshold_noise * jax.random.normal(k_noise_n, L0.shape))
     # Leak: the reference drifts down by `leak` over the interval. Equivalently the
     # signal rises by `leak` against a fixed reference, so the crossings stay linear.
     leak = config.leak_rate * dt * c_pos if config.leak_rate > 0 else 0.0
     span = span + leak
 
     diff = span - state.offset  # L1 - reference
-    pol = jnp.where(diff >= 0, 1, -1)
-    c = jnp.where(diff >= 0, c_pos, c_neg)
-    n_cross = jnp.floor(jnp.abs(diff) / c).astype(jnp.int32)
+    rising = diff >= 0
+    pol = jnp.where(rising, 1.0, -1.0)
+    c = jnp.where(rising, c_pos, c_neg)
+    inv_c = jnp.where(rising, 1.0 / c_pos, 1.0 / c_neg) if uniform else 1.0 / c
+    n_cross = jnp.floor(jnp.abs(diff) * inv_c)  # integer-valued float32
     safe_span = jnp.where(span == 0, 1.0, span)  # only noise crosses without a change
     a1 = (state.offset + pol * c) / safe_span  # level k=1's interpolated fraction
     b1 = pol * c / safe_span
@@ -125,9 +137,9 @@ def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timesta
         # `refractory` after the pixel's last event, then every m-th (ESIM's `>=`).
         spacing = jnp.maximum(b1 * dt, 1e-12)
         since = state.last.minus(t0) + config.refractory  # earliest allowed, from t0
-        k0 = jnp.maximum(1, jnp.ceil((since / jnp.maximum(dt, 1e-12) - a1) / jnp.maximum(b1, 1e-12)).astype(jnp.int32) + 1)
-        m = jnp.maximum(1, jnp.ceil(config.refractory / spacing - 1e-6).astype(jnp.int32))
-        count = jnp.where(n_cross >= k0, (n_cross - k0) // m + 1, 0)
+        k0 = jnp.maximum(1.0, jnp.ceil((since / jnp.maximum(dt, 1e-12) - a1) / jnp.maximum(b1, 1e-12)) + 1)
+        m = jnp.maximum(1.0, jnp.ceil(config.refractory / spacing - 1e-6))
+        count = jnp.where(n_cross >= k0, jnp.floor((n_cross - k0) / m) + 1, 0.0)
         a, b = a1 + (k0 - 1) * b1, m * b1
     else:
         count, a, b = n_cross, a1, b1
@@ -137,33 +149,36 @@ def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timesta
     if config.shot_noise_rate > 0:
         k_fire, k_pol, k_time = jax.random.split(k_shot, 3)
         p_fire = 1.0 - jnp.exp(-config.shot_noise_rate * dt)
-        fire = jax.random.uniform(k_fire, I0.shape) < p_fire
+        fire = jax.random.uniform(k_fire, L0.shape) < p_fire
         shot = Crossings(
-            count=fire.astype(jnp.int32)[None],
-            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, I0.shape), 1, -1)[None],
-            a=jax.random.uniform(k_time, I0.shape)[None],
-            b=jnp.zeros((1,) + I0.shape),
+            count=fire.astype(jnp.float32)[None],
+            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, L0.shape), 1.0, -1.0)[None],
+            a=jax.random.uniform(k_time, L0.shape)[None],
+            b=jnp.zeros((1,) + L0.shape),
         )
         crossed = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), crossed, shot)
 
-    # Last event time per pixel, over all groups: the latest fraction that fired.
-    last_frac = jnp.max(jnp.where(crossed.count > 0, crossed.frac(crossed.count - 1), -1.0), axis=0)
-    fired = last_frac >= 0
-    new_last = t0.add(jnp.maximum(last_frac, 0.0) * dt)
-    last = jax.tree.map(lambda n, o: jnp.where(fired, n, o), new_last, state.last)
+    last = state.last
+    if config.refractory > 0:  # only the refractory period reads the last event's time
+        last_frac = jnp.max(jnp.where(crossed.count > 0, crossed.frac(crossed.count - 1), -1.0), axis=0)
+        fired = last_frac >= 0
+        new_last = t0.add(jnp.maximum(last_frac, 0.0) * dt)
+        last = jax.tree.map(lambda n, o: jnp.where(fired, n, o), new_last, state.last)
     return SimState(offset=offset, c_pos=state.c_pos, c_neg=state.c_neg, last=last, key=key), crossed
 
 
 def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfig):
     """Crossings of every interval of frames [T, H, W] at times [T]: [T - 1, G, H, W]."""
+    logs = log_intensity(frames, config)  # once per frame, not twice per interval
 
     def body(state, x):
-        prev, cur, t0, t1 = x
-        return crossings(state, prev, cur, t0, t1, config)
+        L0, L1, t0, t1 = x
+        return _log_crossings(state, L0, L1, t0, t1, config)
 
     t0 = jax.tree.map(lambda x: x[:-1], times)
     t1 = jax.tree.map(lambda x: x[1:], times)
-    return jax.lax.scan(body, state, (frames[:-1], frames[1:], t0, t1))
+    # Partly unrolled: a step's few intervals then fuse into one loop.
+    return jax.lax.scan(body, state, (logs[:-1], logs[1:], t0, t1), unroll=min(frames.shape[0] - 1, 8))
 
 
 def step(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig, capacity: int):
