@@ -1,0 +1,124 @@
+"""Networks: EDeC / EDeNN, the baselines, actor-critic and projection heads, a registry.
+
+`make_model(name, ...)` returns a `ModelSpec` whose `module` is an `Agent` (flax linen):
+`agent.apply(params, obs, carry, reset) -> AgentOutput`. Models: `ceril` (EDeNN on the
+event count volume), `naturecnn` (RGB frames), `naturecnn_e` (2-channel event frames),
+`snn` (LIF convs on the count volume), `state` (MLP heads on the physics state mu).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ceril_jax.nets.baselines import SNN, NatureCNN, lif, spike
+from ceril_jax.nets.distributions import Categorical, Gaussian
+from ceril_jax.nets.edec import EDeC, EDeNN, decay_recurrence, reset_carry
+from ceril_jax.nets.heads import ActorCritic, Projection
+
+# What each model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
+# [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
+MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_frame", "snn": "volume", "state": "state"}
+# Encoder options a user may set per model (the rest of the agent: heads, detach).
+ENCODER_OPTIONS = {
+    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence"),
+    "naturecnn": ("channels", "kernels", "strides", "features"),
+    "naturecnn_e": ("channels", "kernels", "strides", "features"),
+    "snn": ("channels", "kernels", "strides", "leak", "threshold"),
+    "state": (),
+}
+
+
+@struct.dataclass
+class AgentOutput:
+    policy: Any  # Categorical or Gaussian
+    value: jax.Array  # [B]
+    projection: jax.Array  # [B, state_size]: the projection head's estimate of mu
+    features: jax.Array  # [B, F]: the encoder's output (before any detach)
+    carry: Any  # the encoder's recurrent state for the next decision (() if none)
+
+
+class Agent(nn.Module):
+    encoder: nn.Module | None  # None: the observation (mu) is the feature vector
+    heads: ActorCritic
+    state_size: int
+    recurrent: bool
+    detach_encoder: bool
+
+    @nn.compact
+    def __call__(self, obs, carry=(), reset=None):
+        if self.encoder is None:
+            features = obs
+        elif self.recurrent:
+            reset = jnp.zeros(obs.shape[0], bool) if reset is None else reset
+            features, carry = self.encoder(obs, carry, reset)
+        else:
+            features = self.encoder(obs)
+        projection = Projection(self.state_size, name="projection")(features)
+        # The paper trains the encoder by the projection loss alone: policy and value
+        # read features that carry no gradient back into it.
+        head_input = jax.lax.stop_gradient(features) if self.detach_encoder else features
+        policy, value = self.heads(head_input)
+        return AgentOutput(policy=policy, value=value, projection=projection, features=features, carry=carry)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str
+    input: str  # one of MODEL_INPUTS' values
+    module: Agent
+    obs_shape: tuple  # one env's observation, as `module` reads it (without batch)
+
+    def initial_carry(self, batch: int):
+        enc = self.module.encoder
+        if not self.module.recurrent:
+            return ()
+        height, width = self.obs_shape[1], self.obs_shape[2]
+        return enc.initial_carry(batch, height, width)
+
+    def init(self, key, batch: int = 1):
+        obs = jnp.zeros((batch,) + tuple(self.obs_shape))
+        return self.module.init(key, obs, self.initial_carry(batch), jnp.zeros(batch, bool))
+
+
+def make_model(
+    name: str,
+    *,
+    obs_shape: tuple,
+    action_size: int,
+    discrete: bool,
+    state_size: int,
+    detach_encoder: bool | None = None,
+    hidden: tuple = (64, 64),
+    **encoder_options,
+) -> ModelSpec:
+    """Build a registered model. `obs_shape` is one env's input for that model (see
+    `MODEL_INPUTS`); `detach_encoder` defaults to True for `ceril` (the paper) and False
+    for the baselines, which learn end to end as in stable-baselines3."""
+    if name not in MODEL_INPUTS:
+        raise ValueError(f"model={name!r} is invalid: allowed values are {sorted(MODEL_INPUTS)}")
+    unknown = sorted(set(encoder_options) - set(ENCODER_OPTIONS[name]))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
+    encoders = {"ceril": EDeNN, "naturecnn": NatureCNN, "naturecnn_e": NatureCNN, "snn": SNN}
+    encoder = encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()}) if name in encoders else None
+    detach = (name == "ceril") if detach_encoder is None else detach_encoder
+    agent = Agent(
+        encoder=encoder,
+        heads=ActorCritic(action_size, discrete, tuple(hidden)),
+        state_size=state_size,
+        recurrent=name in ("ceril", "snn"),
+        detach_encoder=detach,
+    )
+    return ModelSpec(name=name, input=MODEL_INPUTS[name], module=agent, obs_shape=tuple(obs_shape))
+
+
+__all__ = [
+    "make_model", "ModelSpec", "Agent", "AgentOutput", "MODEL_INPUTS", "EDeC", "EDeNN", "NatureCNN", "SNN",
+    "ActorCritic", "Projection", "Categorical", "Gaussian", "decay_recurrence", "reset_carry", "lif", "spike",
+]

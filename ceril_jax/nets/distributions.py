@@ -1,0 +1,49 @@
+"""The two action distributions PPO needs, as pytrees with the same methods."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Categorical:
+    logits: jax.Array  # [..., n]
+
+    def sample(self, key):
+        return jax.random.categorical(key, self.logits)
+
+    def mode(self):
+        return jnp.argmax(self.logits, axis=-1)
+
+    def log_prob(self, action):
+        logp = jax.nn.log_softmax(self.logits)
+        return jnp.take_along_axis(logp, action[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+    def entropy(self):
+        logp = jax.nn.log_softmax(self.logits)
+        return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+@struct.dataclass
+class Gaussian:
+    """Diagonal Gaussian with a state-independent log std; the env clips the action."""
+
+    mean: jax.Array  # [..., d]
+    log_std: jax.Array  # [d]
+
+    def sample(self, key):
+        return self.mean + jnp.exp(self.log_std) * jax.random.normal(key, self.mean.shape)
+
+    def mode(self):
+        return self.mean
+
+    def log_prob(self, action):
+        z = (action - self.mean) / jnp.exp(self.log_std)
+        return jnp.sum(-0.5 * z**2 - self.log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+    def entropy(self):
+        return jnp.sum(jnp.broadcast_to(self.log_std + 0.5 * math.log(2 * math.pi * math.e), self.mean.shape), axis=-1)

@@ -1,0 +1,137 @@
+"""EDeC (event decay convolution) layers and the EDeNN encoder.
+
+EDeC: a spatial convolution shared over time bins, then a first-order recurrence over the
+bins with one learned decay per output channel (REFERENCE.md, "EDeC layer"):
+
+    y_0 = conv(x_0) + d * h_prev,   y_t = conv(x_t) + d * y_(t-1),   out_t = y_t + bias
+
+with d = softsign(w) in (-1, 1). The convolutions of all bins run at once (time folded
+into the batch) and only the cheap elementwise decay is scanned: `lax.scan` or, since
+the recurrence is linear, `lax.associative_scan`. `step` is the streaming form, one bin
+at a time, with the carry h kept between decisions.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init
+
+RECURRENCES = ("associative", "scan")
+
+
+def decay_recurrence(z, h0, d, method: str = "associative"):
+    """y_t = z_t + d * y_(t-1) over axis 1 of z [B, T, ...], with y_(-1) = h0 [B, ...]."""
+    z = jnp.moveaxis(z, 1, 0)
+    if method == "scan":
+        def body(h, z_t):
+            h = z_t + d * h
+            return h, h
+
+        _, y = jax.lax.scan(body, h0, z)
+    elif method == "associative":
+        z = z.at[0].add(d * h0)
+        a = jnp.broadcast_to(d, z.shape)
+
+        def combine(left, right):  # composition of affine maps h -> a h + b
+            return left[0] * right[0], right[0] * left[1] + right[1]
+
+        _, y = jax.lax.associative_scan(combine, (a, z))
+    else:
+        raise ValueError(f"recurrence={method!r} is invalid: allowed values are {list(RECURRENCES)}")
+    return jnp.moveaxis(y, 0, 1)
+
+
+def _uniform_pm1(key, shape, dtype=jnp.float32):
+    return jax.random.uniform(key, shape, dtype, -1.0, 1.0)
+
+
+class EDeC(nn.Module):
+    features: int
+    kernel: int
+    stride: int
+    partial: bool = False  # partial convolution: mask empty inputs, renormalise by valid taps
+    recurrence: str = "associative"
+
+    def setup(self):
+        self.conv = Conv(self.features, self.kernel, self.stride)
+        self.decay_weight = self.param("decay", _uniform_pm1, (self.features,))
+        self.bias = self.param("bias", nn.initializers.zeros, (self.features,))
+
+    def decay(self):
+        w = self.decay_weight
+        return w / (1.0 + jnp.abs(w))
+
+    def spatial(self, x):
+        z = self.conv(x)
+        if self.partial:
+            mask = jnp.any(x != 0, axis=-1, keepdims=True).astype(x.dtype)
+            taps = conv2d(mask, jnp.ones((self.kernel, self.kernel, 1, 1), x.dtype), self.stride)
+            z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
+        return z
+
+    def __call__(self, x, carry):
+        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
+        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence)
+        return y + self.bias, y[:, -1]
+
+    def step(self, x_t, carry):
+        """Streaming: one bin x_t [B, H, W, C] -> (out [B, Ho, Wo, F], new carry)."""
+        y = self.spatial(x_t) + self.decay() * carry
+        return y + self.bias, y
+
+
+def stack_shapes(height: int, width: int, channels, kernels, strides):
+    """Output (H, W, C) of every layer of a VALID conv stack."""
+    shapes = []
+    for c, k, s in zip(channels, kernels, strides):
+        height, width = conv_output_size(height, k, s), conv_output_size(width, k, s)
+        shapes.append((height, width, c))
+    return shapes
+
+
+def zero_carry(batch: int, height: int, width: int, channels, kernels, strides):
+    return tuple(jnp.zeros((batch,) + s) for s in stack_shapes(height, width, channels, kernels, strides))
+
+
+def reset_carry(carry, reset):
+    """Zero the carry of the batch entries where `reset` [B] is true (an episode starts)."""
+    return jax.tree.map(lambda c: jnp.where(reset.reshape((-1,) + (1,) * (c.ndim - 1)), 0.0, c), carry)
+
+
+class EDeNN(nn.Module):
+    """Stacked EDeC + ReLU; the last bin flattened, Dense -> features, ReLU."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    kernels: Sequence[int] = (8, 4, 3)
+    strides: Sequence[int] = (4, 2, 1)
+    features: int = 512
+    partial: bool = False
+    recurrence: str = "associative"
+
+    @nn.compact
+    def __call__(self, x, carry, reset, all_bins: bool = False):
+        """x [B, T, H, W, C]; carry: one array per layer; reset [B] bool.
+
+        Returns (features [B, F] at the last bin, new carry), and with `all_bins` the
+        features of every bin [B, T, F] as a third element.
+        """
+        carry = reset_carry(carry, reset)
+        h, new_carry = x, []
+        for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, name=f"edec_{i}")(h, carry[i])
+            h = nn.relu(y)
+            new_carry.append(c_new)
+        dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")
+        b, t = h.shape[:2]
+        features = nn.relu(dense(h[:, -1].reshape(b, -1)))
+        if all_bins:
+            return features, tuple(new_carry), nn.relu(dense(h.reshape(b, t, -1)))
+        return features, tuple(new_carry)
+
+    def initial_carry(self, batch: int, height: int, width: int):
+        return zero_carry(batch, height, width, self.channels, self.kernels, self.strides)

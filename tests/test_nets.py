@@ -1,0 +1,194 @@
+"""EDeC/EDeNN against NumPy loops, the heads' gradient routing, the SNN and the registry."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ceril_jax import nets
+from ceril_jax.nets.layers import conv2d
+
+
+def numpy_conv(x, w, stride):
+    """Plain-loop VALID convolution: x [H, W, C], w [k, k, C, F]."""
+    k, _, _, f = w.shape
+    ho, wo = (x.shape[0] - k) // stride + 1, (x.shape[1] - k) // stride + 1
+    out = np.zeros((ho, wo, f))
+    for i in range(ho):
+        for j in range(wo):
+            patch = x[i * stride : i * stride + k, j * stride : j * stride + k]
+            out[i, j] = np.einsum("abc,abcf->f", patch, w)
+    return out
+
+
+def numpy_edec(x, w, decay, bias, h0, stride):
+    """x [T, H, W, C]: y_t = conv(x_t) + d y_(t-1), out = y + bias."""
+    h, outs = h0, []
+    for t in range(x.shape[0]):
+        h = numpy_conv(x[t], w, stride) + decay * h
+        outs.append(h + bias)
+    return np.array(outs), h
+
+
+def test_conv2d_matches_lax_conv_and_numpy():
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 21, 17, 3))
+    w = jax.random.normal(jax.random.PRNGKey(1), (4, 4, 3, 5))
+    ours = conv2d(x, w, 2)
+    ref = jax.lax.conv_general_dilated(x, w, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    np.testing.assert_allclose(ours, ref, atol=1e-4)
+    np.testing.assert_allclose(ours[1], numpy_conv(np.asarray(x[1]), np.asarray(w), 2), atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def edec():
+    layer = nets.EDeC(features=4, kernel=3, stride=2)
+    x = jax.random.uniform(jax.random.PRNGKey(0), (2, 6, 9, 9, 2))
+    params = layer.init(jax.random.PRNGKey(1), x, jnp.zeros((2, 4, 4, 4)))
+    return layer, params, x
+
+
+@pytest.mark.parametrize("recurrence", ["associative", "scan"])
+def test_edec_matches_numpy_loop(edec, recurrence):
+    layer, params, x = edec
+    layer = layer.clone(recurrence=recurrence)
+    h0 = jax.random.normal(jax.random.PRNGKey(2), (2, 4, 4, 4))
+    out, carry = layer.apply(params, x, h0)
+    p = jax.tree.map(np.asarray, params["params"])
+    d = p["decay"] / (1 + np.abs(p["decay"]))
+    for b in range(2):
+        ref_out, ref_carry = numpy_edec(np.asarray(x[b]), p["conv"]["kernel"], d, p["bias"], np.asarray(h0[b]), 2)
+        np.testing.assert_allclose(out[b], ref_out, atol=1e-5)
+        np.testing.assert_allclose(carry[b], ref_carry, atol=1e-5)
+
+
+def test_edec_streaming_equals_whole_sequence_across_decisions(edec):
+    layer, params, x = edec
+    whole, _ = layer.apply(params, x, jnp.zeros((2, 4, 4, 4)))
+    # Split the 6 bins into decisions of 2, 1 and 3 bins, passing the carry on.
+    carry, pieces = jnp.zeros((2, 4, 4, 4)), []
+    for lo, hi in ((0, 2), (2, 3), (3, 6)):
+        out, carry = layer.apply(params, x[:, lo:hi], carry)
+        pieces.append(out)
+    np.testing.assert_allclose(jnp.concatenate(pieces, 1), whole, atol=1e-5)
+    # Bin by bin with `step`.
+    carry, steps = jnp.zeros((2, 4, 4, 4)), []
+    for t in range(6):
+        out, carry = layer.apply(params, x[:, t], carry, method="step")
+        steps.append(out)
+    np.testing.assert_allclose(jnp.stack(steps, 1), whole, atol=1e-5)
+
+
+def test_edec_is_causal_and_decay_in_range(edec):
+    layer, params, x = edec
+    out, _ = layer.apply(params, x, jnp.zeros((2, 4, 4, 4)))
+    bumped, _ = layer.apply(params, x.at[:, 3].add(5.0), jnp.zeros((2, 4, 4, 4)))
+    np.testing.assert_array_equal(out[:, :3], bumped[:, :3])
+    assert np.abs(np.asarray(bumped[:, 3:] - out[:, 3:])).max() > 1e-3
+    big = jax.tree.map(lambda a: a, params)
+    big["params"]["decay"] = jnp.array([-1e6, -3.0, 3.0, 1e6])
+    d = layer.apply(big, method=lambda m: m.decay())
+    assert np.all(np.abs(np.asarray(d)) < 1) and np.all(np.abs(np.asarray(layer.apply(params, method=lambda m: m.decay()))) < 1)
+
+
+def test_edec_gradients_reach_decay_and_kernels(edec):
+    layer, params, x = edec
+    grads = jax.grad(lambda p: jnp.sum(layer.apply(p, x, jnp.ones((2, 4, 4, 4)))[0] ** 2))(params)["params"]
+    for g in (grads["decay"], grads["conv"]["kernel"], grads["bias"]):
+        assert np.all(np.isfinite(g)) and np.abs(np.asarray(g)).max() > 0
+
+
+def test_partial_convolution_renormalises_valid_taps():
+    layer = nets.EDeC(features=1, kernel=2, stride=2, partial=True)
+    x = jnp.zeros((1, 1, 4, 4, 1)).at[0, 0, 0, 0, 0].set(1.0)  # one valid tap of four
+    params = layer.init(jax.random.PRNGKey(0), x, jnp.zeros((1, 2, 2, 1)))
+    params["params"]["conv"]["kernel"] = jnp.ones((2, 2, 1, 1))
+    out, _ = layer.apply(params, x, jnp.zeros((1, 2, 2, 1)))
+    np.testing.assert_allclose(np.asarray(out)[0, 0, :, :, 0], [[4.0, 0.0], [0.0, 0.0]])
+
+
+@pytest.fixture(scope="module")
+def ceril_small():
+    spec = nets.make_model(
+        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
+        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16,
+    )
+    return spec, spec.init(jax.random.PRNGKey(0), 3)
+
+
+def test_reset_mask_zeroes_exactly_the_named_envs(ceril_small):
+    spec, params = ceril_small
+    carry = jax.tree.map(lambda c: c + 1.0, spec.initial_carry(3))
+    obs = jnp.zeros((3,) + spec.obs_shape)  # no input: the new carry is the decayed old one
+    reset = jnp.array([False, True, False])
+    out = spec.module.apply(params, obs, carry, reset)
+    for c in out.carry:
+        assert np.all(np.asarray(c[1]) == 0)
+        assert np.all(np.abs(np.asarray(c)[[0, 2]]) > 0)
+
+
+def test_detach_encoder_routes_gradients(ceril_small):
+    spec, params = ceril_small
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (3,) + spec.obs_shape)
+    carry, reset = spec.initial_carry(3), jnp.zeros(3, bool)
+
+    def loss(p, which):
+        out = spec.module.apply(p, obs, carry, reset)
+        return {"actor": out.policy.log_prob(jnp.array([0, 1, 0])).sum(), "critic": jnp.sum(out.value**2), "projection": jnp.abs(out.projection - 1.0).sum()}[which]
+
+    norm = lambda g: float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(g["params"]["encoder"])))
+    for which in ("actor", "critic"):
+        g = jax.grad(loss)(params, which)
+        assert norm(g) == 0.0
+        assert float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(g["params"]["heads"]))) > 0
+    assert norm(jax.grad(loss)(params, "projection")) > 0
+    attached = spec.module.clone(detach_encoder=False)
+    g = jax.grad(lambda p: attached.apply(p, obs, carry, reset).value.sum())(params)
+    assert norm(g) > 0
+
+
+def test_snn_spikes_are_binary_with_surrogate_gradients():
+    snn = nets.SNN(channels=(4, 8), kernels=(4, 3), strides=(2, 1), threshold=0.5)
+    x = 3.0 * jax.random.uniform(jax.random.PRNGKey(0), (2, 4, 20, 20, 2))
+    carry = snn.initial_carry(2, 20, 20)
+    params = snn.init(jax.random.PRNGKey(1), x, carry, jnp.zeros(2, bool))
+    feats, new_carry, spikes = snn.apply(params, x, carry, jnp.zeros(2, bool), return_spikes=True)
+    for s in spikes:
+        values = np.unique(np.asarray(s))
+        assert set(values.tolist()) <= {0.0, 1.0}
+    assert np.asarray(spikes[0]).mean() > 0.01  # it does spike
+    g = jax.grad(lambda p: snn.apply(p, x, carry, jnp.zeros(2, bool))[0].sum())(params)["params"]
+    # conv_0 reaches the features only through layer-1 spikes: the surrogate carries it.
+    assert np.all(np.isfinite(g["conv_0"]["kernel"])) and np.abs(np.asarray(g["conv_0"]["kernel"])).max() > 0
+    np.testing.assert_allclose(jax.grad(lambda v: nets.spike(v))(jnp.float32(0.1)), 1 / (1 + 10 * 0.1) ** 2, rtol=1e-6)
+
+
+def test_distributions_against_closed_forms():
+    logits = jnp.array([[0.0, np.log(3.0)]])
+    cat = nets.Categorical(logits)
+    np.testing.assert_allclose(cat.log_prob(jnp.array([1])), [np.log(0.75)], rtol=1e-6)
+    np.testing.assert_allclose(cat.entropy(), [-(0.25 * np.log(0.25) + 0.75 * np.log(0.75))], rtol=1e-6)
+    g = nets.Gaussian(mean=jnp.array([[1.0]]), log_std=jnp.array([np.log(2.0)]))
+    np.testing.assert_allclose(g.log_prob(jnp.array([[2.0]])), [-0.5 * 0.25 - np.log(2.0) - 0.5 * np.log(2 * np.pi)], rtol=1e-6)
+    np.testing.assert_allclose(g.entropy(), [0.5 * np.log(2 * np.pi * np.e * 4.0)], rtol=1e-6)
+
+
+SHAPES = {"ceril": (3, 36, 36, 2), "naturecnn": (36, 36, 3), "naturecnn_e": (36, 36, 2), "snn": (3, 36, 36, 2), "state": (3,)}
+
+
+@pytest.mark.parametrize("name", sorted(SHAPES))
+def test_every_model_runs_under_vmap_over_two_parameter_sets(name):
+    spec = nets.make_model(name, obs_shape=SHAPES[name], action_size=1, discrete=False, state_size=3)
+    params = jax.vmap(lambda k: spec.init(k, 2))(jax.random.split(jax.random.PRNGKey(0), 2))
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (2, 2) + SHAPES[name])
+    carry = jax.tree.map(lambda c: jnp.stack([c, c]), spec.initial_carry(2))
+    out = jax.jit(jax.vmap(lambda p, o, c: spec.module.apply(p, o, c, jnp.zeros(2, bool))))(params, obs, carry)
+    assert out.value.shape == (2, 2) and out.projection.shape == (2, 2, 3) and out.policy.mean.shape == (2, 2, 1)
+    # Two parameter sets give two different functions.
+    assert np.abs(np.asarray(out.value[0] - out.value[1])).max() > 0
+
+
+def test_make_model_rejects_bad_names_and_options():
+    with pytest.raises(ValueError, match="model"):
+        nets.make_model("resnet", obs_shape=(4,), action_size=2, discrete=True, state_size=4)
+    with pytest.raises(ValueError, match="leak"):
+        nets.make_model("ceril", obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, leak=0.5)
