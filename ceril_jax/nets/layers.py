@@ -2,9 +2,9 @@
 
 XLA's CPU backend runs gradients of `lax.conv` inside `lax.scan` / while loops 9-30x
 slower than outside one (measured here, see REFERENCE.md), and a PPO update is exactly
-such a loop. The same convolution as strided slices ("patches") and one matmul has no
-such trap, matches `lax.conv` to float32 round-off, and its gradient is a matmul plus
-pads. All convolutions of the package go through `conv2d`.
+such a loop. The same convolution as matmuls over strided views of the input has no such
+trap, matches `lax.conv` to float32 round-off, and its gradient is matmuls plus pads.
+All convolutions of the package go through `conv2d`.
 """
 
 from __future__ import annotations
@@ -39,10 +39,38 @@ def patches(x, kernel: int, stride: int):
     return jnp.concatenate(cols, axis=-1)
 
 
-def conv2d(x, kernel_weights, stride: int):
-    """VALID convolution of x [..., H, W, Cin] with weights [k, k, Cin, Cout]."""
+def space_to_depth(x, kernel_weights, stride: int):
+    """Rewrite a stride-s conv with k % s == 0 as a stride-1 conv with kernel k / s on
+    s x s blocks: a few large slices instead of k * k small strided ones (7x faster for
+    NatureCNN's first layer here)."""
     k, _, cin, cout = kernel_weights.shape
-    return patches(x, k, stride) @ kernel_weights.reshape(k * k * cin, cout)
+    m = k // stride
+    ho = conv_output_size(x.shape[-3], k, stride)
+    wo = conv_output_size(x.shape[-2], k, stride)
+    eh, ew = stride * (ho - 1) + k, stride * (wo - 1) + k  # the rows and columns used
+    lead = x.shape[:-3]
+    x = x[..., :eh, :ew, :].reshape(lead + (eh // stride, stride, ew // stride, stride, cin))
+    x = jnp.swapaxes(x, -4, -3).reshape(lead + (eh // stride, ew // stride, stride * stride * cin))
+    w = kernel_weights.reshape(m, stride, m, stride, cin, cout).transpose(0, 2, 1, 3, 4, 5)
+    return x, w.reshape(m, m, stride * stride * cin, cout)
+
+
+def conv2d(x, kernel_weights, stride: int):
+    """VALID convolution of x [..., H, W, Cin] with weights [k, k, Cin, Cout]: a sum of
+    one matmul per kernel tap over shifted (strided) views of x. Measured here, this is
+    1.4-2.7x faster than one matmul over concatenated patches, forward and backward."""
+    k = kernel_weights.shape[0]
+    if stride > 1 and k % stride == 0:
+        x, kernel_weights = space_to_depth(x, kernel_weights, stride)
+        k, stride = k // stride, 1
+    ho = conv_output_size(x.shape[-3], k, stride)
+    wo = conv_output_size(x.shape[-2], k, stride)
+    out = 0.0
+    for i in range(k):
+        for j in range(k):
+            view = x[..., i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+            out = out + view @ kernel_weights[i, j]
+    return out
 
 
 class Conv(nn.Module):

@@ -1,0 +1,97 @@
+"""Forward and forward+backward throughput of every registered model.
+
+    python benchmarks/nets_throughput.py [--batch 256] [--resolution 64] [--bins 5]
+
+A sample is one decision's input: the count volume [bins, H, W, 2] (ceril, snn), the
+event frame [H, W, 2] (naturecnn_e), an RGB frame [H, W, 3] (naturecnn), or mu (state).
+frames/s counts the sub-step frames a sample stands for (bins per sample). The backward
+pass is the gradient of a PPO-like loss (value, log-prob, projection) and runs inside a
+`lax.scan` over minibatches, as in a PPO update, where XLA CPU's `lax.conv` gradients
+are slow (the models use patches + matmul instead). Medians of --repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ceril_jax import nets
+
+
+COMPACT = {"channels": (16, 32, 32), "features": 128}
+
+
+def obs_shape(name, bins, res):
+    return {"volume": (bins, res, res, 2), "event_frame": (res, res, 2), "rgb": (res, res, 3), "state": (4,)}[nets.MODEL_INPUTS[name]]
+
+
+def timed(fn, *args, repeats):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", default=sorted(nets.MODEL_INPUTS))
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--minibatches", type=int, default=4, help="scanned gradient steps per timed call")
+    parser.add_argument("--resolution", type=int, default=64)
+    parser.add_argument("--bins", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(f"# batch {args.batch}, {args.resolution}x{args.resolution}, {args.bins} bins; medians of {args.repeats}")
+    print("| model | params | forward samples/s | forward frames/s | fwd+bwd samples/s | fwd+bwd frames/s |")
+    print("|---|---|---|---|---|---|")
+    rows = [(name, name, {}) for name in args.models]
+    if "ceril" in args.models:  # the trainer's compact default beside the paper's size
+        rows.insert(args.models.index("ceril") + 1, ("ceril", "ceril (compact: 16/32/32, 128)", COMPACT))
+    for name, label, options in rows:
+        shape = obs_shape(name, args.bins, args.resolution)
+        spec = nets.make_model(name, obs_shape=shape, action_size=2, discrete=True, state_size=4, **options)
+        params = spec.init(jax.random.PRNGKey(0), args.batch)
+        n_params = sum(x.size for x in jax.tree.leaves(params))
+        obs = jax.random.poisson(jax.random.PRNGKey(1), 0.05, (args.minibatches, args.batch) + shape).astype(jnp.float32)
+        carry = spec.initial_carry(args.batch)
+        reset = jnp.zeros(args.batch, bool)
+        actions = jnp.zeros(args.batch, jnp.int32)
+
+        def loss(p, o):
+            out = spec.module.apply(p, o, carry, reset)
+            return jnp.mean(out.value**2) - jnp.mean(out.policy.log_prob(actions)) + jnp.mean(jnp.abs(out.projection))
+
+        forward = jax.jit(lambda p, o: spec.module.apply(p, o, carry, reset).value)
+
+        @jax.jit
+        def train_like(p, obs):
+            def body(p, o):
+                g = jax.grad(loss)(p, o)
+                return jax.tree.map(lambda a, b: a - 1e-4 * b, p, g), None
+
+            return jax.lax.scan(body, p, obs)[0]
+
+        t_fwd = timed(forward, params, obs[0], repeats=args.repeats)
+        t_bwd = timed(train_like, params, obs, repeats=args.repeats) / args.minibatches
+        frames = args.bins
+        print(
+            f"| {label} | {n_params:,} | {args.batch / t_fwd:,.0f} | {args.batch * frames / t_fwd:,.0f} "
+            f"| {args.batch / t_bwd:,.0f} | {args.batch * frames / t_bwd:,.0f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
