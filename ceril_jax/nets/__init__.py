@@ -66,6 +66,10 @@ class Agent(nn.Module):
         policy, value = self.heads(head_input)
         return AgentOutput(policy=policy, value=value, projection=projection, features=features, carry=carry)
 
+    def heads_only(self, features):
+        """Policy and value from given features (the trainer's cached-feature PPO epochs)."""
+        return self.heads(features)
+
 
 @dataclass(frozen=True)
 class ModelSpec:

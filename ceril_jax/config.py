@@ -1,0 +1,211 @@
+"""Typed, frozen training configuration, per-env presets, and command-line parsing.
+
+`python -m ceril_jax.train env=pendulum model=ceril ppo.lr=3e-4 events.threshold_pos=0.3`
+Presets (the authors' PPO settings from REFERENCE.md, tuned where noted) are applied
+first, then the command line. omegaconf checks keys and types; `validate` checks ranges,
+all before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+ENVS = ("cartpole", "pendulum", "mountaincar")
+MODELS = ("ceril", "naturecnn", "naturecnn_e", "snn", "state")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    substeps: int = 5
+    height: int = 64
+    width: int = 64
+    crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class EventsConfig:
+    threshold_pos: float = 0.2
+    threshold_neg: float = 0.2
+    refractory: float = 0.0
+    mismatch_sigma: float = 0.0
+    threshold_noise: float = 0.0
+    shot_noise_rate: float = 0.0
+    leak_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    channels: tuple[int, ...] = (16, 32, 32)
+    kernels: tuple[int, ...] = (8, 4, 3)
+    strides: tuple[int, ...] = (4, 2, 1)
+    features: int = 128
+    hidden: tuple[int, ...] = (64, 64)
+    detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 8
+    num_steps: int = 32
+    lr: float = 1e-3
+    anneal_lr: bool = False
+    gamma: float = 0.98
+    gae_lambda: float = 0.8
+    epochs: int = 20
+    proj_epochs: int = 1  # encoder epochs on the projection loss (detached encoder only)
+    minibatch_size: int = 256
+    clip: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    proj_coef: float = 1.0
+    max_grad_norm: float = 0.5
+    value_loss: str = "mse"  # "mse" or "l1" (paper eq. 6)
+    normalize_advantages: bool = True
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    env: str = "cartpole"
+    model: str = "ceril"
+    seed: int = 0
+    total_steps: int = 300_000  # env steps (decisions x interval), over all envs
+    out: str = "runs/default"
+    resume: str = ""
+    updates_per_chunk: int = 10  # updates per jitted call (between logs/checkpoints)
+    eval_every: int = 10  # chunks between evaluations
+    eval_episodes: int = 20
+    sim: SimConfig = field(default_factory=SimConfig)
+    events: EventsConfig = field(default_factory=EventsConfig)
+    model_cfg: ModelConfig = field(default_factory=ModelConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+# The authors' settings (REFERENCE.md); CartPole frames are cropped to the band the pole
+# sweeps (the authors cropped to 40-80% of the height), 40 x 80 pixels.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cartpole": {
+        "sim": {"height": 40, "width": 80, "crop": (0.1, 0.9, 0.2, 0.8)},
+        "ppo": {"num_envs": 64, "num_steps": 32, "lr": 1e-3, "gamma": 0.98, "gae_lambda": 0.8, "epochs": 4, "minibatch_size": 512, "ent_coef": 0.0},
+        "total_steps": 600_000,
+    },
+    "pendulum": {
+        "ppo": {"num_envs": 16, "num_steps": 256, "lr": 1e-3, "gamma": 0.9, "gae_lambda": 0.95, "epochs": 10, "minibatch_size": 256},
+        "total_steps": 400_000,
+    },
+    "mountaincar": {
+        "sim": {"height": 40, "width": 80},
+        "ppo": {"num_envs": 16, "num_steps": 16, "lr": 3e-4, "gamma": 0.99, "gae_lambda": 0.95, "epochs": 4, "minibatch_size": 64},
+        "total_steps": 1_000_000,
+    },
+}
+
+# CLI names: `model` picks the registry entry, `model.*` would clash, so the encoder's
+# options live under `net.*` on the command line.
+CLI_ALIASES = {"net": "model_cfg"}
+
+
+def _schema():
+    return OmegaConf.structured(TrainConfig)
+
+
+def _to_dataclass(cls, values: dict):
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        v = values[f.name]
+        if dataclasses.is_dataclass(f.default_factory() if f.default_factory is not dataclasses.MISSING else None):
+            v = _to_dataclass(type(f.default_factory()), v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[f.name] = v
+    return cls(**kwargs)
+
+
+def parse(argv: list[str]) -> TrainConfig:
+    """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError)."""
+    dotlist = []
+    for arg in argv:
+        if "=" not in arg:
+            raise ValueError(f"argument {arg!r} is not key=value")
+        key, value = arg.split("=", 1)
+        head, _, rest = key.partition(".")
+        key = CLI_ALIASES.get(head, head) + ("." + rest if rest else "")
+        dotlist.append(f"{key}={value}")
+    schema = _schema()
+    try:
+        cli = OmegaConf.from_dotlist(dotlist)
+        env = cli.get("env", TrainConfig.env)
+        if env not in ENVS:
+            raise ValueError(f"env={env!r} is invalid: allowed values are {list(ENVS)}")
+        merged = OmegaConf.merge(schema, OmegaConf.create(PRESETS.get(env, {})), cli)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or ""
+        allowed = _allowed_keys(schema, key)
+        raise ValueError(f"bad option {key!r}: {e.msg if hasattr(e, 'msg') else e}. Allowed keys: {allowed}") from None
+    cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
+    validate(cfg)
+    return cfg
+
+
+def _allowed_keys(schema, key: str) -> list[str]:
+    parent = key.rsplit(".", 1)[0] if "." in key else ""
+    node = OmegaConf.select(schema, parent) if parent else schema
+    if node is None or not OmegaConf.is_config(node):
+        node = schema
+    inverse = {v: k for k, v in CLI_ALIASES.items()}
+    prefix = inverse.get(parent, parent)
+    return sorted((f"{prefix}.{k}" if prefix else k) for k in node.keys())
+
+
+def _check(cond: bool, key: str, value, allowed: str):
+    if not cond:
+        raise ValueError(f"{key}={value!r} is invalid: allowed values are {allowed}")
+
+
+def validate(cfg: TrainConfig) -> None:
+    _check(cfg.env in ENVS, "env", cfg.env, str(list(ENVS)))
+    _check(cfg.model in MODELS, "model", cfg.model, str(list(MODELS)))
+    _check(cfg.total_steps > 0, "total_steps", cfg.total_steps, "> 0")
+    _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
+    _check(cfg.eval_every >= 1, "eval_every", cfg.eval_every, ">= 1")
+    _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
+    s = cfg.sim
+    _check(s.substeps >= 1, "sim.substeps", s.substeps, "integers >= 1")
+    _check(s.height >= 8 and s.width >= 8, "sim.height/sim.width", (s.height, s.width), "integers >= 8")
+    p = cfg.ppo
+    for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
+        _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
+    _check((p.num_envs * p.num_steps) % p.minibatch_size == 0, "ppo.minibatch_size", p.minibatch_size,
+           f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}")
+    for name in ("lr", "clip", "max_grad_norm"):
+        v = getattr(p, name)
+        _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
+    for name in ("gamma", "gae_lambda"):
+        v = getattr(p, name)
+        _check(0 <= v <= 1, f"ppo.{name}", v, "in [0, 1]")
+    for name in ("ent_coef", "vf_coef", "proj_coef"):
+        v = getattr(p, name)
+        _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
+    _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
+    m = cfg.model_cfg
+    _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
+           (m.channels, m.kernels, m.strides), "sequences of the same non-zero length")
+    # Event settings: EventConfig checks its own fields (naming them) at construction.
+    from ceril_jax.events import EventConfig
+    from ceril_jax.sim import validate_options
+
+    EventConfig(**dataclasses.asdict(cfg.events))
+    validate_options(cfg.env, {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop})
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(values: dict) -> TrainConfig:
+    return _to_dataclass(TrainConfig, values)

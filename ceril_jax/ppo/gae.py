@@ -1,0 +1,44 @@
+"""Continuous-time returns and generalised advantage estimation (paper section 3).
+
+Decision k happens at time tau_k and holds for an interval of Delta_k original env steps
+(sub-steps count 1/N each). Its reward is the discounted integral of the reward density
+over the interval, sum_j gamma^(t_j - tau_k) r_j over its sub-steps; GAE then uses
+gamma^Delta and (gamma lambda)^Delta in place of gamma and gamma lambda. Truncation
+bootstraps from the value of the final observation, termination does not.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def interval_reward(substep_rewards, substep_valid, substeps_per_step: int, gamma: float):
+    """[..., N] sub-step rewards -> (discounted interval reward, Delta in env steps)."""
+    n = substep_rewards.shape[-1]
+    offset = jnp.cumsum(substep_valid, axis=-1) - substep_valid  # sub-steps before j
+    discount = gamma ** (offset / substeps_per_step)
+    reward = jnp.sum(jnp.where(substep_valid, discount * substep_rewards, 0.0), axis=-1)
+    return reward, jnp.sum(substep_valid, axis=-1) / substeps_per_step
+
+
+def continuous_gae(rewards, values, next_values, deltas, terminated, done, gamma: float, lam: float):
+    """Advantages and returns over a rollout [T, ...].
+
+    rewards: discounted interval rewards; values: V(s_k); next_values: V of the
+    observation that follows decision k (for an episode that ended, its final
+    observation, before any reset); deltas: interval lengths in env steps; terminated:
+    the episode terminated at k (no bootstrap); done: it ended at k (terminated or
+    truncated: the advantage does not propagate across).
+    """
+    discount = gamma**deltas
+    trace = (gamma * lam) ** deltas
+    td = rewards + discount * (1.0 - terminated) * next_values - values
+
+    def body(next_adv, x):
+        td_k, trace_k, done_k = x
+        adv = td_k + trace_k * (1.0 - done_k) * next_adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(body, jnp.zeros_like(values[0]), (td, trace, done.astype(values.dtype)), reverse=True)
+    return adv, adv + values

@@ -1,0 +1,353 @@
+"""Continuous-time PPO, end to end on device: `make_train(config)`.
+
+One jitted program per chunk of updates: rollout (physics, rendering, event synthesis,
+streaming encoder), continuous-time GAE and the PPO epochs all run inside `lax.scan`s;
+Python only starts it, logs and checkpoints between chunks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ceril_jax import events as ev
+from ceril_jax import nets, sim
+from ceril_jax.config import TrainConfig
+from ceril_jax.ppo.gae import continuous_gae, interval_reward
+
+
+# ----------------------------------------------------------------------------- envs
+class TrainEnv:
+    """The env stack a model reads from, with auto-reset and the model's input view.
+
+    `step` returns the post-step state with, for episodes that ended, the *reset* state
+    in its place (brax's convention) and the final observation and physics kept aside
+    for the truncation bootstrap and the logs.
+    """
+
+    def __init__(self, cfg: TrainConfig, model_input: str):
+        s = cfg.sim
+        options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
+        if model_input == "state":
+            base = sim.make(cfg.env, obs="state", **options)
+            self.env = base
+        elif model_input == "rgb":
+            base = sim.make(cfg.env, rgb=True, **options)
+            self.env = base
+        else:
+            base = sim.make(cfg.env, **options)
+            self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)))
+        self.base = base
+        self.input = model_input
+
+    def view(self, obs):
+        """The model's input from the env's observation (one env)."""
+        if self.input == "event_frame":
+            return ev.event_frame(obs)
+        if self.input == "rgb":
+            return obs[-1]
+        return obs
+
+    def reset(self, key):
+        return self.env.reset(key)
+
+    def step(self, state, action, key):
+        after = self.env.step(state, action)
+        fresh = self.env.reset(key)
+        done = after.done > 0
+        merged = jax.tree.map(lambda r, a: jnp.where(done, r, a), fresh, after)
+        merged = merged.replace(reward=after.reward, done=after.done)
+        return merged, after
+
+
+# ----------------------------------------------------------------------------- state
+@struct.dataclass
+class Stats:
+    episode_return: jax.Array  # [E] running return of the current episode
+    episode_length: jax.Array  # [E] env steps
+
+
+@struct.dataclass
+class Runner:
+    params: Any
+    opt_state: Any
+    env_state: Any  # batched env State
+    carry: Any  # encoder carry, batched
+    reset: jax.Array  # [E] the next decision starts an episode
+    stats: Stats
+    key: jax.Array
+    update: jax.Array  # int32 updates done
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    carry: Any
+    reset: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    next_value: jax.Array
+    reward: jax.Array
+    delta: jax.Array
+    terminated: jax.Array
+    done: jax.Array
+    physics: jax.Array  # mu at the observation's time (projection target)
+    episode_return: jax.Array  # return of the episode that ended here (0 otherwise)
+    episode_length: jax.Array
+    events: jax.Array  # events in the interval
+    features: jax.Array  # the encoder's features in the rollout (cached for the heads)
+
+
+class Trainer(NamedTuple):
+    config: TrainConfig
+    model: nets.ModelSpec
+    env: TrainEnv
+    init: Any  # key -> Runner
+    train_chunk: Any  # Runner -> (Runner, metrics)
+    evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
+
+
+def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
+    base = env.base
+    state_size = int(base.physics_vector(base.sample_initial(jax.random.PRNGKey(0), base.params)).shape[-1])
+    obs = jax.eval_shape(lambda k: env.view(env.reset(k).obs), jax.random.PRNGKey(0))
+    m = cfg.model_cfg
+    options = {}
+    if cfg.model in ("ceril", "naturecnn", "naturecnn_e", "snn"):
+        options = dict(channels=m.channels, kernels=m.kernels, strides=m.strides)
+        if cfg.model != "snn":
+            options["features"] = m.features
+    return nets.make_model(
+        cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
+        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, **options,
+    )
+
+
+def make_train(cfg: TrainConfig) -> Trainer:
+    p = cfg.ppo
+    env = TrainEnv(cfg, nets.MODEL_INPUTS[cfg.model])
+    model = _model_spec(cfg, env)
+    agent = model.module
+    E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
+    batch = E * T
+    num_minibatches = batch // p.minibatch_size
+    steps_per_update = E * T  # decisions; each spans one env step with control=fixed
+    num_updates = max(1, cfg.total_steps // steps_per_update)
+
+    schedule = (
+        optax.linear_schedule(p.lr, 0.0, num_updates * p.epochs * num_minibatches) if p.anneal_lr else p.lr
+    )
+    # Two parameter groups with their own optimiser states: the heads (actor, critic)
+    # and the body (encoder, projection). With a detached encoder they learn from
+    # different losses, and a shared Adam would keep moving the body on the heads'
+    # zero gradients through its momentum.
+    optimizer = optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(schedule, eps=1e-5))
+    split_mode = model.module.detach_encoder and model.module.encoder is not None
+    vstep = jax.vmap(env.step)
+    vview = jax.vmap(env.view)
+
+    def init(key) -> Runner:
+        k_params, k_env, key = jax.random.split(key, 3)
+        params = model.init(k_params, 1)
+        heads, body = split_params(params)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
+        return Runner(
+            params=params, opt_state=(optimizer.init(heads), optimizer.init(body)), env_state=env_state,
+            carry=model.initial_carry(E), reset=jnp.ones(E, bool),
+            stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0),
+        )
+
+    def act(params, obs, carry, reset, key, greedy=False):
+        out = agent.apply(params, obs, carry, reset)
+        action = out.policy.mode() if greedy else out.policy.sample(key)
+        return out, action
+
+    def rollout_step(runner: Runner, _):
+        key, k_act, k_reset = jax.random.split(runner.key, 3)
+        state = runner.env_state
+        obs = vview(state.obs)
+        out, action = act(runner.params, obs, runner.carry, runner.reset, k_act)
+        merged, after = vstep(state, action, jax.random.split(k_reset, E))
+        info = after.info
+        reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], N, p.gamma)
+        terminated = info["terminated"].astype(jnp.float32)
+        done = after.done
+        truncated = done * (1.0 - terminated)
+        # Bootstrap value of the observation after this decision, with the carry the
+        # decision produced. Where an episode was truncated, that is its final
+        # observation; evaluated only when some env was truncated, and on its own
+        # (the carry is not advanced by it: no observation is processed twice).
+        next_obs_final = vview(after.obs)
+        final_value = jax.lax.cond(
+            jnp.any(truncated > 0),
+            lambda: agent.apply(runner.params, next_obs_final, out.carry, jnp.zeros(E, bool)).value,
+            lambda: jnp.zeros(E),
+        )
+        ep_return = runner.stats.episode_return + after.reward
+        ep_length = runner.stats.episode_length + delta
+        transition = Transition(
+            obs=obs, carry=runner.carry, reset=runner.reset, action=action, log_prob=out.policy.log_prob(action),
+            value=out.value, next_value=final_value, reward=reward, delta=delta, terminated=terminated,
+            done=done, physics=state.info["physics"], episode_return=ep_return * done, episode_length=ep_length * done,
+            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), features=out.features,
+        )
+        stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
+        runner = runner.replace(env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
+        return runner, transition
+
+    def ppo_terms(policy, value, mb: Transition, advantages, returns):
+        log_prob = policy.log_prob(mb.action)
+        ratio = jnp.exp(log_prob - mb.log_prob)
+        adv = advantages
+        if p.normalize_advantages:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - p.clip, 1 + p.clip) * adv))
+        err = value - returns
+        value_loss = jnp.mean(jnp.abs(err)) if p.value_loss == "l1" else 0.5 * jnp.mean(err**2)
+        entropy = jnp.mean(policy.entropy())
+        loss = pg_loss + p.vf_coef * value_loss - p.ent_coef * entropy
+        approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
+        return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
+
+    def projection_error(projection, mb: Transition):
+        # Target: mu at the same time as the observation, per environment.
+        return jnp.mean(jnp.abs(projection - mb.physics))
+
+    def joint_loss(params, mb, advantages, returns):
+        out = agent.apply(params, mb.obs, mb.carry, mb.reset)
+        loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns)
+        proj = projection_error(out.projection, mb)
+        return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
+
+    def heads_loss(heads, mb, advantages, returns):
+        policy, value = agent.apply({"params": {"heads": heads}}, mb.features, method=agent.heads_only)
+        return ppo_terms(policy, value, mb, advantages, returns)
+
+    def body_loss(body, heads, mb):
+        out = agent.apply(join_params(jax.lax.stop_gradient(heads), body), mb.obs, mb.carry, mb.reset)
+        proj = projection_error(out.projection, mb)
+        return p.proj_coef * proj, dict(projection_loss=proj)
+
+    def apply_grads(grads, state, tree):
+        updates, state = optimizer.update(grads, state, tree)
+        return optax.apply_updates(tree, updates), state
+
+    def epochs(n_epochs, step_fn, carry, flat, key):
+        """`n_epochs` passes over shuffled minibatches of `flat`, through `step_fn`."""
+
+        def epoch(state, _):
+            carry, key = state
+            key, k_perm = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, batch)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape((num_minibatches, p.minibatch_size) + x.shape[1:]), flat)
+            carry, metrics = jax.lax.scan(step_fn, carry, shuffled)
+            return (carry, key), metrics
+
+        (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
+        return carry, jax.tree.map(jnp.mean, metrics)
+
+    def update_step(runner: Runner, _):
+        runner, traj = jax.lax.scan(rollout_step, runner, None, length=T)
+        # V(s_(k+1)): the next decision's value, except where the episode ended there.
+        last_value = agent.apply(runner.params, vview(runner.env_state.obs), runner.carry, runner.reset).value
+        following = jnp.concatenate([traj.value[1:], last_value[None]])
+        next_values = jnp.where(traj.done > 0, traj.next_value, following)
+        advantages, returns = continuous_gae(
+            traj.reward, traj.value, next_values, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
+        )
+        flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), (traj, advantages, returns))
+        key, k_heads, k_body = jax.random.split(runner.key, 3)
+        heads, body = split_params(runner.params)
+        heads_state, body_state = runner.opt_state
+
+        if split_mode:
+            # Detached encoder: the PPO epochs train the heads on the features the
+            # rollout already computed (the encoder gets no gradient from them), and the
+            # encoder and projection head learn from the projection loss on their own.
+            def heads_step(carry, mb):
+                heads, state = carry
+                tr, adv, ret = mb
+                grads, metrics = jax.grad(heads_loss, has_aux=True)(heads, tr, adv, ret)
+                return apply_grads(grads, state, heads), metrics
+
+            def body_step(carry, mb):
+                body, state = carry
+                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb[0])
+                return apply_grads(grads, state, body), metrics
+
+            (heads, heads_state), metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
+            (body, body_state), body_metrics = epochs(p.proj_epochs, body_step, (body, body_state), flat, k_body)
+            metrics.update(body_metrics)
+        else:
+            def joint_step(carry, mb):
+                heads, body, hs, bs = carry
+                tr, adv, ret = mb
+                grads, metrics = jax.grad(joint_loss, has_aux=True)(join_params(heads, body), tr, adv, ret)
+                g_heads, g_body = split_params(grads)
+                heads, hs = apply_grads(g_heads, hs, heads)
+                body, bs = apply_grads(g_body, bs, body)
+                return (heads, body, hs, bs), metrics
+
+            (heads, body, heads_state, body_state), metrics = epochs(
+                p.epochs, joint_step, (heads, body, heads_state, body_state), flat, k_heads
+            )
+        params, opt_state = join_params(heads, body), (heads_state, body_state)
+        metrics["loss"] = metrics["policy_loss"] + p.vf_coef * metrics["value_loss"] - p.ent_coef * metrics["entropy"] + p.proj_coef * metrics["projection_loss"]
+        ended = jnp.sum(traj.done)
+        # Projection error on the rollout's own observations, before this update.
+        metrics.update(
+            episodes=ended,
+            episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
+            episode_length=jnp.sum(traj.episode_length) / jnp.maximum(ended, 1),
+            events_per_frame=jnp.mean(traj.events) / N,
+            env_steps=jnp.sum(traj.delta),
+            decisions=jnp.float32(batch),
+        )
+        runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
+        return runner, metrics
+
+    @jax.jit
+    def train_chunk(runner: Runner):
+        return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
+
+    eval_env = TrainEnv(cfg, nets.MODEL_INPUTS[cfg.model])
+    max_decisions = eval_env.base.max_steps + 1
+
+    @jax.jit
+    def evaluate(params, key):
+        """Greedy policy on `eval_episodes` fresh envs with their own seeds."""
+        n = cfg.eval_episodes
+        state = jax.vmap(eval_env.reset)(jax.random.split(key, n))
+
+        def body(carry, _):
+            state, enc, reset, ret, alive = carry
+            out, action = act(params, jax.vmap(eval_env.view)(state.obs), enc, reset, key, greedy=True)
+            state = jax.vmap(eval_env.env.step)(state, action)
+            ret = ret + alive * state.reward
+            alive = alive * (1.0 - state.done)
+            return (state, out.carry, jnp.zeros(n, bool), ret, alive), None
+
+        init = (state, model.initial_carry(n), jnp.ones(n, bool), jnp.zeros(n), jnp.ones(n))
+        (_, _, _, ret, _), _ = jax.lax.scan(body, init, None, length=max_decisions)
+        return ret
+
+    return Trainer(config=cfg, model=model, env=env, init=jax.jit(init), train_chunk=train_chunk, evaluate=evaluate)
+
+
+def split_params(params):
+    """{"params": {...}} -> (heads, body): actor-critic heads, and everything else."""
+    inner = params["params"]
+    return inner["heads"], {k: v for k, v in inner.items() if k != "heads"}
+
+
+def join_params(heads, body):
+    return {"params": {**body, "heads": heads}}
+
+
+def num_updates(cfg: TrainConfig) -> int:
+    return max(1, cfg.total_steps // (cfg.ppo.num_envs * cfg.ppo.num_steps))

@@ -1,0 +1,244 @@
+"""Train an agent: `python -m ceril_jax.train env=cartpole model=ceril seed=0 out=runs/NAME`.
+
+Writes to `out`: config.yaml, metrics.csv (one row per update), TensorBoard scalars
+(tb/), orbax checkpoints (checkpoints/, best/), evals.json, eval.json and curve.png.
+`resume=runs/NAME` continues from the last checkpoint; SIGINT / SIGTERM save one and
+exit; a NaN loss stops the run, naming the update, with the last good checkpoint kept.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax
+import numpy as np
+
+from ceril_jax import config as C
+
+METRIC_KEYS = (
+    "update", "env_steps", "decisions", "wall_s", "episode_return", "episode_length", "episodes", "loss",
+    "policy_loss", "value_loss", "entropy", "projection_loss", "approx_kl", "events_per_frame",
+    "dropped_events", "steps_per_s",
+)
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write to a temporary file and rename it over `path`: readers never see half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode() if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Checkpoints:
+    """orbax checkpoint managers: the latest two under checkpoints/, the best under best/."""
+
+    def __init__(self, out: Path):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+        self.latest = ocp.CheckpointManager((out / "checkpoints").absolute(), options=opts)
+        self.best = ocp.CheckpointManager((out / "best").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+
+    def save(self, manager, step: int, runner) -> None:
+        manager.save(step, args=self._ocp.args.StandardSave(runner), force=True)
+        manager.wait_until_finished()
+
+    def restore(self, manager, runner_template, step=None):
+        step = manager.latest_step() if step is None else step
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x, runner_template)
+        return manager.restore(step, args=self._ocp.args.StandardRestore(abstract))
+
+
+def _read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=METRIC_KEYS)
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row[k] for k in METRIC_KEYS})
+    return buf.getvalue()
+
+
+def plot_curve(evals: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
+    if evals:
+        x = [e["env_steps"] for e in evals]
+        m = np.array([e["mean_return"] for e in evals])
+        s = np.array([e["std_return"] for e in evals])
+        ax.plot(x, m, color="C0")
+        ax.fill_between(x, m - s, m + s, color="C0", alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write(path, buf.getvalue())
+
+
+def load_config(argv: list[str]) -> C.TrainConfig:
+    """The CLI config, or for `resume=DIR` the saved one (with `total_steps` overridable)."""
+    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    if not resume or not resume[0]:
+        return C.parse(argv)
+    from omegaconf import OmegaConf
+
+    path = Path(resume[0]) / "config.yaml"
+    if not path.exists():
+        raise ValueError(f"resume={resume[0]!r} is invalid: {path} does not exist")
+    saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(path)))
+    extra = [a for a in argv if not a.startswith("resume=")]
+    allowed = {"total_steps"}
+    for a in extra:
+        if a.split("=", 1)[0] not in allowed:
+            raise ValueError(f"{a!r}: only {sorted(allowed)} may change on resume")
+    overrides = dict(a.split("=", 1) for a in extra)
+    import dataclasses
+
+    saved = dataclasses.replace(saved, resume=resume[0], out=resume[0], **{k: int(v) for k, v in overrides.items()})
+    C.validate(saved)
+    return saved
+
+
+def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
+    from omegaconf import OmegaConf
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    from ceril_jax.ppo.trainer import make_train, num_updates
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
+    trainer = make_train(cfg)
+    ckpt = Checkpoints(out)
+    runner = trainer.init(jax.random.PRNGKey(cfg.seed))
+    rows, evals = [], []
+    if cfg.resume and ckpt.latest.latest_step() is not None:
+        runner = ckpt.restore(ckpt.latest, runner)
+        done_updates = int(runner.update)
+        rows = [r for r in _read_rows(out / "metrics.csv") if r["update"] <= done_updates]
+        evals_path = out / "evals.json"
+        evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done_updates] if evals_path.exists() else []
+    total_updates = num_updates(cfg)
+    start_update = int(runner.update)
+    wall_offset = rows[-1]["wall_s"] if rows else 0.0
+    writer = SummaryWriter(str(out / "tb"))
+
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)  # evaluation envs get their own seeds
+    bar = tqdm(total=cfg.total_steps, initial=int(rows[-1]["env_steps"]) if rows else 0, unit="step", disable=not progress, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    chunk = 0
+    status = "finished"
+    try:
+        while int(runner.update) < total_updates:
+            t_chunk = time.perf_counter()
+            new_runner, metrics = trainer.train_chunk(runner)
+            metrics = jax.device_get(metrics)
+            if not np.all(np.isfinite(metrics["loss"])):
+                bad = int(runner.update) + int(np.argmin(np.isfinite(metrics["loss"]))) + 1
+                status = f"stopped: NaN loss at update {bad}; the last good checkpoint (update {int(runner.update)}) is kept"
+                print(f"error: {status}", file=sys.stderr)
+                break
+            runner = new_runner
+            elapsed = time.perf_counter() - t_chunk
+            steps_done = rows[-1]["env_steps"] if rows else 0.0
+            for i in range(cfg.updates_per_chunk):
+                steps_done += float(metrics["env_steps"][i])
+                row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
+                row.update(update=int(runner.update) - cfg.updates_per_chunk + i + 1, env_steps=steps_done,
+                           wall_s=wall_offset + time.perf_counter() - t0, dropped_events=0.0,
+                           steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed)
+                rows.append(row)
+                for k, v in row.items():
+                    if k != "update":
+                        writer.add_scalar(k, v, int(row["env_steps"]))
+            atomic_write(out / "metrics.csv", _csv_text(rows))
+            chunk += 1
+            last = int(runner.update) >= total_updates
+            if chunk % cfg.eval_every == 0 or last:
+                evals.append(_evaluate(trainer, runner, eval_key, rows[-1]))
+                writer.add_scalar("eval_return", evals[-1]["mean_return"], int(rows[-1]["env_steps"]))
+                if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
+                    ckpt.save(ckpt.best, int(runner.update), runner)
+                atomic_write(out / "evals.json", json.dumps(evals, indent=1))
+                plot_curve(evals, out / "curve.png", f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
+            ckpt.save(ckpt.latest, int(runner.update), runner)
+            recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk:] if r["episodes"] > 0]
+            bar.update(int(np.sum(metrics["env_steps"])))
+            bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{rows[-1]['steps_per_s']:.0f}",
+                            eval=f"{evals[-1]['mean_return']:.1f}" if evals else "-")
+            if stop["signal"] is not None:
+                status = f"interrupted by signal {stop['signal']}: checkpoint saved at update {int(runner.update)}"
+                break
+    finally:
+        bar.close()
+        writer.close()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    summary = {"status": status, "updates": int(runner.update)}
+    if status == "finished":
+        final = evals[-1] if evals and evals[-1]["update"] == int(runner.update) else _evaluate(trainer, runner, eval_key, rows[-1])
+        best = max(evals, key=lambda e: e["mean_return"]) if evals else final
+        summary.update(
+            mean_return=final["mean_return"], std_return=final["std_return"], episodes=cfg.eval_episodes,
+            env_steps=final["env_steps"], wall_s=rows[-1]["wall_s"],
+            best_mean_return=best["mean_return"], best_env_steps=best["env_steps"],
+        )
+        atomic_write(out / "eval.json", json.dumps(summary, indent=1))
+    print(json.dumps(summary))
+    return summary
+
+
+def _evaluate(trainer, runner, key, row) -> dict:
+    update = int(runner.update)
+    returns = np.asarray(trainer.evaluate(runner.params, jax.random.fold_in(key, update)))
+    return {"update": update, "env_steps": row["env_steps"], "mean_return": float(returns.mean()),
+            "std_return": float(returns.std()), "wall_s": row["wall_s"]}
+
+
+def main(argv: list[str]) -> int:
+    try:
+        cfg = load_config(argv)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
+    return 0 if summary["status"].startswith(("finished", "interrupted")) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
