@@ -108,6 +108,7 @@ class Trainer(NamedTuple):
     model: nets.ModelSpec
     env: TrainEnv
     init: Any  # key -> Runner
+    rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
     train_chunk: Any  # Runner -> (Runner, metrics)
     evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
 
@@ -251,8 +252,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
         (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
         return carry, jax.tree.map(jnp.mean, metrics)
 
+    def rollout(runner: Runner):
+        return jax.lax.scan(rollout_step, runner, None, length=T)
+
     def update_step(runner: Runner, _):
-        runner, traj = jax.lax.scan(rollout_step, runner, None, length=T)
+        runner, traj = rollout(runner)
         # V(s_(k+1)): the next decision's value, except where the episode ended there.
         last_value = agent.apply(runner.params, vview(runner.env_state.obs), runner.carry, runner.reset).value
         following = jnp.concatenate([traj.value[1:], last_value[None]])
@@ -336,7 +340,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         (_, _, _, ret, _), _ = jax.lax.scan(body, init, None, length=max_decisions)
         return ret
 
-    return Trainer(config=cfg, model=model, env=env, init=jax.jit(init), train_chunk=train_chunk, evaluate=evaluate)
+    return Trainer(config=cfg, model=model, env=env, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)
 
 
 def split_params(params):

@@ -1,0 +1,96 @@
+"""Continuous-time GAE against NumPy loops, and the trainer's data alignment."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ceril_jax import config as C
+from ceril_jax.ppo.gae import continuous_gae, interval_reward
+
+
+def numpy_continuous_gae(rewards, values, next_values, deltas, terminated, done, gamma, lam):
+    T, E = rewards.shape
+    adv = np.zeros((T, E))
+    for e in range(E):
+        running = 0.0
+        for t in reversed(range(T)):
+            bootstrap = 0.0 if terminated[t, e] else gamma ** deltas[t, e] * next_values[t, e]
+            td = rewards[t, e] + bootstrap - values[t, e]
+            if done[t, e]:
+                running = 0.0
+            running = td + (gamma * lam) ** deltas[t, e] * running
+            adv[t, e] = running
+    return adv, adv + values
+
+
+def cleanrl_gae(rewards, values, last_value, dones, gamma, lam):
+    """CleanRL's discrete GAE: dones[t] means the episode ended at step t (no truncation)."""
+    T = len(rewards)
+    adv = np.zeros_like(rewards)
+    last = 0.0
+    for t in reversed(range(T)):
+        next_value = last_value if t == T - 1 else values[t + 1]
+        nonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv
+
+
+def test_continuous_gae_matches_numpy_on_irregular_intervals():
+    rng = np.random.default_rng(0)
+    T, E = 40, 3
+    rewards, values, next_values = rng.normal(size=(T, E)), rng.normal(size=(T, E)), rng.normal(size=(T, E))
+    deltas = rng.integers(1, 9, size=(T, E)) / 4.0  # irregular: 0.25 .. 2 env steps
+    terminated = rng.uniform(size=(T, E)) < 0.06
+    truncated = ~terminated & (rng.uniform(size=(T, E)) < 0.06)
+    done = terminated | truncated
+    assert terminated.any() and truncated.any()
+    ours = continuous_gae(*(jnp.asarray(a, jnp.float32) for a in (rewards, values, next_values, deltas, terminated, done)), 0.97, 0.9)
+    ref = numpy_continuous_gae(rewards, values, next_values, deltas, terminated, done, 0.97, 0.9)
+    np.testing.assert_allclose(ours[0], ref[0], atol=1e-4)
+    np.testing.assert_allclose(ours[1], ref[1], atol=1e-4)
+
+
+def test_continuous_gae_reduces_to_standard_gae_with_unit_intervals():
+    rng = np.random.default_rng(1)
+    T = 50
+    rewards, values = rng.normal(size=T), rng.normal(size=T)
+    dones = (rng.uniform(size=T) < 0.1).astype(float)
+    last_value = 0.7
+    next_values = np.append(values[1:], last_value)  # terminations never bootstrap
+    ours, _ = continuous_gae(
+        jnp.asarray(rewards)[:, None], jnp.asarray(values)[:, None], jnp.asarray(next_values)[:, None],
+        jnp.ones((T, 1)), jnp.asarray(dones)[:, None], jnp.asarray(dones)[:, None], 0.99, 0.95,
+    )
+    np.testing.assert_allclose(np.asarray(ours)[:, 0], cleanrl_gae(rewards, values, last_value, dones, 0.99, 0.95), atol=1e-4)
+
+
+def test_interval_reward_integrates_with_continuous_discount():
+    r = np.array([[0.2, 0.2, 0.2, 0.2, 0.2], [1.0, -1.0, 0.5, 0.0, 2.0]], np.float32)
+    valid = np.array([[True] * 5, [True, True, True, False, False]])
+    reward, delta = interval_reward(jnp.asarray(r), jnp.asarray(valid), 5, 0.9)
+    expected = [sum(0.9 ** (j / 5) * r[0, j] for j in range(5)), sum(0.9 ** (j / 5) * r[1, j] for j in range(3))]
+    np.testing.assert_allclose(reward, expected, rtol=1e-6)
+    np.testing.assert_allclose(delta, [1.0, 0.6], rtol=1e-6)
+
+
+def tiny(**overrides):
+    args = ["env=cartpole", "sim.height=36", "sim.width=36", "sim.substeps=2", "ppo.num_envs=4", "ppo.num_steps=8",
+            "ppo.minibatch_size=16", "ppo.epochs=1", "updates_per_chunk=2", "total_steps=64", "eval_episodes=2",
+            "net.channels=[4,8,8]", "net.features=16", "net.hidden=[16,16]"]
+    args += [f"{k}={v}" for k, v in overrides.items()]
+    return C.parse(args)
+
+
+def test_projection_target_is_per_env_and_time_aligned():
+    """With model=state the observation is mu itself: the stored target must equal it."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"ppo.num_steps": 60}))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(trainer.rollout)(runner)
+    np.testing.assert_array_equal(traj.obs, traj.physics)
+    assert np.abs(np.asarray(traj.physics[:, 0] - traj.physics[:, 1])).max() > 0  # not broadcast
+    assert np.asarray(traj.done).sum() > 0  # covers episodes that ended and reset

@@ -1,0 +1,125 @@
+"""The training CLI: bad input, output files of every model, resume after SIGKILL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ceril_jax import config as C
+from ceril_jax.train import main
+
+TINY = [
+    "env=cartpole", "sim.height=36", "sim.width=36", "sim.substeps=2", "ppo.num_envs=4", "ppo.num_steps=8",
+    "ppo.minibatch_size=16", "ppo.epochs=1", "updates_per_chunk=1", "eval_every=1", "total_steps=64",
+    "eval_episodes=2", "net.channels=[4,8,8]", "net.features=16", "net.hidden=[16,16]",
+]
+
+
+@pytest.mark.parametrize(
+    "arg,needle",
+    [
+        ("ppo.lrr=0.1", "ppo.lrr"),  # unknown key: named, with the allowed keys
+        ("ppo.lr=fast", "ppo.lr"),  # wrong type
+        ("ppo.lr=-1", "ppo.lr"),  # out of range
+        ("ppo.gamma=1.5", "ppo.gamma"),
+        ("env=pong2", "env"),
+        ("model=resnet", "model"),
+        ("events.threshold_pos=0", "threshold_pos"),
+        ("sim.substeps=0", "sim.substeps"),
+        ("ppo.minibatch_size=7", "ppo.minibatch_size"),
+    ],
+)
+def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):
+    assert main([f"out={tmp_path / 'run'}", arg]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "allowed" in err.lower()
+    assert not (tmp_path / "run").exists()  # stopped before writing anything
+
+
+def test_unknown_key_lists_allowed_keys():
+    with pytest.raises(ValueError, match="ppo.clip"):
+        C.parse(["ppo.cliprange=0.1"])
+
+
+OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "evals.json", "curve.png", "checkpoints", "best", "tb")
+
+
+@pytest.mark.parametrize("model", ["ceril", "naturecnn", "naturecnn_e", "snn", "state"])
+def test_smoke_run_writes_every_output(model, tmp_path):
+    out = tmp_path / model
+    assert main(TINY + [f"model={model}", f"out={out}"]) == 0
+    for name in OUTPUTS:
+        assert (out / name).exists(), name
+    summary = json.loads((out / "eval.json").read_text())
+    for key in ("mean_return", "std_return", "episodes", "env_steps", "wall_s", "best_mean_return", "best_env_steps"):
+        assert key in summary
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    for key in ("env_steps", "decisions", "wall_s", "episode_return", "projection_loss", "events_per_frame", "steps_per_s"):
+        assert key in header
+    rows = (out / "metrics.csv").read_text().splitlines()[1:]
+    assert len(rows) == 2  # 64 steps / (4 envs x 8 steps)
+
+
+def _final_params(out: Path):
+    import orbax.checkpoint as ocp
+
+    mngr = ocp.CheckpointManager(out.absolute() / "checkpoints")
+    restored = mngr.restore(mngr.latest_step())
+    return mngr.latest_step(), restored["params"]
+
+
+def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
+    args = TINY + ["model=state", "total_steps=320", "eval_every=100"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    straight = tmp_path / "straight"
+    subprocess.run([sys.executable, "-m", "ceril_jax.train", *args, f"out={straight}"], check=True, env=env, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any((killed / "checkpoints").glob("2")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert any((killed / "checkpoints").glob("*")), "no checkpoint before the kill"
+    resumed = subprocess.run([sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    step_a, params_a = _final_params(straight)
+    step_b, params_b = _final_params(killed)
+    assert step_a == step_b == 10
+    import jax
+
+    for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
+        np.testing.assert_array_equal(a, b)  # bitwise on CPU
+    rows = (killed / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 11  # header + one row per update, none duplicated by the resume
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    out = tmp_path / "term"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-m", "ceril_jax.train", *TINY, "model=state", "total_steps=100000", "eval_every=1000", f"out={out}"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "metrics.csv").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["status"].startswith("interrupted")
+    assert any((out / "checkpoints").glob("*"))
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        assert main(TINY + ["model=state", f"out={out}"]) == 0
+    strip = lambda p: [",".join(r.split(",")[:3] + r.split(",")[4:-1]) for r in (p / "metrics.csv").read_text().splitlines()]
+    assert strip(a) == strip(b)  # everything but wall time and steps/s
