@@ -78,7 +78,7 @@ class TrainConfig:
     out: str = "runs/default"
     resume: str = ""
     updates_per_chunk: int = 10  # updates per jitted call (between logs/checkpoints)
-    eval_every: int = 10  # chunks between evaluations
+    eval_every: int = 2  # chunks between evaluations
     eval_episodes: int = 20
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)

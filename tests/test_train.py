@@ -64,6 +64,12 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         assert key in header
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert len(rows) == 2  # 64 steps / (4 envs x 8 steps)
+    if model in ("ceril", "naturecnn"):  # reload, evaluate and film (event and RGB inputs)
+        from ceril_jax.evaluate import main as evaluate
+
+        assert evaluate([f"out={out}", "episodes=3"]) == 0
+        assert json.loads((out / "evaluate.json").read_text())["episodes"] == 3
+        assert (out / "episode.gif").stat().st_size > 0
 
 
 def _final_params(out: Path):

@@ -1,0 +1,120 @@
+"""Evaluate a trained run and film one episode.
+
+    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123]
+
+Reloads the run's config and checkpoint, runs the greedy policy on `episodes` fresh envs
+(their own seeds), writes `evaluate.json` and `episode.gif`: per sub-step, the grey
+frame, the events (ON blue, OFF red) for event-based models, and the action stream as a
+bar underneath (its position shows the action; Pendulum: the torque).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import imageio.v3 as iio
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import OmegaConf
+
+from ceril_jax import config as C
+from ceril_jax.events.show import event_image
+from ceril_jax.train import Checkpoints, atomic_write
+
+DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30}
+
+
+def film_episode(trainer, params, key):
+    """One greedy episode: grey frames, event volumes and actions per decision."""
+    env, model = trainer.env, trainer.model
+    steps = env.base.max_steps
+
+    @jax.jit
+    def run(key):
+        state = env.reset(key)
+
+        def body(carry, _):
+            state, enc, reset = carry
+            out = model.module.apply(params, env.view(state.obs)[None], enc, reset)
+            action = out.policy.mode()[0]
+            nxt = env.env.step(state, action)
+            frames = jax.vmap(env.base.render)(_q_of(env.base, nxt.info["frame_physics"]))
+            return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs, frames, action, nxt.info["frame_valid"], nxt.done)
+
+        init = (state, model.initial_carry(1), jnp.ones(1, bool))
+        return jax.lax.scan(body, init, None, length=steps)[1]
+
+    return jax.device_get(run(key))
+
+
+def _q_of(base, mu):
+    """Internal state from mu, for rendering (Pendulum's mu is [cos, sin, theta_dot])."""
+    if base.name == "pendulum":
+        return jnp.stack([jnp.arctan2(mu[..., 1], mu[..., 0]), mu[..., 2]], axis=-1)
+    return mu
+
+
+def make_video(trainer, film) -> np.ndarray:
+    obs, frames, actions, valid, done = film
+    end = int(np.argmax(done > 0)) + 1 if np.any(done > 0) else len(done)
+    base = trainer.env.base
+    rows = []
+    for k in range(end):
+        for j in range(frames.shape[1]):
+            if not valid[k, j]:
+                continue
+            frame = np.clip(frames[k, j], 0, 1)
+            picture = (frame * 255).astype(np.uint8) if frame.ndim == 3 else np.repeat((frame[..., None] * 255).astype(np.uint8), 3, axis=-1)
+            parts = [picture]
+            if trainer.env.input in ("volume", "event_frame"):
+                parts.append(event_image(obs[k, j]))
+            image = np.concatenate(parts, axis=1)
+            bar = np.full((6, image.shape[1], 3), 255, np.uint8)
+            a = np.asarray(actions[k]).reshape(-1)[0]
+            frac = (a / max(base.num_actions - 1, 1)) if base.discrete else (np.clip(a, -2, 2) + 2) / 4
+            x = int(frac * (image.shape[1] - 6))
+            bar[:, x : x + 6] = (20, 20, 20)
+            rows.append(np.concatenate([image, bar], axis=0))
+    return np.stack(rows)
+
+
+def main(argv: list[str]) -> int:
+    cfg_cli = OmegaConf.merge(OmegaConf.create(DEFAULTS), OmegaConf.from_dotlist(argv))
+    unknown = set(cfg_cli) - set(DEFAULTS)
+    if unknown or not cfg_cli.out:
+        print(f"error: give out=runs/NAME; allowed keys are {sorted(DEFAULTS)}", file=sys.stderr)
+        return 2
+    if cfg_cli.checkpoint not in ("best", "latest"):
+        print("error: checkpoint must be 'best' or 'latest'", file=sys.stderr)
+        return 2
+    out = Path(cfg_cli.out)
+    cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
+    import dataclasses
+
+    from ceril_jax.ppo.trainer import make_train
+
+    cfg = dataclasses.replace(cfg, eval_episodes=int(cfg_cli.episodes))
+    trainer = make_train(cfg)
+    ckpt = Checkpoints(out)
+    manager = ckpt.best if cfg_cli.checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
+    runner = ckpt.restore(manager, trainer.init(jax.random.PRNGKey(cfg.seed)))
+    returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
+    result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "mean_return": float(returns.mean()),
+              "std_return": float(returns.std()), "episodes": int(returns.size), "returns": returns.tolist()}
+    atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
+    if cfg_cli.video:
+        video = make_video(trainer, film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed)))
+        iio.imwrite(out / "episode.gif", video, duration=1000 / cfg_cli.fps, loop=0)
+        result["video"] = str(out / "episode.gif")
+    print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
