@@ -18,6 +18,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 ENVS = ("cartpole", "pendulum", "mountaincar")
 MODELS = ("ceril", "naturecnn", "naturecnn_e", "snn", "state")
+CONTROL_MODES = ("fixed", "random", "events")
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,18 @@ class EventsConfig:
     threshold_noise: float = 0.0
     shot_noise_rate: float = 0.0
     leak_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """When decisions happen. fixed: every N sub-steps; random: after a uniform number of
+    sub-steps in [min_substeps, max_substeps]; events: once `min_events` events arrived
+    since the last decision, between min_substeps and max_substeps (0: N)."""
+
+    mode: str = "fixed"
+    min_substeps: int = 1
+    max_substeps: int = 0  # 0: sim.substeps
+    min_events: int = 50
 
 
 @dataclass(frozen=True)
@@ -82,6 +95,7 @@ class TrainConfig:
     eval_episodes: int = 20
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
     model_cfg: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
@@ -192,6 +206,14 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(p, name)
         _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
     _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
+    c = cfg.control
+    _check(c.mode in CONTROL_MODES, "control.mode", c.mode, str(list(CONTROL_MODES)))
+    n_max = c.max_substeps or s.substeps
+    _check(1 <= c.min_substeps <= n_max <= s.substeps, "control.min_substeps/control.max_substeps",
+           (c.min_substeps, c.max_substeps), f"1 <= min_substeps <= max_substeps <= sim.substeps = {s.substeps}")
+    _check(c.min_events >= 1, "control.min_events", c.min_events, "integers >= 1")
+    _check(c.mode != "events" or cfg.model in ("ceril", "naturecnn_e", "snn"), "control.mode", c.mode,
+           "'fixed' or 'random' for models that see no events")
     m = cfg.model_cfg
     _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
            (m.channels, m.kernels, m.strides), "sequences of the same non-zero length")

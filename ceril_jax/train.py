@@ -132,7 +132,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    from ceril_jax.ppo.trainer import make_train, num_updates
+    from ceril_jax.ppo.trainer import make_train
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,8 +147,6 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         rows = [r for r in _read_rows(out / "metrics.csv") if r["update"] <= done_updates]
         evals_path = out / "evals.json"
         evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done_updates] if evals_path.exists() else []
-    total_updates = num_updates(cfg)
-    start_update = int(runner.update)
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
     writer = SummaryWriter(str(out / "tb"))
 
@@ -164,7 +162,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     chunk = 0
     status = "finished"
     try:
-        while int(runner.update) < total_updates:
+        while (rows[-1]["env_steps"] if rows else 0.0) < cfg.total_steps:
             t_chunk = time.perf_counter()
             new_runner, metrics = trainer.train_chunk(runner)
             metrics = jax.device_get(metrics)
@@ -188,7 +186,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                         writer.add_scalar(k, v, int(row["env_steps"]))
             atomic_write(out / "metrics.csv", _csv_text(rows))
             chunk += 1
-            last = int(runner.update) >= total_updates
+            last = steps_done >= cfg.total_steps
             if chunk % cfg.eval_every == 0 or last:
                 evals.append(_evaluate(trainer, runner, eval_key, rows[-1]))
                 writer.add_scalar("eval_return", evals[-1]["mean_return"], int(rows[-1]["env_steps"]))

@@ -192,3 +192,38 @@ def test_make_model_rejects_bad_names_and_options():
         nets.make_model("resnet", obs_shape=(4,), action_size=2, discrete=True, state_size=4)
     with pytest.raises(ValueError, match="leak"):
         nets.make_model("ceril", obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, leak=0.5)
+
+
+@pytest.mark.parametrize("name", ["ceril", "snn"])
+def test_invalid_bins_are_skipped(name):
+    """Bins after an irregular decision interval ended hold no time: the features and the
+    carry equal those of the valid bins alone (EDeC does not decay, LIF does not leak)."""
+    spec = nets.make_model(name, obs_shape=(5, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    params = spec.init(jax.random.PRNGKey(0), 2)
+    x = jax.random.poisson(jax.random.PRNGKey(1), 0.5, (2, 5, 36, 36, 2)).astype(jnp.float32)
+    carry = jax.tree.map(lambda c: c + 0.3, spec.initial_carry(2))
+    valid = jnp.array([[True, True, True, False, False]] * 2)
+    masked = spec.module.apply(params, x.at[:, 3:].set(0.0), carry, jnp.zeros(2, bool), valid)
+    short = nets.make_model(name, obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    ref = short.module.apply(params, x[:, :3], carry, jnp.zeros(2, bool))
+    np.testing.assert_allclose(masked.features, ref.features, atol=1e-5)
+    for a, b in zip(masked.carry, ref.carry):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_decay_recurrence_paths_agree_with_a_mask():
+    z = jax.random.normal(jax.random.PRNGKey(0), (3, 7, 4))
+    h0 = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
+    d = jnp.array([0.5, -0.3, 0.9, 0.0])
+    valid = jax.random.bernoulli(jax.random.PRNGKey(2), 0.6, (3, 7))
+    a = nets.decay_recurrence(z, h0, d, "associative", valid)
+    b = nets.decay_recurrence(z, h0, d, "scan", valid)
+    ref = np.zeros((3, 7, 4))
+    for i in range(3):
+        h = np.asarray(h0[i])
+        for t in range(7):
+            if valid[i, t]:
+                h = np.asarray(z[i, t]) + np.asarray(d) * h
+            ref[i, t] = h
+    np.testing.assert_allclose(a, ref, atol=1e-5)
+    np.testing.assert_allclose(b, ref, atol=1e-5)

@@ -63,7 +63,7 @@ def test_smoke_run_writes_every_output(model, tmp_path):
     for key in ("env_steps", "decisions", "wall_s", "episode_return", "projection_loss", "events_per_frame", "steps_per_s"):
         assert key in header
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
-    assert len(rows) == 2  # 64 steps / (4 envs x 8 steps)
+    assert len(rows) >= 2 and float(rows[-1].split(",")[1]) >= 64  # 64 env steps, 32 decisions an update
     if model in ("ceril", "naturecnn"):  # reload, evaluate and film (event and RGB inputs)
         from ceril_jax.evaluate import main as evaluate
 
@@ -98,13 +98,13 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     step_a, params_a = _final_params(straight)
     step_b, params_b = _final_params(killed)
-    assert step_a == step_b == 10
+    assert step_a == step_b >= 10
     import jax
 
     for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
         np.testing.assert_array_equal(a, b)  # bitwise on CPU
     rows = (killed / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 11  # header + one row per update, none duplicated by the resume
+    assert len(rows) == step_b + 1  # header + one row per update, none duplicated by the resume
 
 
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
@@ -121,6 +121,20 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["status"].startswith("interrupted")
     assert any((out / "checkpoints").glob("*"))
+
+
+@pytest.mark.parametrize("mode", ["random", "events"])
+def test_irregular_decision_intervals(mode, tmp_path):
+    out = tmp_path / mode
+    args = TINY + ["model=ceril", f"control.mode={mode}", "control.min_substeps=1", "control.min_events=5", f"out={out}"]
+    assert main(args) == 0
+    import csv
+
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    steps = [float(r["env_steps"]) - (float(rows[i - 1]["env_steps"]) if i else 0) for i, r in enumerate(rows)]
+    decisions = [float(r["decisions"]) for r in rows]
+    # Shorter intervals than the fixed N = 2 sub-steps: fewer env steps than decisions.
+    assert sum(steps) < sum(decisions)
 
 
 def test_same_seed_same_metrics(tmp_path):

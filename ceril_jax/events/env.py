@@ -62,9 +62,10 @@ class EventEnv(Wrapper):
         info = {**state.info, **self._event_info(empty, t, t, state.obs)}
         return state.replace(pipeline_state=ps, obs=rep.count_volume(empty), info=info)
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def step(self, state: State, action: jax.Array, num_substeps=None) -> State:
         ps: EventPipelineState = state.pipeline_state
-        inner = self.env.step(state.replace(pipeline_state=ps.env), action)
+        inner_state = state.replace(pipeline_state=ps.env)
+        inner = self.env.step(inner_state, action) if num_substeps is None else self.env.step(inner_state, action, num_substeps=num_substeps)
         frames = jnp.concatenate([ps.frame[None], inner.obs])
         times = self._times(jnp.concatenate([ps.substep[None], inner.info["frame_substep"]]))
         sim, crossed = esim.scan_crossings(ps.sim, frames, times, self.config)
@@ -78,7 +79,7 @@ class EventEnv(Wrapper):
         )
 
     def _event_info(self, crossed, t0, t1, frames) -> dict:
-        info = {"n_events": jnp.sum(crossed.count)}
+        info = {"n_events": jnp.sum(crossed.count), "substep_events": jnp.sum(crossed.count, axis=(1, 2, 3))}
         if self.keep_frames:
             info["frames"] = frames
         if self.capacity:

@@ -51,12 +51,12 @@ class Agent(nn.Module):
     detach_encoder: bool
 
     @nn.compact
-    def __call__(self, obs, carry=(), reset=None):
+    def __call__(self, obs, carry=(), reset=None, valid=None):
         if self.encoder is None:
             features = obs
         elif self.recurrent:
             reset = jnp.zeros(obs.shape[0], bool) if reset is None else reset
-            features, carry = self.encoder(obs, carry, reset)
+            features, carry = self.encoder(obs, carry, reset, valid)
         else:
             features = self.encoder(obs)
         projection = Projection(self.state_size, name="projection")(features)

@@ -45,19 +45,24 @@ def _spike_jvp(primals, tangents):
     return spike(v), dv / (1.0 + SURROGATE_BETA * jnp.abs(v)) ** 2
 
 
-def lif(current, v0, leak: float, threshold: float):
+def lif(current, v0, leak: float, threshold: float, valid=None):
     """Leaky integrate-and-fire over axis 1 of current [B, T, ...]; soft reset.
 
     v_t = leak * v_(t-1) + I_t, s_t = H(v_t - threshold), then v_t -= s_t * threshold.
     Returns spikes [B, T, ...], membrane potentials before reset [B, T, ...], and v_T.
+    Invalid bins (`valid` [B, T] false) leave the neurons untouched and silent.
     """
+    if valid is None:
+        valid = jnp.ones(current.shape[:2], bool)
+    mask = jnp.moveaxis(valid, 1, 0).reshape(valid.shape[1], valid.shape[0], *([1] * (current.ndim - 2)))
 
-    def body(v, i_t):
-        v = leak * v + i_t
-        s = spike(v - threshold)
-        return v - s * threshold, (s, v)
+    def body(v_prev, x):
+        i_t, m_t = x
+        v = leak * v_prev + i_t
+        s = spike(v - threshold) * m_t
+        return jnp.where(m_t, v - s * threshold, v_prev), (s, jnp.where(m_t, v, v_prev))
 
-    v_last, (s, v) = jax.lax.scan(body, v0, jnp.moveaxis(current, 1, 0))
+    v_last, (s, v) = jax.lax.scan(body, v0, (jnp.moveaxis(current, 1, 0), mask))
     return jnp.moveaxis(s, 0, 1), jnp.moveaxis(v, 0, 1), v_last
 
 
@@ -74,12 +79,12 @@ class SNN(nn.Module):
     threshold: float = 1.0
 
     @nn.compact
-    def __call__(self, x, carry, reset, return_spikes: bool = False):
+    def __call__(self, x, carry, reset, valid=None, return_spikes: bool = False):
         carry = reset_carry(carry, reset)
         h, new_carry, spikes = x, [], []
         for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
             current = Conv(c, k, s, name=f"conv_{i}")(h)
-            h, v, v_last = lif(current, carry[i], self.leak, self.threshold)
+            h, v, v_last = lif(current, carry[i], self.leak, self.threshold, valid)
             new_carry.append(v_last)
             spikes.append(h)
         features = jnp.mean(v[:, -1], axis=(1, 2))

@@ -24,18 +24,28 @@ from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init
 RECURRENCES = ("associative", "scan")
 
 
-def decay_recurrence(z, h0, d, method: str = "associative"):
-    """y_t = z_t + d * y_(t-1) over axis 1 of z [B, T, ...], with y_(-1) = h0 [B, ...]."""
+def decay_recurrence(z, h0, d, method: str = "associative", valid=None):
+    """y_t = z_t + d * y_(t-1) over axis 1 of z [B, T, ...], with y_(-1) = h0 [B, ...].
+
+    `valid` [B, T] marks the bins that hold time: an invalid bin (after an irregular
+    decision interval ended) leaves y unchanged instead of decaying it.
+    """
     z = jnp.moveaxis(z, 1, 0)
+    if valid is None:
+        a = jnp.broadcast_to(d, z.shape)
+    else:
+        v = jnp.moveaxis(valid, 1, 0).reshape(valid.shape[1], valid.shape[0], *([1] * (z.ndim - 2)))
+        a = jnp.where(v, d, 1.0)
+        z = jnp.where(v, z, 0.0)
     if method == "scan":
-        def body(h, z_t):
-            h = z_t + d * h
+        def body(h, x):
+            z_t, a_t = x
+            h = z_t + a_t * h
             return h, h
 
-        _, y = jax.lax.scan(body, h0, z)
+        _, y = jax.lax.scan(body, h0, (z, a))
     elif method == "associative":
-        z = z.at[0].add(d * h0)
-        a = jnp.broadcast_to(d, z.shape)
+        z = z.at[0].add(a[0] * h0)
 
         def combine(left, right):  # composition of affine maps h -> a h + b
             return left[0] * right[0], right[0] * left[1] + right[1]
@@ -74,9 +84,9 @@ class EDeC(nn.Module):
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
-    def __call__(self, x, carry):
+    def __call__(self, x, carry, valid=None):
         """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
-        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence)
+        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid)
         return y + self.bias, y[:, -1]
 
     def step(self, x_t, carry):
@@ -114,8 +124,9 @@ class EDeNN(nn.Module):
     recurrence: str = "associative"
 
     @nn.compact
-    def __call__(self, x, carry, reset, all_bins: bool = False):
-        """x [B, T, H, W, C]; carry: one array per layer; reset [B] bool.
+    def __call__(self, x, carry, reset, valid=None, all_bins: bool = False):
+        """x [B, T, H, W, C]; carry: one array per layer; reset [B] bool; valid [B, T]
+        (optional) the bins inside the decision interval.
 
         Returns (features [B, F] at the last bin, new carry), and with `all_bins` the
         features of every bin [B, T, F] as a third element.
@@ -123,7 +134,7 @@ class EDeNN(nn.Module):
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
         for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, name=f"edec_{i}")(h, carry[i])
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, name=f"edec_{i}")(h, carry[i], valid)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -56,8 +56,8 @@ class TrainEnv:
     def reset(self, key):
         return self.env.reset(key)
 
-    def step(self, state, action, key):
-        after = self.env.step(state, action)
+    def step(self, state, action, key, num_substeps):
+        after = self.env.step(state, action, num_substeps=num_substeps)
         fresh = self.env.reset(key)
         done = after.done > 0
         merged = jax.tree.map(lambda r, a: jnp.where(done, r, a), fresh, after)
@@ -86,6 +86,7 @@ class Runner:
 
 class Transition(NamedTuple):
     obs: jax.Array
+    valid: jax.Array  # [N] the observation's bins inside its decision interval
     carry: Any
     reset: jax.Array
     action: jax.Array
@@ -137,8 +138,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
     E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
     batch = E * T
     num_minibatches = batch // p.minibatch_size
-    steps_per_update = E * T  # decisions; each spans one env step with control=fixed
-    num_updates = max(1, cfg.total_steps // steps_per_update)
+    num_updates = max(1, cfg.total_steps // (E * T))  # as if each decision held one env step
 
     schedule = (
         optax.linear_schedule(p.lr, 0.0, num_updates * p.epochs * num_minibatches) if p.anneal_lr else p.lr
@@ -163,17 +163,34 @@ def make_train(cfg: TrainConfig) -> Trainer:
             stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0),
         )
 
-    def act(params, obs, carry, reset, key, greedy=False):
-        out = agent.apply(params, obs, carry, reset)
+    c = cfg.control
+    n_max = c.max_substeps or N
+    probe = jax.vmap(env.env.step)
+
+    def interval(state, action, key):
+        """Sub-steps each env's decision holds for (the continuous-time control)."""
+        if c.mode == "random":
+            return jax.random.randint(key, (state.reward.shape[0],), c.min_substeps, n_max + 1)
+        if c.mode == "events":
+            # Look ahead with the full N sub-steps, then hold until the sub-step by which
+            # `min_events` events have arrived (the physics is deterministic, so the
+            # real step below reproduces the look-ahead up to that point).
+            arrived = jnp.cumsum(probe(state, action).info["substep_events"], axis=-1) >= c.min_events
+            first = jnp.where(jnp.any(arrived, axis=-1), jnp.argmax(arrived, axis=-1) + 1, n_max)
+            return jnp.clip(first, c.min_substeps, n_max)
+        return jnp.full(state.reward.shape, n_max, jnp.int32)
+
+    def act(params, obs, carry, reset, key, greedy=False, valid=None):
+        out = agent.apply(params, obs, carry, reset, valid)
         action = out.policy.mode() if greedy else out.policy.sample(key)
         return out, action
 
     def rollout_step(runner: Runner, _):
-        key, k_act, k_reset = jax.random.split(runner.key, 3)
+        key, k_act, k_reset, k_interval = jax.random.split(runner.key, 4)
         state = runner.env_state
-        obs = vview(state.obs)
-        out, action = act(runner.params, obs, runner.carry, runner.reset, k_act)
-        merged, after = vstep(state, action, jax.random.split(k_reset, E))
+        obs, valid = vview(state.obs), state.info["frame_valid"]
+        out, action = act(runner.params, obs, runner.carry, runner.reset, k_act, valid=valid)
+        merged, after = vstep(state, action, jax.random.split(k_reset, E), interval(state, action, k_interval))
         info = after.info
         reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], N, p.gamma)
         terminated = info["terminated"].astype(jnp.float32)
@@ -186,13 +203,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         next_obs_final = vview(after.obs)
         final_value = jax.lax.cond(
             jnp.any(truncated > 0),
-            lambda: agent.apply(runner.params, next_obs_final, out.carry, jnp.zeros(E, bool)).value,
+            lambda: agent.apply(runner.params, next_obs_final, out.carry, jnp.zeros(E, bool), info["frame_valid"]).value,
             lambda: jnp.zeros(E),
         )
         ep_return = runner.stats.episode_return + after.reward
         ep_length = runner.stats.episode_length + delta
         transition = Transition(
-            obs=obs, carry=runner.carry, reset=runner.reset, action=action, log_prob=out.policy.log_prob(action),
+            obs=obs, valid=valid, carry=runner.carry, reset=runner.reset, action=action, log_prob=out.policy.log_prob(action),
             value=out.value, next_value=final_value, reward=reward, delta=delta, terminated=terminated,
             done=done, physics=state.info["physics"], episode_return=ep_return * done, episode_length=ep_length * done,
             events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), features=out.features,
@@ -220,7 +237,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return jnp.mean(jnp.abs(projection - mb.physics))
 
     def joint_loss(params, mb, advantages, returns):
-        out = agent.apply(params, mb.obs, mb.carry, mb.reset)
+        out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
         loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns)
         proj = projection_error(out.projection, mb)
         return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
@@ -230,7 +247,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return ppo_terms(policy, value, mb, advantages, returns)
 
     def body_loss(body, heads, mb):
-        out = agent.apply(join_params(jax.lax.stop_gradient(heads), body), mb.obs, mb.carry, mb.reset)
+        out = agent.apply(join_params(jax.lax.stop_gradient(heads), body), mb.obs, mb.carry, mb.reset, mb.valid)
         proj = projection_error(out.projection, mb)
         return p.proj_coef * proj, dict(projection_loss=proj)
 
@@ -258,7 +275,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def update_step(runner: Runner, _):
         runner, traj = rollout(runner)
         # V(s_(k+1)): the next decision's value, except where the episode ended there.
-        last_value = agent.apply(runner.params, vview(runner.env_state.obs), runner.carry, runner.reset).value
+        last_state = runner.env_state
+        last_value = agent.apply(runner.params, vview(last_state.obs), runner.carry, runner.reset, last_state.info["frame_valid"]).value
         following = jnp.concatenate([traj.value[1:], last_value[None]])
         next_values = jnp.where(traj.done > 0, traj.next_value, following)
         advantages, returns = continuous_gae(
@@ -320,7 +338,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
 
     eval_env = TrainEnv(cfg, nets.MODEL_INPUTS[cfg.model])
-    max_decisions = eval_env.base.max_steps + 1
+    # Enough decisions for the longest episode at the shortest interval.
+    max_decisions = (eval_env.base.max_steps * N) // c.min_substeps + 1 if c.mode != "fixed" else eval_env.base.max_steps + 1
 
     @jax.jit
     def evaluate(params, key):
@@ -328,16 +347,16 @@ def make_train(cfg: TrainConfig) -> Trainer:
         n = cfg.eval_episodes
         state = jax.vmap(eval_env.reset)(jax.random.split(key, n))
 
-        def body(carry, _):
+        def body(carry, k):
             state, enc, reset, ret, alive = carry
-            out, action = act(params, jax.vmap(eval_env.view)(state.obs), enc, reset, key, greedy=True)
-            state = jax.vmap(eval_env.env.step)(state, action)
+            out, action = act(params, jax.vmap(eval_env.view)(state.obs), enc, reset, key, greedy=True, valid=state.info["frame_valid"])
+            state = jax.vmap(lambda s, a, n: eval_env.env.step(s, a, num_substeps=n))(state, action, interval(state, action, k))
             ret = ret + alive * state.reward
             alive = alive * (1.0 - state.done)
             return (state, out.carry, jnp.zeros(n, bool), ret, alive), None
 
         init = (state, model.initial_carry(n), jnp.ones(n, bool), jnp.zeros(n), jnp.ones(n))
-        (_, _, _, ret, _), _ = jax.lax.scan(body, init, None, length=max_decisions)
+        (_, _, _, ret, _), _ = jax.lax.scan(body, init, jax.random.split(jax.random.fold_in(key, 1), max_decisions))
         return ret
 
     return Trainer(config=cfg, model=model, env=env, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)

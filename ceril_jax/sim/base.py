@@ -174,15 +174,19 @@ class SubsteppedEnv(Env, abc.ABC):
             info=info,
         )
 
-    def step(self, state: State, action: jax.Array, params=None) -> State:
+    def step(self, state: State, action: jax.Array, params=None, num_substeps=None) -> State:
+        """Hold `action` for N sub-steps, or for the first `num_substeps` (traced int,
+        1..N) of them: an irregular decision interval, the rest of the frames repeating
+        the last one and marked invalid. Shapes never change."""
         params = self.params if params is None else params
         action = self.prepare_action(action, params)
         ps: PhysicsState = state.pipeline_state
         n = self.substeps
         limit = self.max_steps * n  # the time limit, counted in sub-steps
+        active = n if num_substeps is None else num_substeps
 
-        def substep(carry: PhysicsState, _):
-            alive = ~carry.terminated & (carry.substep < limit)
+        def substep(carry: PhysicsState, index):
+            alive = ~carry.terminated & (carry.substep < limit) & (index < active)
             q_next = self.advance(carry.q, action, params, 1.0 / n)
             # Reward density times the sub-step's duration: N of them sum to the step reward.
             reward = jnp.where(alive, self.reward_rate(carry.q, action, params) / n, 0.0)
@@ -192,7 +196,7 @@ class SubsteppedEnv(Env, abc.ABC):
             new = PhysicsState(q=q, substep=count, terminated=terminated)
             return new, (q, reward, alive, count)
 
-        ps, (qs, rewards, valid, counts) = jax.lax.scan(substep, ps, None, length=n)
+        ps, (qs, rewards, valid, counts) = jax.lax.scan(substep, ps, jnp.arange(n))
         # As gymnasium's TimeLimit: truncated whenever the limit is reached, even on the
         # step that also terminates (a terminated episode is never bootstrapped anyway).
         truncated = ps.substep >= limit
