@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -27,7 +26,8 @@ from PIL import Image
 
 from ceril_jax import events as ev
 from ceril_jax import sim
-from sim_throughput import GYM_IDS, random_actions
+from common import machine
+from sim_throughput import GYM_IDS, random_actions, time_jax
 
 
 class NumpyESIM:
@@ -76,7 +76,7 @@ def time_reference(name, resolution, seconds, repeats):
     return float(np.median(rates))
 
 
-def make_jax_run(env, num_envs, steps):
+def make_event_run(env, num_envs, steps):
     @jax.jit
     def run(key):
         k_reset, k_act = jax.random.split(key)
@@ -96,17 +96,6 @@ def make_jax_run(env, num_envs, steps):
     return run
 
 
-def time_jax(env, num_envs, steps, repeats):
-    run = make_jax_run(env, num_envs, steps)
-    run(jax.random.PRNGKey(0)).block_until_ready()
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        run(jax.random.PRNGKey(r + 1)).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return num_envs * steps * env.unwrapped.substeps / float(np.median(times))
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", nargs="+", default=["cartpole", "pendulum", "mountaincar"], choices=sorted(GYM_IDS))
@@ -120,7 +109,7 @@ def main():
     args = parser.parse_args()
 
     res = (args.resolution, args.resolution)
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(machine())
     print(f"# {res[0]}x{res[1]} grey frames, N = {args.substeps}, C = 0.2; medians of {args.repeats}")
     print("| env | pipeline | num_envs | frames/s | ratio to reference |")
     print("|---|---|---|---|---|")
@@ -134,7 +123,7 @@ def main():
         for n in args.num_envs:
             for label, env in variants:
                 steps = max(2, args.frames // (n * args.substeps))
-                fps = time_jax(env, n, steps, args.repeats)
+                fps = time_jax(env, n, steps, args.repeats, make_event_run)
                 print(f"| {name} | ceril_jax physics + render + events, {label} | {n} | {fps:,.0f} | {fps / ref_fps:,.0f}x |", flush=True)
 
 

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -24,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ceril_jax import nets
+from common import machine, median_seconds
 
 
 COMPACT = {"channels": (16, 32, 32), "features": 128}
@@ -31,16 +30,6 @@ COMPACT = {"channels": (16, 32, 32), "features": 128}
 
 def obs_shape(name, bins, res):
     return {"volume": (bins, res, res, 2), "event_frame": (res, res, 2), "rgb": (res, res, 3), "state": (4,)}[nets.MODEL_INPUTS[name]]
-
-
-def timed(fn, *args, repeats):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def main():
@@ -52,7 +41,7 @@ def main():
     parser.add_argument("--bins", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(machine())
     print(f"# batch {args.batch}, {args.resolution}x{args.resolution}, {args.bins} bins; medians of {args.repeats}")
     print("| model | params | forward samples/s | forward frames/s | fwd+bwd samples/s | fwd+bwd frames/s |")
     print("|---|---|---|---|---|---|")
@@ -83,8 +72,8 @@ def main():
 
             return jax.lax.scan(body, p, obs)[0]
 
-        t_fwd = timed(forward, params, obs[0], repeats=args.repeats)
-        t_bwd = timed(train_like, params, obs, repeats=args.repeats) / args.minibatches
+        t_fwd = median_seconds(forward, params, obs[0], repeats=args.repeats)
+        t_bwd = median_seconds(train_like, params, obs, repeats=args.repeats) / args.minibatches
         frames = args.bins
         print(
             f"| {label} | {n_params:,} | {args.batch / t_fwd:,.0f} | {args.batch * frames / t_fwd:,.0f} "

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -24,6 +23,7 @@ import numpy as np
 from PIL import Image
 
 from ceril_jax import sim
+from common import machine, median_seconds
 
 GYM_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1", "mountaincar": "MountainCar-v0"}
 
@@ -52,15 +52,11 @@ def make_jax_run(env, num_envs: int, steps: int):
     return run
 
 
-def time_jax(env, num_envs, steps, repeats):
-    run = make_jax_run(env, num_envs, steps)
-    run(jax.random.PRNGKey(0)).block_until_ready()  # compile
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        run(jax.random.PRNGKey(r + 1)).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return num_envs * steps * env.substeps / float(np.median(times))
+def time_jax(env, num_envs, steps, repeats, make_run=None):
+    """Frames per second of `make_run(env, num_envs, steps)` (default: physics + render)."""
+    run = (make_run or make_jax_run)(env, num_envs, steps)
+    seconds = median_seconds(run, jax.random.PRNGKey(0), repeats=repeats)
+    return num_envs * steps * env.unwrapped.substeps / seconds
 
 
 def time_gym(name, resolution, seconds, repeats):
@@ -94,7 +90,7 @@ def main():
     args = parser.parse_args()
 
     res = (args.resolution, args.resolution)
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(machine())
     print(f"# {res[0]}x{res[1]} grey frames, N = {args.substeps} sub-steps; medians of {args.repeats}")
     print("| env | pipeline | num_envs | frames/s | ratio to gymnasium |")
     print("|---|---|---|---|---|")

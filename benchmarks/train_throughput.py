@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -27,6 +26,7 @@ import numpy as np
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
+from common import machine
 
 
 def matmul_gflops(n=2048, repeats=5):
@@ -48,7 +48,7 @@ def main():
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+    print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
     print("| model | decisions/s | compile s | program GFLOP/s (XLA cost analysis) | settings |")
     print("|---|---|---|---|---|")
