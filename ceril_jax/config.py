@@ -77,6 +77,7 @@ class PPOConfig:
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     proj_coef: float = 1.0
+    proj_normalize: bool = False  # projection L1 per component in units of its batch std
     max_grad_norm: float = 0.5
     value_loss: str = "mse"  # "mse" or "l1" (paper eq. 6)
     normalize_advantages: bool = True

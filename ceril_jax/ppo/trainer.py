@@ -233,8 +233,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
 
     def projection_error(projection, mb: Transition):
-        # Target: mu at the same time as the observation, per environment.
-        return jnp.mean(jnp.abs(projection - mb.physics))
+        # Target: mu at the same time as the observation, per environment. Optionally
+        # each component in units of its spread in the minibatch, so that a small-range
+        # component (CartPole's angle, +-0.21 rad) weighs as much as a large one.
+        err = jnp.abs(projection - mb.physics)
+        if p.proj_normalize:
+            err = err / (jax.lax.stop_gradient(jnp.std(mb.physics, axis=0)) + 1e-3)
+        return jnp.mean(err)
 
     def joint_loss(params, mb, advantages, returns):
         out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
