@@ -32,6 +32,7 @@ from ceril_jax.events.timestamp import Timestamp
 
 MIN_THRESHOLD = 0.01  # ESIM's floor for noisy thresholds
 NEVER = -(2**30)  # "no event yet" (whole seconds)
+UNROLL_LIMIT = 16  # sequences of up to this many intervals are unrolled
 
 
 @dataclass(frozen=True)
@@ -177,8 +178,16 @@ def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfi
 
     t0 = jax.tree.map(lambda x: x[:-1], times)
     t1 = jax.tree.map(lambda x: x[1:], times)
-    # Partly unrolled: a step's few intervals then fuse into one loop.
-    return jax.lax.scan(body, state, (logs[:-1], logs[1:], t0, t1), unroll=min(frames.shape[0] - 1, 8))
+    intervals = frames.shape[0] - 1
+    if intervals > UNROLL_LIMIT:
+        return jax.lax.scan(body, state, (logs[:-1], logs[1:], t0, t1))
+    # A step's few intervals as straight-line code: XLA fuses them, and drops what the
+    # caller does not read (event times, when only the count volume is used).
+    outs = []
+    for k in range(intervals):
+        state, crossed = body(state, jax.tree.map(lambda x: x[k], (logs[:-1], logs[1:], t0, t1)))
+        outs.append(crossed)
+    return state, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
 
 
 def step(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig, capacity: int):
