@@ -161,10 +161,17 @@ def parse(argv: list[str]) -> TrainConfig:
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
         allowed = _allowed_keys(schema, key)
-        raise ValueError(f"bad option {key!r}: {e.msg if hasattr(e, 'msg') else e}. Allowed keys: {allowed}") from None
+        reason = str(e).splitlines()[0].replace("'model_cfg'", "'net'").replace("'ModelConfig'", "'net'")
+        raise ValueError(f"bad option {_cli_name(key)!r}: {reason}. Allowed keys: {allowed}") from None
     cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
     validate(cfg)
     return cfg
+
+
+def _cli_name(key: str) -> str:
+    head, dot, rest = key.partition(".")
+    inverse = {v: k for k, v in CLI_ALIASES.items()}
+    return inverse.get(head, head) + dot + rest
 
 
 def _allowed_keys(schema, key: str) -> list[str]:
@@ -172,9 +179,7 @@ def _allowed_keys(schema, key: str) -> list[str]:
     node = OmegaConf.select(schema, parent) if parent else schema
     if node is None or not OmegaConf.is_config(node):
         node = schema
-    inverse = {v: k for k, v in CLI_ALIASES.items()}
-    prefix = inverse.get(parent, parent)
-    return sorted((f"{prefix}.{k}" if prefix else k) for k in node.keys())
+    return sorted(_cli_name(f"{parent}.{k}" if parent else k) for k in node.keys())
 
 
 def _check(cond: bool, key: str, value, allowed: str):
