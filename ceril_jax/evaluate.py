@@ -10,6 +10,7 @@ bar underneath (its position shows the action; Pendulum: the torque).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -95,8 +96,6 @@ def main(argv: list[str]) -> int:
         return 2
     out = Path(cfg_cli.out)
     cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
-    import dataclasses
-
     from ceril_jax.ppo.trainer import make_train
 
     cfg = dataclasses.replace(cfg, eval_episodes=int(cfg_cli.episodes))

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import csv
 import io
+import dataclasses
 import json
-import math
 import os
 import signal
 import sys
@@ -120,8 +120,6 @@ def load_config(argv: list[str]) -> C.TrainConfig:
         if a.split("=", 1)[0] not in allowed:
             raise ValueError(f"{a!r}: only {sorted(allowed)} may change on resume")
     overrides = dict(a.split("=", 1) for a in extra)
-    import dataclasses
-
     saved = dataclasses.replace(saved, resume=resume[0], out=resume[0], **{k: int(v) for k, v in overrides.items()})
     C.validate(saved)
     return saved

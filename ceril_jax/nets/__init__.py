@@ -8,7 +8,7 @@ event count volume), `naturecnn` (RGB frames), `naturecnn_e` (2-channel event fr
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import flax.linen as nn

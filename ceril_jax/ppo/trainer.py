@@ -375,7 +375,3 @@ def split_params(params):
 
 def join_params(heads, body):
     return {"params": {**body, "heads": heads}}
-
-
-def num_updates(cfg: TrainConfig) -> int:
-    return max(1, cfg.total_steps // (cfg.ppo.num_envs * cfg.ppo.num_steps))
