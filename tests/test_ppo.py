@@ -94,3 +94,22 @@ def test_projection_target_is_per_env_and_time_aligned():
     np.testing.assert_array_equal(traj.obs, traj.physics)
     assert np.abs(np.asarray(traj.physics[:, 0] - traj.physics[:, 1])).max() > 0  # not broadcast
     assert np.asarray(traj.done).sum() > 0  # covers episodes that ended and reset
+
+
+def test_event_triggered_intervals_end_once_enough_events_arrived():
+    from ceril_jax.ppo.trainer import make_train
+
+    K = 8
+    cfg = tiny(model="ceril", **{"sim.substeps": 4, "control.mode": "events", "control.min_events": K, "ppo.num_steps": 12})
+    trainer = make_train(cfg)
+    _, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
+    held = np.round(np.asarray(traj.delta) * 4).astype(int)  # sub-steps each decision held
+    ended = np.asarray(traj.done) > 0
+    events = np.asarray(traj.events)
+    early = (held < 4) & ~ended
+    assert early.any() and (held == 4).any()  # both kinds of interval occur
+    assert np.all(events[early] >= K)  # an interval cut short had its K events
+    # The next decision's observation has exactly the bins of the interval just held.
+    following = np.asarray(traj.valid).sum(-1)[1:]
+    keep = ~ended[:-1]
+    np.testing.assert_array_equal(following[keep], held[:-1][keep])
