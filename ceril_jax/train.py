@@ -176,7 +176,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 steps_done += float(metrics["env_steps"][i])
                 row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
                 row.update(update=int(runner.update) - cfg.updates_per_chunk + i + 1, env_steps=steps_done,
-                           wall_s=wall_offset + time.perf_counter() - t0, dropped_events=0.0,
+                           wall_s=wall_offset + time.perf_counter() - t0,
                            steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed)
                 rows.append(row)
                 for k, v in row.items():

@@ -101,6 +101,7 @@ class Transition(NamedTuple):
     episode_return: jax.Array  # return of the episode that ended here (0 otherwise)
     episode_length: jax.Array
     events: jax.Array  # events in the interval
+    dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     features: jax.Array  # the encoder's features in the rollout (cached for the heads)
 
 
@@ -213,6 +214,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             value=out.value, next_value=final_value, reward=reward, delta=delta, terminated=terminated,
             done=done, physics=state.info["physics"], episode_return=ep_return * done, episode_length=ep_length * done,
             events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), features=out.features,
+            dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
         )
         stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
         runner = runner.replace(env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
@@ -332,6 +334,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
             episode_length=jnp.sum(traj.episode_length) / jnp.maximum(ended, 1),
             events_per_frame=jnp.mean(traj.events) / N,
+            dropped_events=jnp.sum(traj.dropped),
             env_steps=jnp.sum(traj.delta),
             decisions=jnp.float32(batch),
         )
