@@ -12,7 +12,6 @@ below. Medians of `--repeats` timings in this run.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -27,7 +26,7 @@ from PIL import Image
 from ceril_jax import events as ev
 from ceril_jax import sim
 from common import machine
-from sim_throughput import GYM_IDS, random_actions, time_jax
+from sim_throughput import GYM_IDS, random_actions, throughput_parser, time_jax
 
 
 class NumpyESIM:
@@ -97,15 +96,8 @@ def make_event_run(env, num_envs, steps):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", nargs="+", default=["cartpole", "pendulum", "mountaincar"], choices=sorted(GYM_IDS))
-    parser.add_argument("--num-envs", nargs="+", type=int, default=[64, 256, 1024, 4096])
-    parser.add_argument("--substeps", type=int, default=5)
-    parser.add_argument("--resolution", type=int, default=64)
+    parser = throughput_parser(__doc__.splitlines()[0])
     parser.add_argument("--capacity", type=int, default=2048, help="event-list slots per env step (0: volume only)")
-    parser.add_argument("--frames", type=int, default=200_000)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--gym-seconds", type=float, default=2.0)
     args = parser.parse_args()
 
     res = (args.resolution, args.resolution)

@@ -78,16 +78,21 @@ def time_gym(name, resolution, seconds, repeats):
     return float(np.median(rates))
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def throughput_parser(description: str) -> argparse.ArgumentParser:
+    """The options the env throughput benchmarks share."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--env", nargs="+", default=["cartpole", "pendulum", "mountaincar"], choices=sorted(GYM_IDS))
     parser.add_argument("--num-envs", nargs="+", type=int, default=[64, 256, 1024, 4096])
     parser.add_argument("--substeps", type=int, default=5)
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--frames", type=int, default=200_000, help="frames per timed JAX call (approx.)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--gym-seconds", type=float, default=2.0)
-    args = parser.parse_args()
+    parser.add_argument("--gym-seconds", type=float, default=2.0, help="seconds per timed gymnasium repeat")
+    return parser
+
+
+def main():
+    args = throughput_parser(__doc__.splitlines()[0]).parse_args()
 
     res = (args.resolution, args.resolution)
     print(machine())
