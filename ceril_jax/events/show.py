@@ -78,7 +78,10 @@ def main(argv: list[str]) -> None:
     grey = np.repeat((frames[..., None] * 255).astype(np.uint8), 3, axis=-1)
     video = np.stack([np.concatenate([g, event_image(v)], axis=1) for g, v in zip(grey, volumes)])
     os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-    iio.imwrite(cfg.out, video, duration=1000 / cfg.fps, loop=0) if cfg.out.endswith(".gif") else iio.imwrite(cfg.out, video, fps=cfg.fps)
+    if cfg.out.endswith(".gif"):
+        iio.imwrite(cfg.out, video, duration=1000 / cfg.fps, loop=0)
+    else:
+        iio.imwrite(cfg.out, video, fps=cfg.fps)
     png = os.path.splitext(cfg.out)[0] + "_frame.png"
     iio.imwrite(png, event_image(volumes.sum(0)))
     print(f"wrote {cfg.out} ({len(video)} sub-step frames, {int(volumes.sum())} events) and {png}")
