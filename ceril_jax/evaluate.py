@@ -34,7 +34,7 @@ DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video
 def film_episode(trainer, params, key):
     """One greedy episode: grey frames, event volumes and actions per decision."""
     env, model = trainer.env, trainer.model
-    steps = env.base.max_steps
+    steps = trainer.max_decisions
 
     @jax.jit
     def run(key):

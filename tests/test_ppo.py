@@ -113,3 +113,15 @@ def test_event_triggered_intervals_end_once_enough_events_arrived():
     following = np.asarray(traj.valid).sum(-1)[1:]
     keep = ~ended[:-1]
     np.testing.assert_array_equal(following[keep], held[:-1][keep])
+
+
+@pytest.mark.parametrize(
+    "control,expected",
+    [({}, 501), ({"control.max_substeps": 1}, 1001), ({"control.mode": "random", "control.min_substeps": 1}, 1001)],
+)
+def test_evaluation_covers_the_longest_episode(control, expected):
+    """CartPole's 500 steps at N = 2: one decision a step, or two when a decision holds
+    one sub-step (fixed at max_substeps=1, or random down to min_substeps=1)."""
+    from ceril_jax.ppo.trainer import episode_decisions
+
+    assert episode_decisions(tiny(**control), 500) == expected

@@ -109,6 +109,7 @@ class Trainer(NamedTuple):
     config: TrainConfig
     model: nets.ModelSpec
     env: TrainEnv
+    max_decisions: int  # decisions that cover the longest episode
     init: Any  # key -> Runner
     rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
     train_chunk: Any  # Runner -> (Runner, metrics)
@@ -345,9 +346,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def train_chunk(runner: Runner):
         return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
 
-    eval_env = TrainEnv(cfg, nets.MODEL_INPUTS[cfg.model])
-    # Enough decisions for the longest episode at the shortest interval.
-    max_decisions = (eval_env.base.max_steps * N) // c.min_substeps + 1 if c.mode != "fixed" else eval_env.base.max_steps + 1
+    # The envs are pure functions: evaluation uses the same stack, with its own seeds.
+    eval_env = env
+    max_decisions = episode_decisions(cfg, env.base.max_steps)
 
     @jax.jit
     def evaluate(params, key):
@@ -367,7 +368,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         (_, _, _, ret, _), _ = jax.lax.scan(body, init, jax.random.split(jax.random.fold_in(key, 1), max_decisions))
         return ret
 
-    return Trainer(config=cfg, model=model, env=env, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)
+    return Trainer(config=cfg, model=model, env=env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)
 
 
 def split_params(params):
@@ -378,3 +379,11 @@ def split_params(params):
 
 def join_params(heads, body):
     return {"params": {**body, "heads": heads}}
+
+
+def episode_decisions(cfg: TrainConfig, max_steps: int) -> int:
+    """Decisions enough for the longest episode at the shortest decision interval."""
+    n = cfg.sim.substeps
+    c = cfg.control
+    shortest = (c.max_substeps or n) if c.mode == "fixed" else c.min_substeps
+    return -(-max_steps * n // shortest) + 1
