@@ -16,7 +16,7 @@ from typing import Any, Optional
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-ENVS = ("cartpole", "pendulum", "mountaincar")
+ENVS = ("cartpole", "pendulum", "mountaincar", "pong")  # and "gym:<gymnasium id>" (host bridge)
 MODELS = ("ceril", "naturecnn", "naturecnn_e", "snn", "state")
 CONTROL_MODES = ("fixed", "random", "events")
 
@@ -59,6 +59,7 @@ class ModelConfig:
     strides: tuple[int, ...] = (4, 2, 1)
     features: int = 128
     hidden: tuple[int, ...] = (64, 64)
+    decay_init: tuple[float, float] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|)
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
 
 
@@ -72,6 +73,7 @@ class PPOConfig:
     gae_lambda: float = 0.8
     epochs: int = 20
     proj_epochs: int = 1  # encoder epochs on the projection loss (detached encoder only)
+    warmup_updates: int = 0  # first updates train only the encoder (detached), on the initial policy's rollouts
     minibatch_size: int = 256
     clip: float = 0.2
     ent_coef: float = 0.0
@@ -112,6 +114,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pendulum": {
         "ppo": {"num_envs": 16, "num_steps": 256, "lr": 1e-3, "gamma": 0.9, "gae_lambda": 0.95, "epochs": 10, "minibatch_size": 256},
         "total_steps": 400_000,
+    },
+    # Pong through the host bridge: N = 4 emulator frames per decision (Atari's usual
+    # frame skip), 84 x 84 grey frames, the authors' Pong PPO row.
+    "pong": {
+        "sim": {"substeps": 4, "height": 84, "width": 84},
+        "ppo": {"num_envs": 8, "num_steps": 128, "lr": 2.5e-4, "gamma": 0.98, "gae_lambda": 0.8, "epochs": 4, "clip": 0.1, "ent_coef": 0.01, "minibatch_size": 256},
+        "total_steps": 1_000_000,
     },
     "mountaincar": {
         "sim": {"height": 40, "width": 80},
@@ -155,8 +164,7 @@ def parse(argv: list[str]) -> TrainConfig:
     try:
         cli = OmegaConf.from_dotlist(dotlist)
         env = cli.get("env", TrainConfig.env)
-        if env not in ENVS:
-            raise ValueError(f"env={env!r} is invalid: allowed values are {list(ENVS)}")
+        _check_env(env)
         merged = OmegaConf.merge(schema, OmegaConf.create(PRESETS.get(env, {})), cli)
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
@@ -187,8 +195,15 @@ def _check(cond: bool, key: str, value, allowed: str):
         raise ValueError(f"{key}={value!r} is invalid: allowed values are {allowed}")
 
 
+def _check_env(env) -> None:
+    from ceril_jax.sim.gym_bridge import PREFIX
+
+    ok = isinstance(env, str) and (env in ENVS or (env.startswith(PREFIX) and len(env) > len(PREFIX)))
+    _check(ok, "env", env, f"{list(ENVS)} or '{PREFIX}<gymnasium id>'")
+
+
 def validate(cfg: TrainConfig) -> None:
-    _check(cfg.env in ENVS, "env", cfg.env, str(list(ENVS)))
+    _check_env(cfg.env)
     _check(cfg.model in MODELS, "model", cfg.model, str(list(MODELS)))
     _check(cfg.total_steps > 0, "total_steps", cfg.total_steps, "> 0")
     _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
@@ -200,6 +215,7 @@ def validate(cfg: TrainConfig) -> None:
     p = cfg.ppo
     for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
         _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
+    _check(p.warmup_updates >= 0, "ppo.warmup_updates", p.warmup_updates, "integers >= 0")
     _check((p.num_envs * p.num_steps) % p.minibatch_size == 0, "ppo.minibatch_size", p.minibatch_size,
            f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}")
     for name in ("lr", "clip", "max_grad_norm"):
@@ -220,7 +236,14 @@ def validate(cfg: TrainConfig) -> None:
     _check(c.min_events >= 1, "control.min_events", c.min_events, "integers >= 1")
     _check(c.mode != "events" or cfg.model in ("ceril", "naturecnn_e", "snn"), "control.mode", c.mode,
            "'fixed' or 'random' for models that see no events")
+    from ceril_jax.sim import is_bridged
+
+    # Event-triggered decisions look ahead by stepping the env twice: a host env cannot.
+    _check(c.mode != "events" or not is_bridged(cfg.env), "control.mode", c.mode,
+           f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}")
     m = cfg.model_cfg
+    _check(len(m.decay_init) == 2 and all(math.isfinite(v) for v in m.decay_init) and m.decay_init[0] <= m.decay_init[1],
+           "net.decay_init", m.decay_init, "[low, high] with low <= high")
     _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
            (m.channels, m.kernels, m.strides), "sequences of the same non-zero length")
     # Event settings: EventConfig checks its own fields (naming them) at construction.

@@ -45,13 +45,25 @@ def film_episode(trainer, params, key):
             out = model.module.apply(params, env.view(state.obs)[None], enc, reset)
             action = out.policy.mode()[0]
             nxt = env.env.step(state, action)
-            frames = jax.vmap(env.base.render)(_q_of(env.base, nxt.info["frame_physics"]))
+            frames = _frames(env, nxt)
             return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs, frames, action, nxt.info["frame_valid"], nxt.done)
 
         init = (state, model.initial_carry(1), jnp.ones(1, bool))
         return jax.lax.scan(body, init, None, length=steps)[1]
 
     return jax.device_get(run(key))
+
+
+def _frames(env, state):
+    """The N frames of a step: kept by the env (host-bridged), the observation itself
+    (RGB models), or re-rendered from mu (pure-JAX envs)."""
+    if "frames" in state.info:
+        return state.info["frames"]
+    if env.input == "rgb":
+        return state.obs
+    if getattr(env.base, "host_backed", False):
+        raise ValueError(f"no frames to film for model input {env.input!r} on host env {env.base.name!r}: use video=false")
+    return jax.vmap(env.base.render)(_q_of(env.base, state.info["frame_physics"]))
 
 
 def _q_of(base, mu):

@@ -162,8 +162,12 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     try:
         while (rows[-1]["env_steps"] if rows else 0.0) < cfg.total_steps:
             t_chunk = time.perf_counter()
-            new_runner, metrics = trainer.train_chunk(runner)
-            metrics = jax.device_get(metrics)
+            try:
+                new_runner, metrics = trainer.train_chunk(runner)
+                metrics = jax.device_get(metrics)
+            except Exception as e:  # e.g. a host-bridged env raised: keep what was learnt
+                status = _stop_on_error(e, ckpt, runner)
+                break
             if not np.all(np.isfinite(metrics["loss"])):
                 bad = int(runner.update) + int(np.argmin(np.isfinite(metrics["loss"]))) + 1
                 status = f"stopped: NaN loss at update {bad}; the last good checkpoint (update {int(runner.update)}) is kept"
@@ -186,7 +190,11 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             chunk += 1
             last = steps_done >= cfg.total_steps
             if chunk % cfg.eval_every == 0 or last:
-                evals.append(_evaluate(trainer, runner, eval_key, rows[-1]))
+                try:
+                    evals.append(_evaluate(trainer, runner, eval_key, rows[-1]))
+                except Exception as e:
+                    status = _stop_on_error(e, ckpt, runner)
+                    break
                 writer.add_scalar("eval_return", evals[-1]["mean_return"], int(rows[-1]["env_steps"]))
                 if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
                     ckpt.save(ckpt.best, int(runner.update), runner)
@@ -217,6 +225,18 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         atomic_write(out / "eval.json", json.dumps(summary, indent=1))
     print(json.dumps(summary))
     return summary
+
+
+def _stop_on_error(error: Exception, ckpt, runner) -> str:
+    """Save `runner` (the last good state) and say why the run stopped."""
+    lines = [line for line in str(error).splitlines() if line.strip()]
+    # A host env's own message (it names the env and the step) is the useful line of
+    # the runtime error that carries it out of the compiled program.
+    reason = next((line for line in lines if "raised during step" in line), lines[0] if lines else type(error).__name__)
+    ckpt.save(ckpt.latest, int(runner.update), runner)
+    status = f"stopped: {reason.strip()}; checkpoint saved at update {int(runner.update)}"
+    print(f"error: {status}", file=sys.stderr)
+    return status
 
 
 def _evaluate(trainer, runner, key, row) -> dict:

@@ -51,7 +51,16 @@ class EventEnv(Wrapper):
 
     def reset(self, rng: jax.Array) -> State:
         k_env, k_sim = jax.random.split(rng)
-        state = self.env.reset(k_env)
+        return self._start(self.env.reset(k_env), k_sim)
+
+    def restart(self, state: State, rng: jax.Array) -> State:
+        """The first state of the episode after the one that ended in `state`."""
+        k_env, k_sim = jax.random.split(rng)
+        inner = state.replace(pipeline_state=state.pipeline_state.env)
+        return self._start(self.env.restart(inner, k_env), k_sim)
+
+    def _start(self, state: State, k_sim: jax.Array) -> State:
+        """A fresh simulator on the first frame of an episode that starts in `state`."""
         frame = state.obs[-1]
         ps = EventPipelineState(
             env=state.pipeline_state, sim=esim.init(frame, self.config, k_sim), frame=frame,

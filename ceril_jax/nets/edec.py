@@ -56,8 +56,14 @@ def decay_recurrence(z, h0, d, method: str = "associative", valid=None):
     return jnp.moveaxis(y, 0, 1)
 
 
-def _uniform_pm1(key, shape, dtype=jnp.float32):
-    return jax.random.uniform(key, shape, dtype, -1.0, 1.0)
+def decay_weight_init(low: float = -1.0, high: float = 1.0):
+    """Uniform init of the decay weight w; the authors' U(-1, 1) gives |d| <= 0.5, a
+    memory of about one bin. A range such as (1, 19) starts at d in (0.5, 0.95)."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, low, high)
+
+    return init
 
 
 class EDeC(nn.Module):
@@ -66,10 +72,11 @@ class EDeC(nn.Module):
     stride: int
     partial: bool = False  # partial convolution: mask empty inputs, renormalise by valid taps
     recurrence: str = "associative"
+    decay_init: tuple[float, float] = (-1.0, 1.0)  # range of the decay weight w at init
 
     def setup(self):
         self.conv = Conv(self.features, self.kernel, self.stride)
-        self.decay_weight = self.param("decay", _uniform_pm1, (self.features,))
+        self.decay_weight = self.param("decay", decay_weight_init(*self.decay_init), (self.features,))
         self.bias = self.param("bias", nn.initializers.zeros, (self.features,))
 
     def decay(self):
@@ -122,6 +129,7 @@ class EDeNN(nn.Module):
     features: int = 512
     partial: bool = False
     recurrence: str = "associative"
+    decay_init: tuple[float, float] = (-1.0, 1.0)
 
     @nn.compact
     def __call__(self, x, carry, reset, valid=None, all_bins: bool = False):
@@ -134,7 +142,7 @@ class EDeNN(nn.Module):
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
         for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, name=f"edec_{i}")(h, carry[i], valid)
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(self.decay_init), name=f"edec_{i}")(h, carry[i], valid)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -41,7 +41,9 @@ class TrainEnv:
             self.env = base
         else:
             base = sim.make(cfg.env, **options)
-            self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)))
+            # A host env's frames cannot be re-rendered from mu later: keep them (videos).
+            keep = getattr(base, "host_backed", False)
+            self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)), keep_frames=keep)
         self.base = base
         self.input = model_input
 
@@ -58,7 +60,7 @@ class TrainEnv:
 
     def step(self, state, action, key, num_substeps):
         after = self.env.step(state, action, num_substeps=num_substeps)
-        fresh = self.env.reset(key)
+        fresh = self.env.restart(after, key)
         done = after.done > 0
         merged = jax.tree.map(lambda r, a: jnp.where(done, r, a), fresh, after)
         merged = merged.replace(reward=after.reward, done=after.done)
@@ -118,7 +120,7 @@ class Trainer(NamedTuple):
 
 def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     base = env.base
-    state_size = int(base.physics_vector(base.sample_initial(jax.random.PRNGKey(0), base.params)).shape[-1])
+    state_size = base.state_size
     obs = jax.eval_shape(lambda k: env.view(env.reset(k).obs), jax.random.PRNGKey(0))
     m = cfg.model_cfg
     options = {}
@@ -126,6 +128,8 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         options = dict(channels=m.channels, kernels=m.kernels, strides=m.strides)
         if cfg.model != "snn":
             options["features"] = m.features
+        if cfg.model == "ceril":
+            options["decay_init"] = tuple(m.decay_init)
     return nets.make_model(
         cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
         state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, **options,
@@ -310,7 +314,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb[0])
                 return apply_grads(grads, state, body), metrics
 
-            (heads, heads_state), metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
+            trained, metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
+            # Warm-up: the encoder first learns on the initial policy's rollouts, so the
+            # heads do not chase features that are still forming.
+            warm = runner.update < p.warmup_updates
+            heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
             (body, body_state), body_metrics = epochs(p.proj_epochs, body_step, (body, body_state), flat, k_body)
             metrics.update(body_metrics)
         else:
@@ -346,27 +354,45 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def train_chunk(runner: Runner):
         return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
 
-    # The envs are pure functions: evaluation uses the same stack, with its own seeds.
-    eval_env = env
+    # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
+    # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
+    eval_env = TrainEnv(cfg, model.input) if getattr(env.base, "host_backed", False) else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
+
+    class EvalCarry(NamedTuple):
+        state: Any
+        carry: Any
+        reset: jax.Array
+        episode_return: jax.Array
+        alive: jax.Array
+        decisions: jax.Array
+        key: jax.Array
 
     @jax.jit
     def evaluate(params, key):
-        """Greedy policy on `eval_episodes` fresh envs with their own seeds."""
+        """Greedy policy on `eval_episodes` fresh envs with their own seeds, until every
+        episode has ended (at most `max_decisions` decisions)."""
         n = cfg.eval_episodes
-        state = jax.vmap(eval_env.reset)(jax.random.split(key, n))
+        k_reset, k_run = jax.random.split(key)
 
-        def body(carry, k):
-            state, enc, reset, ret, alive = carry
-            out, action = act(params, jax.vmap(eval_env.view)(state.obs), enc, reset, key, greedy=True, valid=state.info["frame_valid"])
-            state = jax.vmap(lambda s, a, n: eval_env.env.step(s, a, num_substeps=n))(state, action, interval(state, action, k))
-            ret = ret + alive * state.reward
-            alive = alive * (1.0 - state.done)
-            return (state, out.carry, jnp.zeros(n, bool), ret, alive), None
+        def running(c: EvalCarry):
+            return jnp.any(c.alive > 0) & (c.decisions < max_decisions)
 
-        init = (state, model.initial_carry(n), jnp.ones(n, bool), jnp.zeros(n), jnp.ones(n))
-        (_, _, _, ret, _), _ = jax.lax.scan(body, init, jax.random.split(jax.random.fold_in(key, 1), max_decisions))
-        return ret
+        def body(c: EvalCarry):
+            k_interval, key = jax.random.split(c.key)
+            state = c.state
+            out, action = act(params, jax.vmap(eval_env.view)(state.obs), c.carry, c.reset, key, greedy=True, valid=state.info["frame_valid"])
+            state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, k_interval))
+            return EvalCarry(
+                state=state, carry=out.carry, reset=jnp.zeros(n, bool), episode_return=c.episode_return + c.alive * state.reward,
+                alive=c.alive * (1.0 - state.done), decisions=c.decisions + 1, key=key,
+            )
+
+        init = EvalCarry(
+            state=jax.vmap(eval_env.reset)(jax.random.split(k_reset, n)), carry=model.initial_carry(n), reset=jnp.ones(n, bool),
+            episode_return=jnp.zeros(n), alive=jnp.ones(n), decisions=jnp.int32(0), key=k_run,
+        )
+        return jax.lax.while_loop(running, body, init).episode_return
 
     return Trainer(config=cfg, model=model, env=env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)
 

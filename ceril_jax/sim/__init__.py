@@ -1,4 +1,8 @@
-"""Pure-JAX sub-stepped environments: `make(name, **options) -> Env`."""
+"""Sub-stepped environments: `make(name, **options) -> Env`.
+
+Pure-JAX CartPole, Pendulum and MountainCar, and any gymnasium env with `rgb_array`
+rendering through the host bridge: `make("gym:Acrobot-v1")`, `make("pong")`.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,9 @@ import math
 from typing import Any
 
 from ceril_jax.sim.base import OBS_KINDS, PhysicsState, SubsteppedEnv
+from ceril_jax.sim import gym_bridge
 from ceril_jax.sim.cartpole import CartPole, CartPoleParams
+from ceril_jax.sim.gym_bridge import GymBridge
 from ceril_jax.sim.mountaincar import MountainCar, MountainCarParams
 from ceril_jax.sim.pendulum import Pendulum, PendulumParams
 
@@ -16,6 +22,12 @@ REGISTRY: dict[str, type[SubsteppedEnv]] = {
     "mountaincar": MountainCar,
 }
 OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params")
+BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs")
+
+
+def is_bridged(name: str) -> bool:
+    """Whether `name` runs on the host through the gymnasium bridge."""
+    return name in gym_bridge.PRESETS or name.startswith(gym_bridge.PREFIX)
 
 
 def _check_int(option: str, value: Any, minimum: int) -> int:
@@ -26,11 +38,15 @@ def _check_int(option: str, value: Any, minimum: int) -> int:
 
 def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     """Check every option in plain Python, so bad input fails before anything compiles."""
-    if name not in REGISTRY:
-        raise ValueError(f"unknown env name {name!r}: allowed values are {sorted(REGISTRY)}")
-    unknown = sorted(set(options) - set(OPTIONS))
+    bridged = is_bridged(name)
+    if name not in REGISTRY and not bridged:
+        raise ValueError(
+            f"unknown env name {name!r}: allowed values are {sorted(REGISTRY) + sorted(gym_bridge.PRESETS)} or 'gym:<gymnasium id>'"
+        )
+    allowed = BRIDGE_OPTIONS if bridged else OPTIONS
+    unknown = sorted(set(options) - set(allowed))
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for env {name!r}: allowed options are {list(OPTIONS)}")
+        raise ValueError(f"unknown option(s) {unknown} for env {name!r}: allowed options are {list(allowed)}")
     out = dict(options)
     if "substeps" in out:
         out["substeps"] = _check_int("substeps", out["substeps"], 1)
@@ -53,21 +69,30 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
                 "fractions with 0 <= left < right <= 1 and 0 <= bottom < top <= 1"
             )
         out["crop"] = crop
+    if bridged:
+        if not isinstance(out.get("gym_kwargs", {}) or {}, dict):
+            raise ValueError(f"gym_kwargs={out['gym_kwargs']!r} is invalid: allowed values are a dict of gymnasium.make options")
+        gym_bridge.probe(name, out.get("gym_kwargs"))  # the id exists and renders rgb_array
+        return out
     params_cls = REGISTRY[name].params_cls
     if out.get("params") is not None and not isinstance(out["params"], params_cls):
         raise ValueError(f"params must be a {params_cls.__name__} for env {name!r}")
     return out
 
 
-def make(name: str, **options) -> SubsteppedEnv:
-    """Build an env by name. Options: substeps (default 5), resolution (int or (H, W),
-    default 64 x 64), obs ("pixels" or "state"), rgb (False: grey frames), crop
-    ((left, right, bottom, top) fractions of gymnasium's screen), params (physics)."""
+def make(name: str, **options) -> SubsteppedEnv | GymBridge:
+    """Build an env by name. Options: substeps (default 5; 4 host frames for bridged
+    envs), resolution (int or (H, W), default 64 x 64, Pong 84 x 84), obs ("pixels" or
+    "state"), rgb (False: grey frames), crop ((left, right, bottom, top) fractions of
+    the screen), params (pure-JAX physics) or gym_kwargs (bridged: `gymnasium.make`
+    options)."""
     options = validate_options(name, options)
+    if is_bridged(name):
+        return GymBridge(name, **options)
     return REGISTRY[name](**options)
 
 
 __all__ = [
-    "make", "REGISTRY", "SubsteppedEnv", "PhysicsState",
+    "make", "REGISTRY", "GymBridge", "is_bridged", "SubsteppedEnv", "PhysicsState",
     "CartPole", "CartPoleParams", "Pendulum", "PendulumParams", "MountainCar", "MountainCarParams",
 ]

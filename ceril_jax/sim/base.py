@@ -125,14 +125,17 @@ class SubsteppedEnv(Env, abc.ABC):
     # ------------------------------------------------------------------ brax contract
     @property
     def observation_size(self):
-        if self.obs_kind == "state":
-            return int(self.physics_vector(self.sample_initial(jax.random.PRNGKey(0), self.params)).shape[-1])
-        return self.frame_shape
+        return self.state_size if self.obs_kind == "state" else self.frame_shape
 
     @property
     def frame_shape(self) -> tuple[int, ...]:
         vp = self.viewport
         return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
+
+    @property
+    def state_size(self) -> int:
+        """Size of the physics state mu (the projection target)."""
+        return int(self.physics_vector(self.sample_initial(jax.random.PRNGKey(0), self.params)).shape[-1])
 
     @property
     def action_size(self) -> int:
@@ -155,6 +158,11 @@ class SubsteppedEnv(Env, abc.ABC):
     def reset(self, rng: jax.Array, params=None) -> State:
         params = self.params if params is None else params
         return self.reset_to(self.sample_initial(rng, params), params)
+
+    def restart(self, state: State, rng: jax.Array) -> State:
+        """The first state of the episode after the one that ended in `state` (brax's
+        auto-reset). Here a fresh reset; the host bridge reuses the host's own."""
+        return self.reset(rng)
 
     def reset_to(self, q: jax.Array, params=None) -> State:
         """Start an episode from internal state q (gymnasium's `unwrapped.state` layout)."""

@@ -1,0 +1,371 @@
+"""Any gymnasium env with `rgb_array` rendering, reached from jitted code on the host.
+
+`make("gym:Acrobot-v1")` or `make("pong")` gives an env with the pure-JAX envs' contract
+(brax-style `reset(key)` / `step(state, action, num_substeps=k)`, N frames per decision,
+the same `info` keys), so the event wrapper, the networks and PPO stay on device while
+the emulator runs on the host. One decision holds the action for N host steps (Atari:
+emulator frames, with `frameskip=1`), renders every one, and returns them.
+
+How state works: the host keeps a vector of B gymnasium envs, one per batch entry of a
+`jax.vmap`ped reset (an unbatched call is B = 1). A reset call (re)seeds the whole vector,
+like gymnasium's vector `reset(seed=...)`; `step` steps each env for its own number of
+frames. Episodes that end are reset on the host at once with fresh seeds (gymnasium's
+same-step auto-reset); the first frame of the new episode comes back in `info`, and
+`restart(state, key)` builds the next episode's state from it without another host call
+(brax's auto-reset keeps working). The JAX side carries only the episode clock: the
+emulator's state cannot be copied or replayed, so a `State` must be stepped once.
+
+The host calls are `jax.pure_callback`s with `vmap_method="broadcast_all"`: one host call
+per batched step, with fixed result shapes. Their results are always consumed, so XLA
+neither drops nor repeats them. A separate env object owns a separate host vector
+(the trainer's evaluation envs are their own object).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+from flax import struct
+
+from ceril_jax.sim import render as R
+
+try:  # Atari ids ("ALE/...") are registered by ale-py
+    import ale_py
+
+    gym.register_envs(ale_py)
+except ImportError:  # pragma: no cover - ale-py is a dependency
+    ale_py = None
+
+PREFIX = "gym:"
+PRESETS = {"pong": ("ALE/Pong-v5", {"frameskip": 1}, (84, 84))}
+
+
+@struct.dataclass
+class HostState:
+    """`State.pipeline_state` of a bridged env: the episode clock (the emulator's own
+    state stays on the host)."""
+
+    substep: jax.Array  # int32 host steps (frames) since the episode began
+    terminated: jax.Array  # bool
+
+
+def host_seed(key: jax.Array) -> jax.Array:
+    """The gymnasium `reset(seed=...)` an env's JAX reset key stands for."""
+    return jax.random.randint(key, (), 0, 2**31 - 1)
+
+
+def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
+    """`gym:<id>` or a preset name -> (gymnasium id, make kwargs, default resolution)."""
+    if name in PRESETS:
+        return PRESETS[name]
+    if not name.startswith(PREFIX) or len(name) == len(PREFIX):
+        raise ValueError(f"unknown env name {name!r}: allowed values are 'gym:<gymnasium id>' or {sorted(PRESETS)}")
+    return name[len(PREFIX):], {}, (64, 64)
+
+
+def probe(name: str, gym_kwargs: dict | None = None) -> dict:
+    """Make the env once on the host and read what the JAX side needs (checks the id and
+    its rendering, in plain Python, before anything is compiled)."""
+    env_id, kwargs, resolution = resolve(name)
+    kwargs = {**kwargs, **(gym_kwargs or {})}
+    try:
+        env = gym.make(env_id, render_mode="rgb_array", **kwargs)
+    except gym.error.Error as e:
+        raise ValueError(f"env={name!r}: gymnasium cannot make {env_id!r}: {e}") from None
+    except TypeError as e:
+        raise ValueError(f"env={name!r}: bad gymnasium option for {env_id!r}: {e}") from None
+    try:
+        if "rgb_array" not in env.metadata.get("render_modes", []):
+            raise ValueError(f"env={name!r}: {env_id!r} has no 'rgb_array' render mode (render modes: {env.metadata.get('render_modes', [])})")
+        space = env.action_space
+        if not isinstance(space, (gym.spaces.Discrete, gym.spaces.Box)):
+            raise ValueError(f"env={name!r}: action space {space} is not supported (Discrete or Box)")
+        env.reset(seed=0)
+        frame = np.asarray(env.render())
+        physics = _physics(env)
+        fps = env.metadata.get("render_fps") or 50
+        spec = env.spec
+        return dict(
+            env_id=env_id, kwargs=kwargs, default_resolution=resolution, screen=frame.shape[:2],
+            state_size=int(physics.shape[0]), discrete=isinstance(space, gym.spaces.Discrete),
+            num_actions=int(space.n) if isinstance(space, gym.spaces.Discrete) else 0,
+            action_shape=() if isinstance(space, gym.spaces.Discrete) else tuple(space.shape),
+            action_low=None if isinstance(space, gym.spaces.Discrete) else np.asarray(space.low, np.float32),
+            action_high=None if isinstance(space, gym.spaces.Discrete) else np.asarray(space.high, np.float32),
+            max_episode_steps=(spec.max_episode_steps if spec is not None else None) or kwargs.get("max_num_frames_per_episode") or 108_000,
+            frame_dt=1.0 / float(fps),
+        )
+    finally:
+        env.close()
+
+
+def _physics(env) -> np.ndarray:
+    """The projection target mu: Atari RAM scaled to [-1, 1], else `unwrapped.state`."""
+    base = env.unwrapped
+    if hasattr(base, "ale"):
+        return base.ale.getRAM().astype(np.float32) / 128.0 - 1.0
+    state = getattr(base, "state", None)
+    if state is None:
+        raise ValueError(f"{env.spec.id if env.spec else env}: no `unwrapped.state` to use as the physics state")
+    return np.asarray(state, np.float32).ravel()
+
+
+class HostVector:
+    """B gymnasium envs on the host, each stepped for its own number of frames."""
+
+    def __init__(self, name: str, info: dict, substeps: int, rows: slice, cols: slice):
+        self.name, self.info, self.substeps = name, info, substeps
+        self.rows, self.cols = rows, cols
+        self.envs: list = []
+        self.rngs: list = []
+        self.clock = np.zeros(0, np.int64)
+        self.steps = 0  # host steps since the last reset call (for error messages)
+
+    def _make(self, count: int):
+        for env in self.envs[count:]:
+            env.close()
+        self.envs = self.envs[:count]
+        while len(self.envs) < count:
+            self.envs.append(gym.make(self.info["env_id"], render_mode="rgb_array", **self.info["kwargs"]))
+
+    def _frame(self, env) -> np.ndarray:
+        return np.asarray(env.render())[self.rows, self.cols]
+
+    def _start(self, i: int, seed: int):
+        env = self.envs[i]
+        env.reset(seed=int(seed))
+        self.clock[i] = 0
+        return self._frame(env), _physics(env)
+
+    def reset(self, seeds):
+        seeds = np.asarray(seeds)
+        batched = seeds.ndim == 1
+        seeds = np.atleast_1d(seeds)
+        self._make(len(seeds))
+        self.clock = np.zeros(len(seeds), np.int64)
+        self.steps = 0
+        # Each env's later auto-reset seeds come from its own generator, seeded here.
+        self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+        frames, physics = zip(*(self._start(i, s) for i, s in enumerate(seeds)))
+        out = (np.stack(frames), np.stack(physics))
+        return out if batched else tuple(x[0] for x in out)
+
+    def step(self, actions, counts):
+        actions, counts = np.asarray(actions), np.asarray(counts)
+        batched = counts.ndim == 1
+        actions, counts = (actions, counts) if batched else (actions[None], counts[None])
+        if len(counts) != len(self.envs):
+            raise RuntimeError(f"env={self.name!r}: step with a batch of {len(counts)} envs after a reset of {len(self.envs)}")
+        n, b = self.substeps, len(counts)
+        h, w = self._frame_shape
+        frames = np.empty((b, n, h, w, 3), np.uint8)
+        rewards = np.zeros((b, n), np.float32)
+        valid = np.zeros((b, n), bool)
+        clock = np.zeros((b, n), np.int32)
+        physics = np.empty((b, n, self.info["state_size"]), np.float32)
+        terminated, truncated = np.zeros(b, bool), np.zeros(b, bool)
+        next_frames = np.empty((b, h, w, 3), np.uint8)
+        next_physics = np.empty((b, self.info["state_size"]), np.float32)
+        for i, env in enumerate(self.envs):
+            action = actions[i].item() if self.info["discrete"] else actions[i]
+            frame, mu, ended = None, None, False
+            for j in range(n):
+                if j < counts[i] and not ended:
+                    try:
+                        _, reward, term, trunc, _ = env.step(action)
+                    except Exception as e:  # the host env's own error, with where it happened
+                        raise RuntimeError(
+                            f"env={self.name!r} ({self.info['env_id']}): host env {i} raised during step "
+                            f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
+                        ) from e
+                    self.clock[i] += 1
+                    frame, mu = self._frame(env), _physics(env)
+                    rewards[i, j], valid[i, j] = reward, True
+                    terminated[i] |= bool(term)
+                    truncated[i] |= bool(trunc)
+                    ended = bool(term or trunc)
+                elif frame is None:  # no frame stepped (count 0 is not allowed): keep shapes
+                    frame, mu = self._frame(env), _physics(env)
+                frames[i, j], physics[i, j], clock[i, j] = frame, mu, self.clock[i]
+            if ended:  # same-step auto-reset with a fresh seed from this env's generator
+                next_frames[i], next_physics[i] = self._start(i, self.rngs[i].integers(2**31 - 1))
+            else:
+                next_frames[i], next_physics[i] = frame, mu
+        self.steps += 1
+        out = (frames, rewards, valid, clock, terminated, truncated, physics, next_frames, next_physics)
+        return out if batched else tuple(x[0] for x in out)
+
+    @property
+    def _frame_shape(self):
+        rows = range(*self.rows.indices(self.info["screen"][0]))
+        cols = range(*self.cols.indices(self.info["screen"][1]))
+        return len(rows), len(cols)
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+        self.envs = []
+
+
+class GymBridge(Env):
+    """A gymnasium env behind `jax.pure_callback`, with `SubsteppedEnv`'s contract.
+
+    One sub-step is one host step (for Atari with `frameskip=1`, one emulator frame), so
+    `max_steps` counts decisions of N frames and `substep_dt` is one frame's duration.
+    Observations: grey frames [N, H, W] resized (area-averaged) to `resolution`, RGB
+    frames [N, H, W, 3] with `rgb=True`, or mu with `obs="state"`.
+    """
+
+    host_backed = True
+
+    def __init__(
+        self,
+        name: str,
+        substeps: int = 4,
+        resolution: tuple[int, int] | None = None,
+        obs: str = "pixels",
+        rgb: bool = False,
+        crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0),
+        gym_kwargs: dict | None = None,
+    ):
+        info = probe(name, gym_kwargs)
+        self.name, self.info = name, info
+        self.substeps, self.obs_kind = substeps, obs
+        height, width = resolution if resolution is not None else info["default_resolution"]
+        sh, sw = info["screen"]
+        self.viewport = R.Viewport(int(height), int(width), (sw, sh), tuple(crop), rgb)
+        left, right, bottom, top = crop  # y up, as the rasteriser's crop
+        rows = slice(int(round((1 - top) * sh)), int(round((1 - bottom) * sh)))
+        cols = slice(int(round(left * sw)), int(round(right * sw)))
+        self.host = HostVector(name, info, substeps, rows, cols)
+        self.discrete, self.num_actions = info["discrete"], info["num_actions"]
+        self.max_steps = -(-info["max_episode_steps"] // substeps)
+        self.dt = info["frame_dt"] * substeps
+        self.params = None
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def state_size(self) -> int:
+        return self.info["state_size"]
+
+    @property
+    def frame_shape(self):
+        vp = self.viewport
+        return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
+
+    @property
+    def observation_size(self):
+        return self.state_size if self.obs_kind == "state" else self.frame_shape
+
+    @property
+    def action_size(self) -> int:
+        return self.num_actions if self.discrete else int(np.prod(self.info["action_shape"]))
+
+    @property
+    def backend(self) -> str:
+        return "host"
+
+    @property
+    def substep_dt(self) -> float:
+        return self.info["frame_dt"]
+
+    @property
+    def time_limit(self) -> float:
+        return self.info["max_episode_steps"] * self.substep_dt
+
+    @property
+    def _raw_shape(self):
+        return self.host._frame_shape + (3,)
+
+    # ------------------------------------------------------------------ frames
+    def process(self, rgb: jax.Array) -> jax.Array:
+        """Host RGB uint8 [..., h, w, 3] -> [..., H, W] grey (BT.601 luma) or RGB in [0, 1]."""
+        image = rgb.astype(jnp.float32) / 255.0
+        if not self.viewport.rgb:
+            image = image @ jnp.asarray(R.LUMA)
+        vp = self.viewport
+        lead = image.shape[: image.ndim - (3 if vp.rgb else 2)]
+        target = lead + (vp.height, vp.width) + ((3,) if vp.rgb else ())
+        if target != image.shape:
+            image = jax.image.resize(image, target, "linear", antialias=True)
+        return jnp.clip(image, 0.0, 1.0)
+
+    # ------------------------------------------------------------------ host calls
+    def _host_reset(self, seed):
+        shapes = (jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8), jax.ShapeDtypeStruct((self.state_size,), jnp.float32))
+        return jax.pure_callback(self.host.reset, shapes, seed, vmap_method="broadcast_all")
+
+    def _host_step(self, action, counts):
+        n, p = self.substeps, self.state_size
+        shapes = (
+            jax.ShapeDtypeStruct((n,) + self._raw_shape, jnp.uint8),
+            jax.ShapeDtypeStruct((n,), jnp.float32),
+            jax.ShapeDtypeStruct((n,), jnp.bool_),
+            jax.ShapeDtypeStruct((n,), jnp.int32),
+            jax.ShapeDtypeStruct((), jnp.bool_),
+            jax.ShapeDtypeStruct((), jnp.bool_),
+            jax.ShapeDtypeStruct((n, p), jnp.float32),
+            jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
+            jax.ShapeDtypeStruct((p,), jnp.float32),
+        )
+        return jax.pure_callback(self.host.step, shapes, action, counts, vmap_method="broadcast_all")
+
+    # ------------------------------------------------------------------ brax contract
+    def reset(self, rng: jax.Array, params=None) -> State:
+        rgb, physics = self._host_reset(host_seed(rng))
+        return self._start(rgb, physics)
+
+    def restart(self, state: State, rng: jax.Array) -> State:
+        """The first state of the episode that follows `state` (already reset on the host)."""
+        return self._start(state.info["next_rgb"], state.info["next_physics"])
+
+    def _start(self, rgb, physics) -> State:
+        n = self.substeps
+        frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
+        ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False))
+        info = self._info(
+            ps, frames, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), jnp.bool_(False),
+            jnp.broadcast_to(physics, (n,) + physics.shape), physics, rgb, physics,
+        )
+        return State(pipeline_state=ps, obs=self._observe(frames, physics), reward=jnp.float32(0.0), done=jnp.float32(0.0), metrics={}, info=info)
+
+    def step(self, state: State, action: jax.Array, params=None, num_substeps=None) -> State:
+        n = self.substeps
+        counts = jnp.asarray(n if num_substeps is None else num_substeps, jnp.int32)
+        action = jnp.asarray(action, jnp.int32 if self.discrete else jnp.float32)
+        if not self.discrete:
+            action = jnp.clip(action.reshape(self.info["action_shape"]), self.info["action_low"], self.info["action_high"])
+        rgb, rewards, valid, clock, terminated, truncated, physics, next_rgb, next_physics = self._host_step(action, counts)
+        ps = HostState(substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated)
+        return state.replace(
+            pipeline_state=ps,
+            obs=self._observe(rgb, physics[-1]),
+            reward=jnp.sum(rewards),
+            done=(terminated | truncated).astype(jnp.float32),
+            info={**state.info, **self._info(ps, rgb, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics)},
+        )
+
+    def _observe(self, rgb, physics):
+        return physics if self.obs_kind == "state" else self.process(rgb)
+
+    def _info(self, ps, rgb, rewards, valid, clock, truncated, frame_physics, physics, next_rgb, next_physics) -> dict:
+        return {
+            "time": ps.substep.astype(jnp.float32) * self.substep_dt,
+            "substep": ps.substep,
+            "terminated": ps.terminated,
+            "truncated": truncated,
+            "physics": physics,
+            "frame_time": clock.astype(jnp.float32) * self.substep_dt,
+            "frame_substep": clock,
+            "frame_valid": valid,
+            "substep_reward": rewards.astype(jnp.float32),
+            "frame_physics": frame_physics,
+            # The next episode's first frame and mu where this step ended one (else this
+            # step's last): `restart` starts from them.
+            "next_rgb": next_rgb,
+            "next_physics": next_physics,
+        }

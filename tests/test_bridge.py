@@ -1,0 +1,209 @@
+"""The gymnasium host bridge: parity with the pure-JAX CartPole and with gymnasium's own
+Pong frames, jit and vmap, auto-reset, and the error cases (also inside the trainer)."""
+
+import json
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ceril_jax import events as ev
+from ceril_jax import sim
+from ceril_jax.sim.gym_bridge import host_seed
+from ceril_jax.train import main
+
+LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # BT.601, as PIL's "L"
+
+
+class _Toy(gym.Env):
+    """A 2-action walk that can fail: `fail_at` steps after reset its `step` raises."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, render_mode=None, fail_at=10**9):
+        self.action_space = gym.spaces.Discrete(2)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+        self.fail_at, self.state, self.t = fail_at, np.zeros(1), 0
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state, self.t = np.zeros(1), 0
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        if self.t >= self.fail_at:
+            raise FloatingPointError("toy emulator fault")
+        self.state = self.state + (1 if action else -1)
+        return self.state.astype(np.float32), 1.0, False, self.t >= 20, {}
+
+    def render(self):
+        image = np.zeros((16, 16, 3), np.uint8)
+        image[:, int(self.state[0]) % 16] = 255
+        return image
+
+
+class _NoRender(_Toy):
+    metadata = {"render_modes": ["human"], "render_fps": 50}
+
+
+gym.register("CerilTest/Toy-v0", entry_point=_Toy)
+gym.register("CerilTest/Failing-v0", entry_point=_Toy, kwargs={"fail_at": 6})
+gym.register("CerilTest/NoRender-v0", entry_point=_NoRender)
+
+
+def test_cartpole_bridge_matches_pure_jax_cartpole():
+    """Same internal state, same actions: the same physics, rewards and flags, for 3
+    envs stepped under jit(vmap), through termination; then the host's auto-reset."""
+    bridge = sim.make("gym:CartPole-v1", substeps=1, resolution=16)
+    jax_env = sim.make("cartpole", substeps=1, resolution=16)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    b_state = jax.jit(jax.vmap(bridge.reset))(keys)
+    j_state = jax.vmap(jax_env.reset_to)(b_state.info["physics"])
+    b_step = jax.jit(jax.vmap(bridge.step))
+    j_step = jax.jit(jax.vmap(jax_env.step))
+    # A policy that lets the pole fall (push the way it leans... the wrong way).
+    rng = np.random.default_rng(0)
+    ended = np.zeros(3, bool)
+    for t in range(200):
+        action = jnp.asarray(np.where(rng.random(3) < 0.8, 1, 0), jnp.int32)
+        b_state, j_state = b_step(b_state, action), j_step(j_state, action)
+        live = ~ended
+        np.testing.assert_allclose(b_state.info["physics"][live], j_state.info["physics"][live], atol=1e-5)
+        np.testing.assert_array_equal(b_state.reward[live], j_state.reward[live])
+        np.testing.assert_array_equal(b_state.info["terminated"][live], j_state.info["terminated"][live])
+        np.testing.assert_array_equal(b_state.info["truncated"][live], j_state.info["truncated"][live])
+        np.testing.assert_array_equal(b_state.done[live], j_state.done[live])
+        now = live & (np.asarray(j_state.done) > 0)
+        if now.any():
+            # The host reset the ended env at once: `restart` starts from the new
+            # episode's first state, a fresh CartPole start (|q| <= 0.05).
+            fresh = jax.vmap(bridge.restart)(b_state, keys)
+            q = np.asarray(fresh.info["physics"])[now]
+            assert np.all(np.abs(q) <= 0.05) and not np.allclose(q, b_state.info["physics"][now])
+            assert np.all(np.asarray(fresh.info["substep"])[now] == 0)
+        ended |= now
+        if ended.all():
+            break
+    assert ended.all() and t > 5
+
+
+def _reference_pong(seed, actions, frames_per_action):
+    env = gym.make("ALE/Pong-v5", frameskip=1, render_mode="rgb_array")
+    env.reset(seed=seed)
+    frames, rams = [], []
+    for a in actions:
+        for _ in range(frames_per_action):
+            env.step(int(a))
+            frames.append(np.asarray(env.render()))
+            rams.append(env.unwrapped.ale.getRAM().astype(np.float32) / 128 - 1)
+    env.close()
+    return np.stack(frames), np.stack(rams)
+
+
+def test_pong_frames_equal_gymnasium_render():
+    n = 3
+    actions = [2, 2, 3, 0, 5, 1, 4, 2, 3, 3]
+    key = jax.random.PRNGKey(11)
+    grey = sim.make("pong", substeps=n, resolution=(210, 160))
+    rgb = sim.make("pong", substeps=n, resolution=(210, 160), rgb=True)
+    step_g, step_c = jax.jit(grey.step), jax.jit(rgb.step)
+    s_g, s_c = jax.jit(grey.reset)(key), jax.jit(rgb.reset)(key)
+    got_g, got_c, got_mu = [], [], []
+    for a in actions:
+        s_g, s_c = step_g(s_g, a), step_c(s_c, a)
+        got_g.append(s_g.obs)
+        got_c.append(s_c.obs)
+        got_mu.append(s_g.info["frame_physics"])
+    want, ram = _reference_pong(int(host_seed(key)), actions, n)
+    # Exactly gymnasium's pixels (the [0, 1] scaling is one float32 rounding away).
+    np.testing.assert_array_equal(np.rint(np.concatenate(got_c) * 255).astype(np.uint8), want)
+    np.testing.assert_allclose(np.concatenate(got_g), (want.astype(np.float32) / 255) @ LUMA, atol=1e-6)
+    np.testing.assert_array_equal(np.concatenate(got_mu), ram)
+    assert np.ptp(want) > 0 and grey.state_size == 128
+
+
+def test_pong_preset_resizes_and_feeds_the_event_camera():
+    env = ev.wrap(sim.make("pong"))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    step = jax.jit(jax.vmap(env.step))
+    counts = []
+    for _ in range(15):  # the serve: the ball appears and moves
+        state = step(state, jnp.array([2, 3]))
+        counts.append(np.asarray(state.info["n_events"]))
+    assert state.obs.shape == (2, 4, 84, 84, 2)
+    assert np.sum(counts) > 0
+
+
+def test_irregular_intervals_step_each_env_its_own_frames():
+    env = sim.make("gym:CerilTest/Toy-v0", substeps=4, resolution=16)
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    state = jax.jit(jax.vmap(lambda s, a, k: env.step(s, a, num_substeps=k)))(state, jnp.array([1, 1]), jnp.array([4, 2]))
+    np.testing.assert_array_equal(state.info["frame_valid"], [[1, 1, 1, 1], [1, 1, 0, 0]])
+    np.testing.assert_array_equal(state.reward, [4.0, 2.0])
+    np.testing.assert_array_equal(state.info["physics"][:, 0], [4.0, 2.0])
+    np.testing.assert_array_equal(state.info["substep"], [4, 2])
+
+
+def test_truncation_resets_on_the_host_with_fresh_seeds():
+    env = sim.make("gym:CerilTest/Toy-v0", substeps=4, resolution=16)
+    state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for _ in range(5):  # 20 host steps: the toy's time limit
+        state = step(state, 1)
+    assert bool(state.info["truncated"]) and not bool(state.info["terminated"]) and float(state.done) == 1.0
+    assert float(state.info["physics"][0]) == 20.0 and float(state.info["next_physics"][0]) == 0.0
+
+
+@pytest.mark.parametrize(
+    "name,needle",
+    [
+        ("gym:NoSuchEnv-v7", "NoSuchEnv-v7"),
+        ("gym:CerilTest/NoRender-v0", "rgb_array"),
+        ("gym:", "gym:<gymnasium id>"),
+    ],
+)
+def test_bad_env_names_are_clear_errors(name, needle):
+    with pytest.raises(ValueError, match=needle):
+        sim.make(name)
+
+
+def test_host_error_names_env_and_step():
+    env = sim.make("gym:CerilTest/Failing-v0", substeps=2, resolution=16)
+    state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    state = step(state, 1)
+    state = step(state, 1)
+    with pytest.raises(Exception, match=r"CerilTest/Failing-v0.*raised during step 2.*toy emulator fault"):
+        jax.block_until_ready(step(state, 1))
+
+
+TINY = [
+    "sim.height=16", "sim.width=16", "sim.substeps=2", "ppo.num_envs=2", "ppo.num_steps=4", "ppo.minibatch_size=8",
+    "ppo.epochs=1", "updates_per_chunk=1", "eval_every=1", "eval_episodes=2", "net.channels=[4,8,8]",
+    "net.kernels=[4,2,2]", "net.strides=[2,1,1]", "net.features=16", "net.hidden=[16,16]",
+]
+
+
+def test_trainer_runs_on_a_bridged_env(tmp_path):
+    out = tmp_path / "acro"
+    assert main(TINY + ["env=gym:Acrobot-v1", "model=ceril", "total_steps=24", f"out={out}"]) == 0
+    summary = json.loads((out / "eval.json").read_text())
+    assert summary["episodes"] == 2 and summary["env_steps"] >= 24 and -501 <= summary["mean_return"] <= 0
+
+
+def test_trainer_saves_its_checkpoint_when_the_host_env_fails(tmp_path, capsys):
+    out = tmp_path / "fail"
+    code = main(TINY + ["env=gym:CerilTest/Failing-v0", "model=state", "total_steps=64", f"out={out}"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "CerilTest/Failing-v0" in err and "raised during step" in err and "checkpoint saved" in err
+    assert any((out / "checkpoints").iterdir()) and not (out / "eval.json").exists()
+
+
+def test_events_control_is_refused_for_host_envs(capsys, tmp_path):
+    assert main(["env=pong", "control.mode=events", f"out={tmp_path / 'x'}"]) == 2
+    assert "control.mode" in capsys.readouterr().err
