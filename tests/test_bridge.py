@@ -171,6 +171,15 @@ def test_bad_env_names_are_clear_errors(name, needle):
         sim.make(name)
 
 
+def test_a_state_cannot_be_stepped_twice():
+    env = sim.make("gym:CerilTest/Toy-v0", substeps=2, resolution=16)
+    first = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    step(first, 1)
+    with pytest.raises(Exception, match="stepped only once"):
+        jax.block_until_ready(step(first, 1))
+
+
 def test_host_error_names_env_and_step():
     env = sim.make("gym:CerilTest/Failing-v0", substeps=2, resolution=16)
     state = env.reset(jax.random.PRNGKey(0))

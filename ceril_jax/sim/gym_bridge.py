@@ -16,8 +16,8 @@ same-step auto-reset); the first frame of the new episode comes back in `info`, 
 emulator's state cannot be copied or replayed, so a `State` must be stepped once.
 
 The host calls are `jax.pure_callback`s with `vmap_method="broadcast_all"`: one host call
-per batched step, with fixed result shapes. Their results are always consumed, so XLA
-neither drops nor repeats them. A separate env object owns a separate host vector
+per batched step, with fixed result shapes. Each call returns a token that the next one
+takes, so XLA runs them in order; their results are consumed, so none is dropped. A separate env object owns a separate host vector
 (the trainer's evaluation envs are their own object).
 """
 
@@ -51,6 +51,10 @@ class HostState:
 
     substep: jax.Array  # int32 host steps (frames) since the episode began
     terminated: jax.Array  # bool
+    # int32 host calls so far, returned by each call and passed to the next: the data
+    # dependency that orders the host calls inside a compiled program, and a check
+    # that no state is stepped twice.
+    token: jax.Array
 
 
 def host_seed(key: jax.Array) -> jax.Array:
@@ -124,6 +128,7 @@ class HostVector:
         self.rngs: list = []
         self.clock = np.zeros(0, np.int64)
         self.steps = 0  # host steps since the last reset call (for error messages)
+        self.calls = 0  # host calls so far: the token of the latest state
 
     def _make(self, count: int):
         for env in self.envs[count:]:
@@ -151,15 +156,21 @@ class HostVector:
         # Each env's later auto-reset seeds come from its own generator, seeded here.
         self.rngs = [np.random.default_rng(int(s)) for s in seeds]
         frames, physics = zip(*(self._start(i, s) for i, s in enumerate(seeds)))
-        out = (np.stack(frames), np.stack(physics))
+        self.calls += 1
+        out = (np.stack(frames), np.stack(physics), np.full(len(seeds), self.calls, np.int32))
         return out if batched else tuple(x[0] for x in out)
 
-    def step(self, actions, counts):
-        actions, counts = np.asarray(actions), np.asarray(counts)
+    def step(self, actions, counts, tokens):
+        actions, counts, tokens = np.asarray(actions), np.asarray(counts), np.asarray(tokens)
         batched = counts.ndim == 1
         actions, counts = (actions, counts) if batched else (actions[None], counts[None])
         if len(counts) != len(self.envs):
             raise RuntimeError(f"env={self.name!r}: step with a batch of {len(counts)} envs after a reset of {len(self.envs)}")
+        if np.any(tokens != self.calls):
+            raise RuntimeError(
+                f"env={self.name!r}: a state from host call {int(np.min(tokens))} was stepped after call {self.calls}: "
+                "a host-bridged state can be stepped only once (the emulator cannot go back)"
+            )
         n, b = self.substeps, len(counts)
         h, w = self._frame_shape
         frames = np.empty((b, n, h, w, 3), np.uint8)
@@ -196,7 +207,9 @@ class HostVector:
             else:
                 next_frames[i], next_physics[i] = frame, mu
         self.steps += 1
-        out = (frames, rewards, valid, clock, terminated, truncated, physics, next_frames, next_physics)
+        self.calls += 1
+        token = np.full(b, self.calls, np.int32)
+        out = (frames, rewards, valid, clock, terminated, truncated, physics, next_frames, next_physics, token)
         return out if batched else tuple(x[0] for x in out)
 
     @property
@@ -242,6 +255,7 @@ class GymBridge(Env):
         rows = slice(int(round((1 - top) * sh)), int(round((1 - bottom) * sh)))
         cols = slice(int(round(left * sw)), int(round(right * sw)))
         self.host = HostVector(name, info, substeps, rows, cols)
+        self._resize = self._resize_matrices()
         self.discrete, self.num_actions = info["discrete"], info["num_actions"]
         self.max_steps = -(-info["max_episode_steps"] // substeps)
         self.dt = info["frame_dt"] * substeps
@@ -282,24 +296,35 @@ class GymBridge(Env):
         return self.host._frame_shape + (3,)
 
     # ------------------------------------------------------------------ frames
+    def _resize_matrices(self):
+        """Row and column operators of `jax.image.resize(..., "linear", antialias=True)`
+        (separable): resizing becomes two small matmuls, much cheaper on CPU."""
+        (h, w), vp = self.host._frame_shape, self.viewport
+        rows = np.asarray(jax.image.resize(np.eye(h, dtype=np.float32), (vp.height, h), "linear", antialias=True))
+        cols = np.asarray(jax.image.resize(np.eye(w, dtype=np.float32), (vp.width, w), "linear", antialias=True))
+        return rows, cols
+
     def process(self, rgb: jax.Array) -> jax.Array:
         """Host RGB uint8 [..., h, w, 3] -> [..., H, W] grey (BT.601 luma) or RGB in [0, 1]."""
         image = rgb.astype(jnp.float32) / 255.0
         if not self.viewport.rgb:
             image = image @ jnp.asarray(R.LUMA)
-        vp = self.viewport
-        lead = image.shape[: image.ndim - (3 if vp.rgb else 2)]
-        target = lead + (vp.height, vp.width) + ((3,) if vp.rgb else ())
-        if target != image.shape:
-            image = jax.image.resize(image, target, "linear", antialias=True)
+        rows, cols = self._resize
+        if rows.shape[0] != rows.shape[1] or cols.shape[0] != cols.shape[1]:
+            spec = "...hw,Hh,Ww->...HW" if not self.viewport.rgb else "...hwc,Hh,Ww->...HWc"
+            image = jnp.einsum(spec, image, jnp.asarray(rows), jnp.asarray(cols))
         return jnp.clip(image, 0.0, 1.0)
 
     # ------------------------------------------------------------------ host calls
     def _host_reset(self, seed):
-        shapes = (jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8), jax.ShapeDtypeStruct((self.state_size,), jnp.float32))
+        shapes = (
+            jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
+            jax.ShapeDtypeStruct((self.state_size,), jnp.float32),
+            jax.ShapeDtypeStruct((), jnp.int32),
+        )
         return jax.pure_callback(self.host.reset, shapes, seed, vmap_method="broadcast_all")
 
-    def _host_step(self, action, counts):
+    def _host_step(self, action, counts, token):
         n, p = self.substeps, self.state_size
         shapes = (
             jax.ShapeDtypeStruct((n,) + self._raw_shape, jnp.uint8),
@@ -311,22 +336,23 @@ class GymBridge(Env):
             jax.ShapeDtypeStruct((n, p), jnp.float32),
             jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
             jax.ShapeDtypeStruct((p,), jnp.float32),
+            jax.ShapeDtypeStruct((), jnp.int32),
         )
-        return jax.pure_callback(self.host.step, shapes, action, counts, vmap_method="broadcast_all")
+        return jax.pure_callback(self.host.step, shapes, action, counts, token, vmap_method="broadcast_all")
 
     # ------------------------------------------------------------------ brax contract
     def reset(self, rng: jax.Array, params=None) -> State:
-        rgb, physics = self._host_reset(host_seed(rng))
-        return self._start(rgb, physics)
+        rgb, physics, token = self._host_reset(host_seed(rng))
+        return self._start(rgb, physics, token)
 
     def restart(self, state: State, rng: jax.Array) -> State:
         """The first state of the episode that follows `state` (already reset on the host)."""
-        return self._start(state.info["next_rgb"], state.info["next_physics"])
+        return self._start(state.info["next_rgb"], state.info["next_physics"], state.pipeline_state.token)
 
-    def _start(self, rgb, physics) -> State:
+    def _start(self, rgb, physics, token) -> State:
         n = self.substeps
         frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
-        ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False))
+        ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token)
         info = self._info(
             ps, frames, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), jnp.bool_(False),
             jnp.broadcast_to(physics, (n,) + physics.shape), physics, rgb, physics,
@@ -339,8 +365,9 @@ class GymBridge(Env):
         action = jnp.asarray(action, jnp.int32 if self.discrete else jnp.float32)
         if not self.discrete:
             action = jnp.clip(action.reshape(self.info["action_shape"]), self.info["action_low"], self.info["action_high"])
-        rgb, rewards, valid, clock, terminated, truncated, physics, next_rgb, next_physics = self._host_step(action, counts)
-        ps = HostState(substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated)
+        result = self._host_step(action, counts, state.pipeline_state.token)
+        rgb, rewards, valid, clock, terminated, truncated, physics, next_rgb, next_physics, token = result
+        ps = HostState(substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated, token=token)
         return state.replace(
             pipeline_state=ps,
             obs=self._observe(rgb, physics[-1]),

@@ -1,0 +1,95 @@
+"""Frames per second through the gymnasium host bridge, against plain gymnasium.
+
+    python benchmarks/bridge_throughput.py [--env pong] [--num-envs 8 16 32]
+
+Plain gymnasium: the same `num_envs` envs (`ALE/Pong-v5`, `frameskip=1`), each frame
+stepped and rendered (`rgb_array`) in a Python loop: the emulator's own cost. Bridge:
+`jax.jit(jax.vmap(env.step))` of `ceril_jax.sim.make(env)` (N = 4 frames per decision,
+84 x 84 grey frames), inside one `lax.scan`, with and without the event camera on top.
+Random actions. Figures are medians of `--repeats` timings taken in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ceril_jax import events as ev
+from ceril_jax import sim
+from ceril_jax.sim.gym_bridge import resolve
+from common import machine, median_seconds
+
+
+def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
+    envs = [gym.make(env_id, render_mode="rgb_array", **kwargs) for _ in range(num_envs)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    rng = np.random.default_rng(0)
+
+    def run():
+        for _ in range(frames_per_env):
+            for env in envs:
+                _, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
+                env.render()
+                if term or trunc:
+                    env.reset()
+
+    run()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    return num_envs * frames_per_env / float(np.median(times))
+
+
+def time_bridge(env, num_envs, decisions, repeats):
+    base = env.unwrapped
+
+    @jax.jit
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+        actions = jax.random.randint(k_act, (decisions, num_envs), 0, base.num_actions)
+
+        def body(carry, action):
+            state, checksum = carry
+            state = jax.vmap(env.step)(state, action)
+            return (state, checksum + jnp.sum(state.obs)), None  # consume every frame
+
+        return jax.lax.scan(body, (state, jnp.float32(0.0)), actions)[0][1]
+
+    seconds = median_seconds(run, jax.random.PRNGKey(0), repeats=repeats)
+    return num_envs * decisions * base.substeps / seconds
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="pong")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[8, 16, 32])
+    parser.add_argument("--decisions", type=int, default=100, help="decisions (N frames each) per env per timing")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    env_id, kwargs, _ = resolve(args.env)
+    print(machine())
+    print(f"# {args.env} ({env_id}, {kwargs}): frames per second, medians of {args.repeats}")
+    print("| envs | plain gymnasium step + render | bridge | bridge / plain | bridge + events | (bridge + events) / plain |")
+    print("|---|---|---|---|---|---|")
+    for n in args.num_envs:
+        base = sim.make(args.env)
+        plain = time_plain(env_id, kwargs, n, args.decisions * base.substeps, args.repeats)
+        bridge = time_bridge(base, n, args.decisions, args.repeats)
+        events = time_bridge(ev.wrap(sim.make(args.env)), n, args.decisions, args.repeats)
+        print(f"| {n} | {plain:,.0f} | {bridge:,.0f} | {bridge / plain:.2f} | {events:,.0f} | {events / plain:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
