@@ -25,7 +25,7 @@ import numpy as np
 from ceril_jax import events as ev
 from ceril_jax import sim
 from ceril_jax.sim.gym_bridge import resolve
-from common import machine, median_seconds
+from common import machine
 
 
 def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
@@ -52,23 +52,28 @@ def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
 
 
 def time_bridge(env, num_envs, decisions, repeats):
+    """Steps only: the reset (ALE reloads its ROM on a seeded reset) is not timed, and
+    each timing continues from the state the previous one ended in."""
     base = env.unwrapped
 
     @jax.jit
-    def run(key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
-        actions = jax.random.randint(k_act, (decisions, num_envs), 0, base.num_actions)
+    def run(state, key):
+        actions = jax.random.randint(key, (decisions, num_envs), 0, base.num_actions)
 
         def body(carry, action):
             state, checksum = carry
             state = jax.vmap(env.step)(state, action)
             return (state, checksum + jnp.sum(state.obs)), None  # consume every frame
 
-        return jax.lax.scan(body, (state, jnp.float32(0.0)), actions)[0][1]
+        return jax.lax.scan(body, (state, jnp.float32(0.0)), actions)[0]
 
-    seconds = median_seconds(run, jax.random.PRNGKey(0), repeats=repeats)
-    return num_envs * decisions * base.substeps / seconds
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    times = []
+    for i in range(repeats + 1):  # the first call compiles
+        t0 = time.perf_counter()
+        state, checksum = jax.block_until_ready(run(state, jax.random.PRNGKey(i)))
+        times.append(time.perf_counter() - t0)
+    return num_envs * decisions * base.substeps / float(np.median(times[1:]))
 
 
 def main():

@@ -138,6 +138,17 @@ def test_pong_preset_resizes_and_feeds_the_event_camera():
     assert np.sum(counts) > 0
 
 
+def test_resize_equals_jax_image_resize():
+    """The two matmuls reproduce `jax.image.resize` (linear, antialiased), grey and RGB."""
+    x = np.random.default_rng(0).integers(0, 256, (2, 210, 160, 3)).astype(np.uint8)
+    for rgb in (False, True):
+        env = sim.make("pong", resolution=(84, 60), rgb=rgb)
+        image = x.astype(np.float32) / 255
+        image = image if rgb else image @ LUMA
+        want = jax.image.resize(image, (2, 84, 60) + ((3,) if rgb else ()), "linear", antialias=True)
+        np.testing.assert_allclose(env.process(x), np.clip(want, 0, 1), atol=1e-6)
+
+
 def test_irregular_intervals_step_each_env_its_own_frames():
     env = sim.make("gym:CerilTest/Toy-v0", substeps=4, resolution=16)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))

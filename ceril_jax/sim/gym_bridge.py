@@ -9,8 +9,8 @@ emulator frames, with `frameskip=1`), renders every one, and returns them.
 How state works: the host keeps a vector of B gymnasium envs, one per batch entry of a
 `jax.vmap`ped reset (an unbatched call is B = 1). A reset call (re)seeds the whole vector,
 like gymnasium's vector `reset(seed=...)`; `step` steps each env for its own number of
-frames. Episodes that end are reset on the host at once with fresh seeds (gymnasium's
-same-step auto-reset); the first frame of the new episode comes back in `info`, and
+frames. Episodes that end are reset on the host at once, without a new seed: the env's own generator, seeded
+by the last `reset` call, goes on, as in gymnasium's vector envs (same-step auto-reset); the first frame of the new episode comes back in `info`, and
 `restart(state, key)` builds the next episode's state from it without another host call
 (brax's auto-reset keeps working). The JAX side carries only the episode clock: the
 emulator's state cannot be copied or replayed, so a `State` must be stepped once.
@@ -125,7 +125,6 @@ class HostVector:
         self.name, self.info, self.substeps = name, info, substeps
         self.rows, self.cols = rows, cols
         self.envs: list = []
-        self.rngs: list = []
         self.clock = np.zeros(0, np.int64)
         self.steps = 0  # host steps since the last reset call (for error messages)
         self.calls = 0  # host calls so far: the token of the latest state
@@ -142,7 +141,7 @@ class HostVector:
 
     def _start(self, i: int, seed: int):
         env = self.envs[i]
-        env.reset(seed=int(seed))
+        env.reset(seed=None if seed is None else int(seed))
         self.clock[i] = 0
         return self._frame(env), _physics(env)
 
@@ -153,8 +152,6 @@ class HostVector:
         self._make(len(seeds))
         self.clock = np.zeros(len(seeds), np.int64)
         self.steps = 0
-        # Each env's later auto-reset seeds come from its own generator, seeded here.
-        self.rngs = [np.random.default_rng(int(s)) for s in seeds]
         frames, physics = zip(*(self._start(i, s) for i, s in enumerate(seeds)))
         self.calls += 1
         out = (np.stack(frames), np.stack(physics), np.full(len(seeds), self.calls, np.int32))
@@ -202,8 +199,8 @@ class HostVector:
                 elif frame is None:  # no frame stepped (count 0 is not allowed): keep shapes
                     frame, mu = self._frame(env), _physics(env)
                 frames[i, j], physics[i, j], clock[i, j] = frame, mu, self.clock[i]
-            if ended:  # same-step auto-reset with a fresh seed from this env's generator
-                next_frames[i], next_physics[i] = self._start(i, self.rngs[i].integers(2**31 - 1))
+            if ended:  # same-step auto-reset; the env's RNG, seeded at `reset`, goes on
+                next_frames[i], next_physics[i] = self._start(i, None)
             else:
                 next_frames[i], next_physics[i] = frame, mu
         self.steps += 1
@@ -255,7 +252,7 @@ class GymBridge(Env):
         rows = slice(int(round((1 - top) * sh)), int(round((1 - bottom) * sh)))
         cols = slice(int(round(left * sw)), int(round(right * sw)))
         self.host = HostVector(name, info, substeps, rows, cols)
-        self._resize = self._resize_matrices()
+        self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = info["discrete"], info["num_actions"]
         self.max_steps = -(-info["max_episode_steps"] // substeps)
         self.dt = info["frame_dt"] * substeps
@@ -297,22 +294,38 @@ class GymBridge(Env):
 
     # ------------------------------------------------------------------ frames
     def _resize_matrices(self):
-        """Row and column operators of `jax.image.resize(..., "linear", antialias=True)`
-        (separable): resizing becomes two small matmuls, much cheaper on CPU."""
+        """Row and column operators of `jax.image.resize(..., "linear", antialias=True)`,
+        which is separable: resizing is two plain 2-D matmuls (fast on CPU, unlike
+        XLA's gathers or a batched einsum); None where an axis keeps its size."""
         (h, w), vp = self.host._frame_shape, self.viewport
-        rows = np.asarray(jax.image.resize(np.eye(h, dtype=np.float32), (vp.height, h), "linear", antialias=True))
-        cols = np.asarray(jax.image.resize(np.eye(w, dtype=np.float32), (vp.width, w), "linear", antialias=True))
-        return rows, cols
+
+        def operator(n_in, n_out):
+            if n_in == n_out:
+                return None
+            return np.asarray(jax.image.resize(np.eye(n_in, dtype=np.float32), (n_out, n_in), "linear", antialias=True))
+
+        return operator(h, vp.height), operator(w, vp.width)
+
+    def _resize(self, image):
+        """[..., h, w] -> [..., H, W]."""
+        rows, cols = self._resize_ops
+        lead, (h, w) = image.shape[:-2], image.shape[-2:]
+        if cols is not None:
+            image = (image.reshape(-1, w) @ jnp.asarray(cols.T)).reshape(lead + (h, cols.shape[0]))
+            w = cols.shape[0]
+        if rows is not None:
+            flipped = image.swapaxes(-1, -2).reshape(-1, h) @ jnp.asarray(rows.T)
+            image = flipped.reshape(lead + (w, rows.shape[0])).swapaxes(-1, -2)
+        return image
 
     def process(self, rgb: jax.Array) -> jax.Array:
         """Host RGB uint8 [..., h, w, 3] -> [..., H, W] grey (BT.601 luma) or RGB in [0, 1]."""
         image = rgb.astype(jnp.float32) / 255.0
-        if not self.viewport.rgb:
-            image = image @ jnp.asarray(R.LUMA)
-        rows, cols = self._resize
-        if rows.shape[0] != rows.shape[1] or cols.shape[0] != cols.shape[1]:
-            spec = "...hw,Hh,Ww->...HW" if not self.viewport.rgb else "...hwc,Hh,Ww->...HWc"
-            image = jnp.einsum(spec, image, jnp.asarray(rows), jnp.asarray(cols))
+        if self.viewport.rgb:
+            image = jnp.moveaxis(self._resize(jnp.moveaxis(image, -1, 0)), 0, -1)
+        else:  # elementwise: XLA's CPU dot with a contraction of 3 is slow
+            luma = R.LUMA
+            image = self._resize(image[..., 0] * luma[0] + image[..., 1] * luma[1] + image[..., 2] * luma[2])
         return jnp.clip(image, 0.0, 1.0)
 
     # ------------------------------------------------------------------ host calls
