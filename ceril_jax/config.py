@@ -27,6 +27,7 @@ class SimConfig:
     height: int = 64
     width: int = 64
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
+    physics_index: tuple[int, ...] = ()  # host-bridged envs: components of mu kept as the projection target (empty: all)
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,9 @@ def validate(cfg: TrainConfig) -> None:
     _check(c.mode != "events" or not is_bridged(cfg.env), "control.mode", c.mode,
            f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}")
     m = cfg.model_cfg
+    detached = m.detach_encoder if m.detach_encoder is not None else cfg.model == "ceril"
+    _check(p.warmup_updates == 0 or (detached and cfg.model != "state"), "ppo.warmup_updates", p.warmup_updates,
+           "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)")
     _check(len(m.decay_init) == 2 and all(math.isfinite(v) for v in m.decay_init) and m.decay_init[0] <= m.decay_init[1],
            "net.decay_init", m.decay_init, "[low, high] with low <= high")
     _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
@@ -251,7 +255,11 @@ def validate(cfg: TrainConfig) -> None:
     from ceril_jax.sim import validate_options
 
     EventConfig(**dataclasses.asdict(cfg.events))
-    validate_options(cfg.env, {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop})
+    options = {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop}
+    _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
+    if is_bridged(cfg.env):
+        options["physics_index"] = s.physics_index
+    validate_options(cfg.env, options)
 
 
 def to_dict(cfg: TrainConfig) -> dict:

@@ -11,7 +11,7 @@ import pytest
 
 from ceril_jax import events as ev
 from ceril_jax import sim
-from ceril_jax.sim.gym_bridge import host_seed
+from ceril_jax.sim.gym_bridge import PONG_LABELS, host_seed
 from ceril_jax.train import main
 
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # BT.601, as PIL's "L"
@@ -108,20 +108,22 @@ def test_pong_frames_equal_gymnasium_render():
     actions = [2, 2, 3, 0, 5, 1, 4, 2, 3, 3]
     key = jax.random.PRNGKey(11)
     grey = sim.make("pong", substeps=n, resolution=(210, 160))
-    rgb = sim.make("pong", substeps=n, resolution=(210, 160), rgb=True)
+    rgb = sim.make("pong", substeps=n, resolution=(210, 160), rgb=True, physics_index=PONG_LABELS)
     step_g, step_c = jax.jit(grey.step), jax.jit(rgb.step)
     s_g, s_c = jax.jit(grey.reset)(key), jax.jit(rgb.reset)(key)
-    got_g, got_c, got_mu = [], [], []
+    got_g, got_c, got_mu, got_labels = [], [], [], []
     for a in actions:
         s_g, s_c = step_g(s_g, a), step_c(s_c, a)
         got_g.append(s_g.obs)
         got_c.append(s_c.obs)
         got_mu.append(s_g.info["frame_physics"])
+        got_labels.append(s_c.info["frame_physics"])
     want, ram = _reference_pong(int(host_seed(key)), actions, n)
     # Exactly gymnasium's pixels (the [0, 1] scaling is one float32 rounding away).
     np.testing.assert_array_equal(np.rint(np.concatenate(got_c) * 255).astype(np.uint8), want)
     np.testing.assert_allclose(np.concatenate(got_g), (want.astype(np.float32) / 255) @ LUMA, atol=1e-6)
     np.testing.assert_array_equal(np.concatenate(got_mu), ram)
+    np.testing.assert_array_equal(np.concatenate(got_labels), ram[:, list(PONG_LABELS)])
     assert np.ptp(want) > 0 and grey.state_size == 128
 
 
@@ -189,6 +191,11 @@ def test_a_state_cannot_be_stepped_twice():
     step(first, 1)
     with pytest.raises(Exception, match="stepped only once"):
         jax.block_until_ready(step(first, 1))
+
+
+def test_bad_physics_index_is_a_clear_error():
+    with pytest.raises(ValueError, match="physics_index"):
+        sim.make("gym:CartPole-v1", physics_index=(4,))
 
 
 def test_host_error_names_env_and_step():

@@ -125,3 +125,22 @@ def test_evaluation_covers_the_longest_episode(control, expected):
     from ceril_jax.ppo.trainer import episode_decisions
 
     assert episode_decisions(tiny(**control), 500) == expected
+
+
+def test_warmup_trains_only_the_encoder_first():
+    """With ppo.warmup_updates=1 the first update leaves the heads (and their Adam state)
+    at init while the encoder learns; the second update trains the heads too."""
+    from ceril_jax.ppo.trainer import make_train, split_params
+
+    trainer = make_train(tiny(model="ceril", **{"ppo.warmup_updates": 1, "updates_per_chunk": 1}))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    first, _ = trainer.train_chunk(runner)
+    second, _ = trainer.train_chunk(first)
+    (h0, b0), (h1, b1), (h2, _) = (split_params(r.params) for r in (runner, first, second))
+
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+    assert same(h0, h1) and same(runner.opt_state[0], first.opt_state[0])
+    assert not same(b0, b1)
+    assert not same(h1, h2)

@@ -33,6 +33,8 @@ class TrainEnv:
     def __init__(self, cfg: TrainConfig, model_input: str):
         s = cfg.sim
         options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
+        if s.physics_index:
+            options["physics_index"] = s.physics_index
         if model_input == "state":
             base = sim.make(cfg.env, obs="state", **options)
             self.env = base
@@ -105,6 +107,16 @@ class Transition(NamedTuple):
     events: jax.Array  # events in the interval
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     features: jax.Array  # the encoder's features in the rollout (cached for the heads)
+
+
+class EvalCarry(NamedTuple):
+    state: Any  # batched env State
+    carry: Any  # encoder carry
+    reset: jax.Array
+    episode_return: jax.Array
+    alive: jax.Array  # 1 until the episode ends
+    decisions: jax.Array
+    key: jax.Array
 
 
 class Trainer(NamedTuple):
@@ -358,15 +370,6 @@ def make_train(cfg: TrainConfig) -> Trainer:
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
     eval_env = TrainEnv(cfg, model.input) if getattr(env.base, "host_backed", False) else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
-
-    class EvalCarry(NamedTuple):
-        state: Any
-        carry: Any
-        reset: jax.Array
-        episode_return: jax.Array
-        alive: jax.Array
-        decisions: jax.Array
-        key: jax.Array
 
     @jax.jit
     def evaluate(params, key):

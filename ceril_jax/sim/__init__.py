@@ -22,7 +22,7 @@ REGISTRY: dict[str, type[SubsteppedEnv]] = {
     "mountaincar": MountainCar,
 }
 OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params")
-BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs")
+BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs", "physics_index")
 
 
 def is_bridged(name: str) -> bool:
@@ -72,7 +72,8 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     if bridged:
         if not isinstance(out.get("gym_kwargs", {}) or {}, dict):
             raise ValueError(f"gym_kwargs={out['gym_kwargs']!r} is invalid: allowed values are a dict of gymnasium.make options")
-        gym_bridge.probe(name, out.get("gym_kwargs"))  # the id exists and renders rgb_array
+        out["physics_index"] = tuple(out.get("physics_index", ()) or ())
+        gym_bridge.probe(name, out.get("gym_kwargs"), out["physics_index"])  # the id exists and renders rgb_array
         return out
     params_cls = REGISTRY[name].params_cls
     if out.get("params") is not None and not isinstance(out["params"], params_cls):
@@ -84,8 +85,8 @@ def make(name: str, **options) -> SubsteppedEnv | GymBridge:
     """Build an env by name. Options: substeps (default 5; 4 host frames for bridged
     envs), resolution (int or (H, W), default 64 x 64, Pong 84 x 84), obs ("pixels" or
     "state"), rgb (False: grey frames), crop ((left, right, bottom, top) fractions of
-    the screen), params (pure-JAX physics) or gym_kwargs (bridged: `gymnasium.make`
-    options)."""
+    the screen), params (pure-JAX physics) or, bridged, gym_kwargs (`gymnasium.make`
+    options) and physics_index (the components of mu to keep, e.g. `PONG_LABELS`)."""
     options = validate_options(name, options)
     if is_bridged(name):
         return GymBridge(name, **options)

@@ -42,6 +42,9 @@ except ImportError:  # pragma: no cover - ale-py is a dependency
 
 PREFIX = "gym:"
 PRESETS = {"pong": ("ALE/Pong-v5", {"frameskip": 1}, (84, 84))}
+# Labelled Pong RAM bytes (AtariARI, Anand et al. 2019): ball x / y, player and enemy
+# paddle y, enemy and player score; `physics_index=PONG_LABELS` makes them mu.
+PONG_LABELS = (49, 54, 51, 50, 13, 14)
 
 
 @struct.dataclass
@@ -71,7 +74,7 @@ def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
     return name[len(PREFIX):], {}, (64, 64)
 
 
-def probe(name: str, gym_kwargs: dict | None = None) -> dict:
+def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> dict:
     """Make the env once on the host and read what the JAX side needs (checks the id and
     its rendering, in plain Python, before anything is compiled)."""
     env_id, kwargs, resolution = resolve(name)
@@ -91,11 +94,14 @@ def probe(name: str, gym_kwargs: dict | None = None) -> dict:
         env.reset(seed=0)
         frame = np.asarray(env.render())
         physics = _physics(env)
+        index = tuple(int(i) for i in physics_index)
+        if any(not 0 <= i < physics.shape[0] for i in index):
+            raise ValueError(f"physics_index={physics_index!r} is invalid for env={name!r}: allowed values are indices in [0, {physics.shape[0]})")
         fps = env.metadata.get("render_fps") or 50
         spec = env.spec
         return dict(
             env_id=env_id, kwargs=kwargs, default_resolution=resolution, screen=frame.shape[:2],
-            state_size=int(physics.shape[0]), discrete=isinstance(space, gym.spaces.Discrete),
+            state_size=len(index) or int(physics.shape[0]), physics_index=index, discrete=isinstance(space, gym.spaces.Discrete),
             num_actions=int(space.n) if isinstance(space, gym.spaces.Discrete) else 0,
             action_shape=() if isinstance(space, gym.spaces.Discrete) else tuple(space.shape),
             action_low=None if isinstance(space, gym.spaces.Discrete) else np.asarray(space.low, np.float32),
@@ -136,6 +142,10 @@ class HostVector:
         while len(self.envs) < count:
             self.envs.append(gym.make(self.info["env_id"], render_mode="rgb_array", **self.info["kwargs"]))
 
+    def _mu(self, env) -> np.ndarray:
+        mu = _physics(env)
+        return mu[list(self.info["physics_index"])] if self.info["physics_index"] else mu
+
     def _frame(self, env) -> np.ndarray:
         return np.asarray(env.render())[self.rows, self.cols]
 
@@ -143,7 +153,7 @@ class HostVector:
         env = self.envs[i]
         env.reset(seed=None if seed is None else int(seed))
         self.clock[i] = 0
-        return self._frame(env), _physics(env)
+        return self._frame(env), self._mu(env)
 
     def reset(self, seeds):
         seeds = np.asarray(seeds)
@@ -191,13 +201,13 @@ class HostVector:
                             f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
                         ) from e
                     self.clock[i] += 1
-                    frame, mu = self._frame(env), _physics(env)
+                    frame, mu = self._frame(env), self._mu(env)
                     rewards[i, j], valid[i, j] = reward, True
                     terminated[i] |= bool(term)
                     truncated[i] |= bool(trunc)
                     ended = bool(term or trunc)
                 elif frame is None:  # no frame stepped (count 0 is not allowed): keep shapes
-                    frame, mu = self._frame(env), _physics(env)
+                    frame, mu = self._frame(env), self._mu(env)
                 frames[i, j], physics[i, j], clock[i, j] = frame, mu, self.clock[i]
             if ended:  # same-step auto-reset; the env's RNG, seeded at `reset`, goes on
                 next_frames[i], next_physics[i] = self._start(i, None)
@@ -241,8 +251,9 @@ class GymBridge(Env):
         rgb: bool = False,
         crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0),
         gym_kwargs: dict | None = None,
+        physics_index: tuple[int, ...] = (),
     ):
-        info = probe(name, gym_kwargs)
+        info = probe(name, gym_kwargs, physics_index)
         self.name, self.info = name, info
         self.substeps, self.obs_kind = substeps, obs
         height, width = resolution if resolution is not None else info["default_resolution"]
