@@ -60,7 +60,8 @@ class ModelConfig:
     strides: tuple[int, ...] = (4, 2, 1)
     features: int = 128
     hidden: tuple[int, ...] = (64, 64)
-    decay_init: tuple[float, float] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|)
+    decay_init: tuple[float, ...] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
+    padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
 
 
@@ -246,8 +247,11 @@ def validate(cfg: TrainConfig) -> None:
     detached = m.detach_encoder if m.detach_encoder is not None else cfg.model == "ceril"
     _check(p.warmup_updates == 0 or (detached and cfg.model != "state"), "ppo.warmup_updates", p.warmup_updates,
            "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)")
-    _check(len(m.decay_init) == 2 and all(math.isfinite(v) for v in m.decay_init) and m.decay_init[0] <= m.decay_init[1],
-           "net.decay_init", m.decay_init, "[low, high] with low <= high")
+    _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
+    pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
+    _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)
+           and all(low <= high for low, high in pairs), "net.decay_init", m.decay_init,
+           "[low, high] with low <= high, or one such pair per layer")
     _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
            (m.channels, m.kernels, m.strides), "sequences of the same non-zero length")
     # Event settings: EventConfig checks its own fields (naming them) at construction.
@@ -267,4 +271,5 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 
 def from_dict(values: dict) -> TrainConfig:
-    return _to_dataclass(TrainConfig, values)
+    """A saved config; keys added since it was written take their defaults."""
+    return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))

@@ -227,3 +227,25 @@ def test_decay_recurrence_paths_agree_with_a_mask():
             ref[i, t] = h
     np.testing.assert_allclose(a, ref, atol=1e-5)
     np.testing.assert_allclose(b, ref, atol=1e-5)
+
+
+def test_decay_init_sets_each_layers_memory():
+    """decay_init: one (low, high) for every layer, or one pair per layer."""
+    enc = nets.EDeNN(channels=(4, 4), kernels=(3, 3), strides=(1, 1), features=8, decay_init=(9.0, 99.0, -1.0, 1.0))
+    x = jnp.zeros((1, 2, 8, 8, 2))
+    params = enc.init(jax.random.PRNGKey(0), x, enc.initial_carry(1, 8, 8), jnp.zeros(1, bool))["params"]
+    w0, w1 = np.asarray(params["edec_0"]["decay"]), np.asarray(params["edec_1"]["decay"])
+    assert np.all((w0 >= 9) & (w0 <= 99)) and np.all(np.abs(w1) <= 1)
+    d0 = w0 / (1 + np.abs(w0))
+    assert np.all(d0 >= 0.9) and np.all(d0 < 0.99 + 1e-6)
+    with pytest.raises(ValueError, match="decay_init"):
+        nets.EDeNN(channels=(4, 4), kernels=(3, 3), strides=(1, 1), decay_init=(1.0, 2.0, 3.0)).init(
+            jax.random.PRNGKey(0), x, enc.initial_carry(1, 8, 8), jnp.zeros(1, bool))
+
+
+@pytest.mark.parametrize("kernel,stride", [(8, 4), (4, 2), (3, 1), (5, 2)])
+def test_conv2d_same_padding_matches_lax_conv(kernel, stride):
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 21, 30, 2))
+    w = jax.random.normal(jax.random.PRNGKey(1), (kernel, kernel, 2, 3))
+    want = jax.lax.conv_general_dilated(x, w, (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    np.testing.assert_allclose(conv2d(x, w, stride, "same"), want, atol=1e-4)

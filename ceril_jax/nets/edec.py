@@ -73,9 +73,10 @@ class EDeC(nn.Module):
     partial: bool = False  # partial convolution: mask empty inputs, renormalise by valid taps
     recurrence: str = "associative"
     decay_init: tuple[float, float] = (-1.0, 1.0)  # range of the decay weight w at init
+    padding: str = "valid"
 
     def setup(self):
-        self.conv = Conv(self.features, self.kernel, self.stride)
+        self.conv = Conv(self.features, self.kernel, self.stride, self.padding)
         self.decay_weight = self.param("decay", decay_weight_init(*self.decay_init), (self.features,))
         self.bias = self.param("bias", nn.initializers.zeros, (self.features,))
 
@@ -87,7 +88,7 @@ class EDeC(nn.Module):
         z = self.conv(x)
         if self.partial:
             mask = jnp.any(x != 0, axis=-1, keepdims=True).astype(x.dtype)
-            taps = conv2d(mask, jnp.ones((self.kernel, self.kernel, 1, 1), x.dtype), self.stride)
+            taps = conv2d(mask, jnp.ones((self.kernel, self.kernel, 1, 1), x.dtype), self.stride, self.padding)
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
@@ -102,17 +103,17 @@ class EDeC(nn.Module):
         return y + self.bias, y
 
 
-def stack_shapes(height: int, width: int, channels, kernels, strides):
-    """Output (H, W, C) of every layer of a VALID conv stack."""
+def stack_shapes(height: int, width: int, channels, kernels, strides, padding: str = "valid"):
+    """Output (H, W, C) of every layer of a conv stack."""
     shapes = []
     for c, k, s in zip(channels, kernels, strides):
-        height, width = conv_output_size(height, k, s), conv_output_size(width, k, s)
+        height, width = conv_output_size(height, k, s, padding), conv_output_size(width, k, s, padding)
         shapes.append((height, width, c))
     return shapes
 
 
-def zero_carry(batch: int, height: int, width: int, channels, kernels, strides):
-    return tuple(jnp.zeros((batch,) + s) for s in stack_shapes(height, width, channels, kernels, strides))
+def zero_carry(batch: int, height: int, width: int, channels, kernels, strides, padding: str = "valid"):
+    return tuple(jnp.zeros((batch,) + s) for s in stack_shapes(height, width, channels, kernels, strides, padding))
 
 
 def reset_carry(carry, reset):
@@ -129,7 +130,18 @@ class EDeNN(nn.Module):
     features: int = 512
     partial: bool = False
     recurrence: str = "associative"
-    decay_init: tuple[float, float] = (-1.0, 1.0)
+    # Decay weight init range: (low, high) for every layer, or one pair per layer
+    # (low_0, high_0, low_1, high_1, ...), e.g. a long memory in the first layer only.
+    decay_init: tuple[float, ...] = (-1.0, 1.0)
+    padding: str = "valid"  # "same" keeps a spatial map to the last layer on small frames
+
+    def decay_ranges(self) -> list[tuple[float, float]]:
+        bounds, n = tuple(self.decay_init), len(self.channels)
+        if len(bounds) == 2:
+            return [bounds] * n
+        if len(bounds) != 2 * n:
+            raise ValueError(f"decay_init={bounds!r} is invalid: allowed values are (low, high) or {n} such pairs")
+        return [bounds[2 * i : 2 * i + 2] for i in range(n)]
 
     @nn.compact
     def __call__(self, x, carry, reset, valid=None, all_bins: bool = False):
@@ -141,8 +153,8 @@ class EDeNN(nn.Module):
         """
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
-        for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(self.decay_init), name=f"edec_{i}")(h, carry[i], valid)
+        for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, name=f"edec_{i}")(h, carry[i], valid)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")
@@ -153,4 +165,4 @@ class EDeNN(nn.Module):
         return features, tuple(new_carry)
 
     def initial_carry(self, batch: int, height: int, width: int):
-        return zero_carry(batch, height, width, self.channels, self.kernels, self.strides)
+        return zero_carry(batch, height, width, self.channels, self.kernels, self.strides, self.padding)

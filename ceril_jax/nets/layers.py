@@ -21,11 +21,28 @@ policy_init = nn.initializers.orthogonal(0.01)
 value_init = nn.initializers.orthogonal(1.0)
 
 
-def conv_output_size(size: int, kernel: int, stride: int) -> int:
-    """VALID padding, as NatureCNN (PyTorch's default of no padding)."""
+PADDINGS = ("valid", "same")
+
+
+def conv_output_size(size: int, kernel: int, stride: int, padding: str = "valid") -> int:
+    """VALID padding, as NatureCNN (PyTorch's default of no padding), or SAME (ceil(size /
+    stride), as `lax.conv`'s "SAME": small frames keep a spatial map to the last layer)."""
+    if padding == "same":
+        return -(-size // stride)
+    if padding != "valid":
+        raise ValueError(f"padding={padding!r} is invalid: allowed values are {list(PADDINGS)}")
     if size < kernel:
         raise ValueError(f"input size {size} is smaller than the kernel {kernel}")
     return (size - kernel) // stride + 1
+
+
+def same_padding(x, kernel: int, stride: int):
+    """Zero-pad the spatial axes of x [..., H, W, C] as `lax.conv`'s "SAME" does."""
+    pads = []
+    for size in x.shape[-3:-1]:
+        total = max((conv_output_size(size, kernel, stride, "same") - 1) * stride + kernel - size, 0)
+        pads.append((total // 2, total - total // 2))
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 3) + pads + [(0, 0)])
 
 
 def patches(x, kernel: int, stride: int):
@@ -55,11 +72,13 @@ def space_to_depth(x, kernel_weights, stride: int):
     return x, w.reshape(m, m, stride * stride * cin, cout)
 
 
-def conv2d(x, kernel_weights, stride: int):
-    """VALID convolution of x [..., H, W, Cin] with weights [k, k, Cin, Cout]: a sum of
-    one matmul per kernel tap over shifted (strided) views of x. Measured here, this is
+def conv2d(x, kernel_weights, stride: int, padding: str = "valid"):
+    """Convolution of x [..., H, W, Cin] with weights [k, k, Cin, Cout]: a sum of one
+    matmul per kernel tap over shifted (strided) views of x. Measured here, this is
     1.4-2.7x faster than one matmul over concatenated patches, forward and backward."""
     k = kernel_weights.shape[0]
+    if padding == "same":
+        x = same_padding(x, k, stride)
     if stride > 1 and k % stride == 0:
         x, kernel_weights = space_to_depth(x, kernel_weights, stride)
         k, stride = k // stride, 1
@@ -74,16 +93,17 @@ def conv2d(x, kernel_weights, stride: int):
 
 
 class Conv(nn.Module):
-    """A bias-free VALID convolution through `conv2d` (the callers add their own bias)."""
+    """A bias-free convolution through `conv2d` (the callers add their own bias)."""
 
     features: int
     kernel: int
     stride: int
+    padding: str = "valid"
 
     @nn.compact
     def __call__(self, x):
         w = self.param("kernel", relu_init, (self.kernel, self.kernel, x.shape[-1], self.features))
-        return conv2d(x, w, self.stride)
+        return conv2d(x, w, self.stride, self.padding)
 
 
 def mlp(x, sizes, activation=nn.tanh, name_prefix="dense"):

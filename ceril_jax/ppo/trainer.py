@@ -141,7 +141,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         if cfg.model != "snn":
             options["features"] = m.features
         if cfg.model == "ceril":
-            options["decay_init"] = tuple(m.decay_init)
+            options.update(decay_init=tuple(m.decay_init), padding=m.padding)
     return nets.make_model(
         cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
         state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, **options,
