@@ -1,6 +1,6 @@
 """Evaluate a trained run and film one episode.
 
-    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123]
+    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123] [video_decisions=1000]
 
 Reloads the run's config and checkpoint, runs the greedy policy on `episodes` fresh envs
 (their own seeds), writes `evaluate.json` and `episode.gif`: per sub-step, the grey
@@ -28,13 +28,14 @@ from ceril_jax import config as C
 from ceril_jax.events.show import event_image
 from ceril_jax.train import Checkpoints, atomic_write
 
-DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30}
+DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000}
 
 
-def film_episode(trainer, params, key):
-    """One greedy episode: grey frames, event volumes and actions per decision."""
+def film_episode(trainer, params, key, max_decisions=None):
+    """One greedy episode (its first `max_decisions` decisions at most): grey frames,
+    event volumes and actions per decision."""
     env, model = trainer.env, trainer.model
-    steps = trainer.max_decisions
+    steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
 
     @jax.jit
     def run(key):
@@ -120,7 +121,8 @@ def main(argv: list[str]) -> int:
               "std_return": float(returns.std()), "episodes": int(returns.size), "returns": returns.tolist()}
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if cfg_cli.video:
-        video = make_video(trainer, film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed)))
+        film = film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed), int(cfg_cli.video_decisions))
+        video = make_video(trainer, film)
         iio.imwrite(out / "episode.gif", video, duration=1000 / cfg_cli.fps, loop=0)
         result["video"] = str(out / "episode.gif")
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
