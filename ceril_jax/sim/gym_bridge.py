@@ -236,7 +236,7 @@ class GymBridge(Env):
 
     One sub-step is one host step (for Atari with `frameskip=1`, one emulator frame), so
     `max_steps` counts decisions of N frames and `substep_dt` is one frame's duration.
-    Observations: grey frames [N, H, W] resized (area-averaged) to `resolution`, RGB
+    Observations: grey frames [N, H, W] resized (antialiased linear) to `resolution`, RGB
     frames [N, H, W, 3] with `rgb=True`, or mu with `obs="state"`.
     """
 
