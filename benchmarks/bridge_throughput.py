@@ -25,7 +25,7 @@ import numpy as np
 from ceril_jax import events as ev
 from ceril_jax import sim
 from ceril_jax.sim.gym_bridge import resolve
-from common import machine
+from common import machine, median_seconds
 
 
 def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
@@ -42,13 +42,7 @@ def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
                 if term or trunc:
                     env.reset()
 
-    run()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    return num_envs * frames_per_env / float(np.median(times))
+    return num_envs * frames_per_env / median_seconds(run, repeats=repeats)
 
 
 def time_bridge(env, num_envs, decisions, repeats):

@@ -18,11 +18,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
 import numpy as np
-from omegaconf import OmegaConf
 
-from ceril_jax import config as C
-from ceril_jax.ppo.trainer import make_train
-from ceril_jax.train import Checkpoints
+from ceril_jax.evaluate import load_run
 
 
 def main():
@@ -31,10 +28,7 @@ def main():
     parser.add_argument("--checkpoint", choices=("best", "latest"), default="latest")
     parser.add_argument("--rollouts", type=int, default=3)
     args = parser.parse_args()
-    cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(args.run / "config.yaml")))
-    trainer = make_train(cfg)
-    ckpt = Checkpoints(args.run)
-    runner = ckpt.restore(getattr(ckpt, args.checkpoint), trainer.init(jax.random.PRNGKey(cfg.seed)))
+    trainer, runner = load_run(args.run, args.checkpoint)
     rollout = jax.jit(trainer.rollout)
     agent = trainer.model.module
 

@@ -31,26 +31,36 @@ from ceril_jax.train import Checkpoints, atomic_write
 DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000}
 
 
+def load_run(out: Path, checkpoint: str = "best", **overrides):
+    """A run folder's trainer (its saved config, with `overrides`) and the runner state
+    of its `best` (if any was saved, else `latest`) or `latest` checkpoint."""
+    from ceril_jax.ppo.trainer import make_train
+
+    cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(Path(out) / "config.yaml")))
+    trainer = make_train(dataclasses.replace(cfg, **overrides))
+    ckpt = Checkpoints(Path(out))
+    manager = ckpt.best if checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
+    return trainer, ckpt.restore(manager, trainer.init(jax.random.PRNGKey(cfg.seed)))
+
+
 def film_episode(trainer, params, key, max_decisions=None):
-    """One greedy episode (its first `max_decisions` decisions at most): grey frames,
-    event volumes and actions per decision."""
-    env, model = trainer.env, trainer.model
+    """One greedy episode (its first `max_decisions` decisions at most), stepped as the
+    trainer's evaluation steps it: grey frames, event volumes and actions per decision."""
+    env = trainer.eval_env
     steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
 
     @jax.jit
     def run(key):
-        state = env.reset(key)
+        k_reset, key = jax.random.split(key)
 
-        def body(carry, _):
+        def body(carry, k):
             state, enc, reset = carry
-            out = model.module.apply(params, env.view(state.obs)[None], enc, reset)
-            action = out.policy.mode()[0]
-            nxt = env.env.step(state, action)
-            frames = _frames(env, nxt)
-            return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs, frames, action, nxt.info["frame_valid"], nxt.done)
+            nxt, out, action = trainer.greedy_step(params, state, enc, reset, k)
+            frames = jax.vmap(lambda s: _frames(env, s))(nxt)
+            return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs[0], frames[0], action[0], nxt.info["frame_valid"][0], nxt.done[0])
 
-        init = (state, model.initial_carry(1), jnp.ones(1, bool))
-        return jax.lax.scan(body, init, None, length=steps)[1]
+        init = (jax.vmap(env.reset)(k_reset[None]), trainer.model.initial_carry(1), jnp.ones(1, bool))
+        return jax.lax.scan(body, init, jax.random.split(key, steps))[1]
 
     return jax.device_get(run(key))
 
@@ -108,14 +118,7 @@ def main(argv: list[str]) -> int:
         print("error: checkpoint must be 'best' or 'latest'", file=sys.stderr)
         return 2
     out = Path(cfg_cli.out)
-    cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
-    from ceril_jax.ppo.trainer import make_train
-
-    cfg = dataclasses.replace(cfg, eval_episodes=int(cfg_cli.episodes))
-    trainer = make_train(cfg)
-    ckpt = Checkpoints(out)
-    manager = ckpt.best if cfg_cli.checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
-    runner = ckpt.restore(manager, trainer.init(jax.random.PRNGKey(cfg.seed)))
+    trainer, runner = load_run(out, cfg_cli.checkpoint, eval_episodes=int(cfg_cli.episodes))
     returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
     result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "mean_return": float(returns.mean()),
               "std_return": float(returns.std()), "episodes": int(returns.size), "returns": returns.tolist()}

@@ -74,7 +74,7 @@ class EventEnv(Wrapper):
     def step(self, state: State, action: jax.Array, num_substeps=None) -> State:
         ps: EventPipelineState = state.pipeline_state
         inner_state = state.replace(pipeline_state=ps.env)
-        inner = self.env.step(inner_state, action) if num_substeps is None else self.env.step(inner_state, action, num_substeps=num_substeps)
+        inner = self.env.step(inner_state, action, num_substeps=num_substeps)
         frames = jnp.concatenate([ps.frame[None], inner.obs])
         times = self._times(jnp.concatenate([ps.substep[None], inner.info["frame_substep"]]))
         sim, crossed = esim.scan_crossings(ps.sim, frames, times, self.config)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from ceril_jax.nets.edec import reset_carry, zero_carry
-from ceril_jax.nets.layers import Conv, relu_init
+from ceril_jax.nets.layers import Conv, relu_init, time_major_mask
 
 
 class NatureCNN(nn.Module):
@@ -54,7 +54,7 @@ def lif(current, v0, leak: float, threshold: float, valid=None):
     """
     if valid is None:
         valid = jnp.ones(current.shape[:2], bool)
-    mask = jnp.moveaxis(valid, 1, 0).reshape(valid.shape[1], valid.shape[0], *([1] * (current.ndim - 2)))
+    mask = time_major_mask(valid, current.ndim)
 
     def body(v_prev, x):
         i_t, m_t = x

@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init
+from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init, time_major_mask
 
 RECURRENCES = ("associative", "scan")
 
@@ -34,7 +34,7 @@ def decay_recurrence(z, h0, d, method: str = "associative", valid=None):
     if valid is None:
         a = jnp.broadcast_to(d, z.shape)
     else:
-        v = jnp.moveaxis(valid, 1, 0).reshape(valid.shape[1], valid.shape[0], *([1] * (z.ndim - 2)))
+        v = time_major_mask(valid, z.ndim)
         a = jnp.where(v, d, 1.0)
         z = jnp.where(v, z, 0.0)
     if method == "scan":

@@ -106,6 +106,11 @@ class Conv(nn.Module):
         return conv2d(x, w, self.stride, self.padding)
 
 
+def time_major_mask(valid, ndim: int):
+    """valid [B, T] -> [T, B, 1, ...] with `ndim` axes, to mask time-major arrays."""
+    return jnp.moveaxis(valid, 1, 0).reshape(valid.shape[1], valid.shape[0], *([1] * (ndim - 2)))
+
+
 def mlp(x, sizes, activation=nn.tanh, name_prefix="dense"):
     """Hidden Dense layers with `activation` (the PPO heads' tanh MLPs)."""
     for i, size in enumerate(sizes):

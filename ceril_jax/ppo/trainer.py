@@ -123,10 +123,12 @@ class Trainer(NamedTuple):
     config: TrainConfig
     model: nets.ModelSpec
     env: TrainEnv
+    eval_env: TrainEnv  # the same object for pure-JAX envs; own host envs when bridged
     max_decisions: int  # decisions that cover the longest episode
     init: Any  # key -> Runner
     rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
     train_chunk: Any  # Runner -> (Runner, metrics)
+    greedy_step: Any  # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
     evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
 
 
@@ -371,6 +373,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
     eval_env = TrainEnv(cfg, model.input) if getattr(env.base, "host_backed", False) else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
 
+    def greedy_step(params, state, carry, reset, key):
+        """One greedy decision of a batch of evaluation envs (no auto-reset), at the
+        configured decision intervals: (next state, agent output, action)."""
+        out, action = act(params, jax.vmap(eval_env.view)(state.obs), carry, reset, key, greedy=True, valid=state.info["frame_valid"])
+        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, key))
+        return state, out, action
+
     @jax.jit
     def evaluate(params, key):
         """Greedy policy on `eval_episodes` fresh envs with their own seeds, until every
@@ -382,10 +391,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
             return jnp.any(c.alive > 0) & (c.decisions < max_decisions)
 
         def body(c: EvalCarry):
-            k_interval, key = jax.random.split(c.key)
-            state = c.state
-            out, action = act(params, jax.vmap(eval_env.view)(state.obs), c.carry, c.reset, key, greedy=True, valid=state.info["frame_valid"])
-            state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, k_interval))
+            k_step, key = jax.random.split(c.key)
+            state, out, _ = greedy_step(params, c.state, c.carry, c.reset, k_step)
             return EvalCarry(
                 state=state, carry=out.carry, reset=jnp.zeros(n, bool), episode_return=c.episode_return + c.alive * state.reward,
                 alive=c.alive * (1.0 - state.done), decisions=c.decisions + 1, key=key,
@@ -397,7 +404,10 @@ def make_train(cfg: TrainConfig) -> Trainer:
         )
         return jax.lax.while_loop(running, body, init).episode_return
 
-    return Trainer(config=cfg, model=model, env=env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout, train_chunk=train_chunk, evaluate=evaluate)
+    return Trainer(
+        config=cfg, model=model, env=env, eval_env=eval_env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout,
+        train_chunk=train_chunk, greedy_step=greedy_step, evaluate=evaluate,
+    )
 
 
 def split_params(params):

@@ -224,17 +224,24 @@ class SubsteppedEnv(Env, abc.ABC):
         return jax.vmap(lambda q: self.render(q, params))(qs)
 
     def _info(self, ps: PhysicsState, qs, rewards, valid, counts, truncated) -> dict:
-        return {
-            "time": ps.substep.astype(jnp.float32) * self.substep_dt,
-            "substep": ps.substep,
-            "terminated": ps.terminated,
-            "truncated": truncated,
-            "physics": self.physics_vector(ps.q),
-            # Per frame: its timestamp, whether it was integrated (false once the episode
-            # ended mid-step: the frame repeats the last one), reward and physics state.
-            "frame_time": counts.astype(jnp.float32) * self.substep_dt,
-            "frame_substep": counts,
-            "frame_valid": valid,
-            "substep_reward": rewards.astype(jnp.float32),
-            "frame_physics": jax.vmap(self.physics_vector)(qs),
-        }
+        frame_physics = jax.vmap(self.physics_vector)(qs)
+        return step_info(ps, truncated, self.physics_vector(ps.q), counts, valid, rewards, frame_physics, self.substep_dt)
+
+
+def step_info(ps, truncated, physics, counts, valid, rewards, frame_physics, substep_dt: float) -> dict:
+    """The `info` of every sub-stepped env, pure-JAX or host-bridged. `ps` carries the
+    episode clock `substep` and `terminated`; `counts` [N] is each frame's clock."""
+    return {
+        "time": ps.substep.astype(jnp.float32) * substep_dt,
+        "substep": ps.substep,
+        "terminated": ps.terminated,
+        "truncated": truncated,
+        "physics": physics,
+        # Per frame: its timestamp, whether it was integrated (false once the episode
+        # ended mid-step: the frame repeats the last one), reward and physics state.
+        "frame_time": counts.astype(jnp.float32) * substep_dt,
+        "frame_substep": counts,
+        "frame_valid": valid,
+        "substep_reward": rewards.astype(jnp.float32),
+        "frame_physics": frame_physics,
+    }

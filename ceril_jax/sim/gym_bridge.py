@@ -23,6 +23,8 @@ takes, so XLA runs them in order; their results are consumed, so none is dropped
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 import gymnasium as gym
@@ -32,6 +34,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from ceril_jax.sim import render as R
+from ceril_jax.sim.base import step_info
 
 try:  # Atari ids ("ALE/...") are registered by ale-py
     import ale_py
@@ -76,9 +79,21 @@ def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
 
 def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> dict:
     """Make the env once on the host and read what the JAX side needs (checks the id and
-    its rendering, in plain Python, before anything is compiled)."""
+    its rendering, in plain Python, before anything is compiled). Cached: validating a
+    config and building its train and evaluation envs make the same env once."""
+    items = tuple(sorted((gym_kwargs or {}).items()))
+    index = tuple(int(i) for i in physics_index)
+    try:
+        hash(items)
+    except TypeError:  # unhashable option values: not cached
+        return _probe.__wrapped__(name, items, index)
+    return _probe(name, items, index)
+
+
+@functools.lru_cache(maxsize=None)
+def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
     env_id, kwargs, resolution = resolve(name)
-    kwargs = {**kwargs, **(gym_kwargs or {})}
+    kwargs = {**kwargs, **dict(gym_items)}
     try:
         env = gym.make(env_id, render_mode="rgb_array", **kwargs)
     except gym.error.Error as e:
@@ -266,8 +281,6 @@ class GymBridge(Env):
         self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = info["discrete"], info["num_actions"]
         self.max_steps = -(-info["max_episode_steps"] // substeps)
-        self.dt = info["frame_dt"] * substeps
-        self.params = None
 
     # ------------------------------------------------------------------ shapes
     @property
@@ -378,7 +391,7 @@ class GymBridge(Env):
         frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
         ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token)
         info = self._info(
-            ps, frames, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), jnp.bool_(False),
+            ps, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), jnp.bool_(False),
             jnp.broadcast_to(physics, (n,) + physics.shape), physics, rgb, physics,
         )
         return State(pipeline_state=ps, obs=self._observe(frames, physics), reward=jnp.float32(0.0), done=jnp.float32(0.0), metrics={}, info=info)
@@ -397,24 +410,15 @@ class GymBridge(Env):
             obs=self._observe(rgb, physics[-1]),
             reward=jnp.sum(rewards),
             done=(terminated | truncated).astype(jnp.float32),
-            info={**state.info, **self._info(ps, rgb, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics)},
+            info={**state.info, **self._info(ps, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics)},
         )
 
     def _observe(self, rgb, physics):
         return physics if self.obs_kind == "state" else self.process(rgb)
 
-    def _info(self, ps, rgb, rewards, valid, clock, truncated, frame_physics, physics, next_rgb, next_physics) -> dict:
+    def _info(self, ps, rewards, valid, clock, truncated, frame_physics, physics, next_rgb, next_physics) -> dict:
         return {
-            "time": ps.substep.astype(jnp.float32) * self.substep_dt,
-            "substep": ps.substep,
-            "terminated": ps.terminated,
-            "truncated": truncated,
-            "physics": physics,
-            "frame_time": clock.astype(jnp.float32) * self.substep_dt,
-            "frame_substep": clock,
-            "frame_valid": valid,
-            "substep_reward": rewards.astype(jnp.float32),
-            "frame_physics": frame_physics,
+            **step_info(ps, truncated, physics, clock, valid, rewards, frame_physics, self.substep_dt),
             # The next episode's first frame and mu where this step ended one (else this
             # step's last): `restart` starts from them.
             "next_rgb": next_rgb,
