@@ -76,6 +76,10 @@ class PPOConfig:
     epochs: int = 20
     proj_epochs: int = 1  # encoder epochs on the projection loss (detached encoder only)
     warmup_updates: int = 0  # first updates train only the encoder (detached), on the initial policy's rollouts
+    # ceril, detached: the projection loss on sequences of this many consecutive decisions,
+    # its gradient through the EDeC recurrence across them (1: one decision, the carry a
+    # constant, as the authors trained it)
+    proj_sequence: int = 1
     minibatch_size: int = 256
     clip: float = 0.2
     ent_coef: float = 0.0
@@ -218,6 +222,8 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
         _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
     _check(p.warmup_updates >= 0, "ppo.warmup_updates", p.warmup_updates, "integers >= 0")
+    _check(p.proj_sequence >= 1 and p.num_steps % p.proj_sequence == 0 and p.minibatch_size % p.proj_sequence == 0,
+           "ppo.proj_sequence", p.proj_sequence, f"integers >= 1 dividing ppo.num_steps = {p.num_steps} and ppo.minibatch_size = {p.minibatch_size}")
     _check((p.num_envs * p.num_steps) % p.minibatch_size == 0, "ppo.minibatch_size", p.minibatch_size,
            f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}")
     for name in ("lr", "clip", "max_grad_norm"):
@@ -247,6 +253,8 @@ def validate(cfg: TrainConfig) -> None:
     detached = m.detach_encoder if m.detach_encoder is not None else cfg.model == "ceril"
     _check(p.warmup_updates == 0 or (detached and cfg.model != "state"), "ppo.warmup_updates", p.warmup_updates,
            "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)")
+    _check(p.proj_sequence == 1 or (detached and cfg.model == "ceril"), "ppo.proj_sequence", p.proj_sequence,
+           "1 unless model=ceril with a detached encoder")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
     pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
     _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)

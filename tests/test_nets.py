@@ -211,17 +211,22 @@ def test_invalid_bins_are_skipped(name):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
-def test_decay_recurrence_paths_agree_with_a_mask():
+def test_decay_recurrence_paths_agree_with_masks():
+    """Invalid bins hold the state; a start bin cuts the history (also the carry h0)."""
     z = jax.random.normal(jax.random.PRNGKey(0), (3, 7, 4))
     h0 = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
     d = jnp.array([0.5, -0.3, 0.9, 0.0])
     valid = jax.random.bernoulli(jax.random.PRNGKey(2), 0.6, (3, 7))
-    a = nets.decay_recurrence(z, h0, d, "associative", valid)
-    b = nets.decay_recurrence(z, h0, d, "scan", valid)
+    starts = jnp.zeros((3, 7), bool).at[0, 4].set(True).at[1, 0].set(True).at[2, 2].set(True)
+    valid = valid | starts  # an episode starts at a bin that holds time
+    a = nets.decay_recurrence(z, h0, d, "associative", valid, starts)
+    b = nets.decay_recurrence(z, h0, d, "scan", valid, starts)
     ref = np.zeros((3, 7, 4))
     for i in range(3):
         h = np.asarray(h0[i])
         for t in range(7):
+            if starts[i, t]:
+                h = np.zeros(4)
             if valid[i, t]:
                 h = np.asarray(z[i, t]) + np.asarray(d) * h
             ref[i, t] = h
@@ -249,3 +254,23 @@ def test_conv2d_same_padding_matches_lax_conv(kernel, stride):
     w = jax.random.normal(jax.random.PRNGKey(1), (kernel, kernel, 2, 3))
     want = jax.lax.conv_general_dilated(x, w, (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     np.testing.assert_allclose(conv2d(x, w, stride, "same"), want, atol=1e-4)
+
+
+def test_sequence_projection_equals_streaming_decisions():
+    """`every=N` over a sequence of K decisions (an episode starting inside it) gives the
+    projections that K calls of one decision each give, carrying the state between them."""
+    n, k = 3, 4
+    spec = nets.make_model("ceril", obs_shape=(n, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    params = spec.init(jax.random.PRNGKey(0), 2)
+    x = jax.random.poisson(jax.random.PRNGKey(1), 0.5, (2, k, n, 36, 36, 2)).astype(jnp.float32)
+    valid = jnp.ones((2, k, n), bool).at[1, 1, 2].set(False)
+    resets = jnp.zeros((2, k), bool).at[0, 2].set(True)
+    carry = jax.tree.map(lambda c: c + 0.3, spec.initial_carry(2))
+    stream, c = [], carry
+    for j in range(k):
+        out = spec.module.apply(params, x[:, j], c, resets[:, j], valid[:, j])
+        stream.append(out.projection)
+        c = out.carry
+    starts = jnp.zeros((2, k, n), bool).at[:, :, 0].set(resets).reshape(2, k * n)
+    seq = spec.module.apply(params, x.reshape(2, k * n, 36, 36, 2), carry, jnp.zeros(2, bool), valid.reshape(2, k * n), starts, n)
+    np.testing.assert_allclose(seq.projection, jnp.stack(stream, 1), atol=1e-4)

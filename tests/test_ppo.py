@@ -144,3 +144,22 @@ def test_warmup_trains_only_the_encoder_first():
     assert same(h0, h1) and same(runner.opt_state[0], first.opt_state[0])
     assert not same(b0, b1)
     assert not same(h1, h2)
+
+
+def test_sequence_projection_loss_matches_single_decisions():
+    """At the rollout's own parameters, the projection loss on sequences of K decisions
+    (the carry recomputed through them, episodes starting inside) equals the loss on the
+    decisions one by one from their stored carries: the sequences keep each decision's
+    observation, carry, reset and target together."""
+    from ceril_jax.ppo.trainer import make_train
+
+    steps = {"model": "ceril", "ppo.num_steps": 60, "ppo.minibatch_size": 40}
+    single = make_train(tiny(**steps))
+    runner = single.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(single.rollout)(runner)
+    assert np.asarray(traj.reset)[1:][np.arange(1, 60) % 4 != 0].any()  # an episode starts inside a sequence
+    want = single.projection_loss(runner.params, traj)
+    got = make_train(tiny(**steps, **{"ppo.proj_sequence": 4})).projection_loss(runner.params, traj)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    shifted = traj._replace(physics=jnp.roll(traj.physics, 1, axis=0))
+    assert abs(float(single.projection_loss(runner.params, shifted)) - float(want)) > 1e-3

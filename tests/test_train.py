@@ -33,10 +33,12 @@ TINY = [
         ("events.threshold_pos=0", "threshold_pos"),
         ("sim.substeps=0", "sim.substeps"),
         ("ppo.minibatch_size=7", "ppo.minibatch_size"),
+        ("ppo.proj_sequence=3", "ppo.proj_sequence"),  # does not divide the preset's 32 steps
+        ("model=state ppo.proj_sequence=2", "ppo.proj_sequence"),  # no encoder to train on sequences
     ],
 )
 def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):
-    assert main([f"out={tmp_path / 'run'}", arg]) == 2
+    assert main([f"out={tmp_path / 'run'}", *arg.split()]) == 2
     err = capsys.readouterr().err
     assert needle in err and "allowed" in err.lower()
     assert not (tmp_path / "run").exists()  # stopped before writing anything

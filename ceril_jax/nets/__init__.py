@@ -51,15 +51,22 @@ class Agent(nn.Module):
     detach_encoder: bool
 
     @nn.compact
-    def __call__(self, obs, carry=(), reset=None, valid=None):
+    def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0):
+        """One decision per batch entry; or, with `every` = N (EDeNN only), sequences of
+        decisions of N bins each, `starts` marking episode starts: then only the
+        projection at the end of each decision [B, K, state_size] is computed, with
+        gradients through the recurrence across the sequence's decisions."""
         if self.encoder is None:
             features = obs
         elif self.recurrent:
             reset = jnp.zeros(obs.shape[0], bool) if reset is None else reset
-            features, carry = self.encoder(obs, carry, reset, valid)
+            sequence = dict(starts=starts, every=every) if every else {}
+            features, carry = self.encoder(obs, carry, reset, valid, **sequence)
         else:
             features = self.encoder(obs)
         projection = Projection(self.state_size, name="projection")(features)
+        if every:
+            return AgentOutput(policy=None, value=None, projection=projection, features=features, carry=carry)
         # The paper trains the encoder by the projection loss alone: policy and value
         # read features that carry no gradient back into it.
         head_input = jax.lax.stop_gradient(features) if self.detach_encoder else features

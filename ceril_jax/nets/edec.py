@@ -24,19 +24,21 @@ from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init, tim
 RECURRENCES = ("associative", "scan")
 
 
-def decay_recurrence(z, h0, d, method: str = "associative", valid=None):
+def decay_recurrence(z, h0, d, method: str = "associative", valid=None, starts=None):
     """y_t = z_t + d * y_(t-1) over axis 1 of z [B, T, ...], with y_(-1) = h0 [B, ...].
 
     `valid` [B, T] marks the bins that hold time: an invalid bin (after an irregular
-    decision interval ended) leaves y unchanged instead of decaying it.
+    decision interval ended) leaves y unchanged instead of decaying it. `starts` [B, T]
+    marks bins where an episode starts inside the sequence: the history before is cut.
     """
     z = jnp.moveaxis(z, 1, 0)
-    if valid is None:
-        a = jnp.broadcast_to(d, z.shape)
-    else:
+    a = jnp.broadcast_to(d, z.shape)
+    if valid is not None:
         v = time_major_mask(valid, z.ndim)
-        a = jnp.where(v, d, 1.0)
+        a = jnp.where(v, a, 1.0)
         z = jnp.where(v, z, 0.0)
+    if starts is not None:
+        a = jnp.where(time_major_mask(starts, z.ndim), 0.0, a)
     if method == "scan":
         def body(h, x):
             z_t, a_t = x
@@ -92,9 +94,9 @@ class EDeC(nn.Module):
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
-    def __call__(self, x, carry, valid=None):
+    def __call__(self, x, carry, valid=None, starts=None):
         """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
-        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid)
+        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid, starts)
         return y + self.bias, y[:, -1]
 
     def step(self, x_t, carry):
@@ -144,25 +146,26 @@ class EDeNN(nn.Module):
         return [bounds[2 * i : 2 * i + 2] for i in range(n)]
 
     @nn.compact
-    def __call__(self, x, carry, reset, valid=None, all_bins: bool = False):
+    def __call__(self, x, carry, reset, valid=None, starts=None, every: int = 0):
         """x [B, T, H, W, C]; carry: one array per layer; reset [B] bool; valid [B, T]
-        (optional) the bins inside the decision interval.
+        (optional) the bins inside the decision interval; starts [B, T] (optional) bins
+        where an episode starts, for a sequence of several decisions.
 
-        Returns (features [B, F] at the last bin, new carry), and with `all_bins` the
-        features of every bin [B, T, F] as a third element.
+        Returns (features [B, F] at the last bin, new carry); with `every` = N > 0,
+        the features at the end of every N bins [B, T / N, F] (one per decision of a
+        sequence) in place of the last bin's.
         """
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, name=f"edec_{i}")(h, carry[i], valid)
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, name=f"edec_{i}")(h, carry[i], valid, starts)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")
-        b, t = h.shape[:2]
-        features = nn.relu(dense(h[:, -1].reshape(b, -1)))
-        if all_bins:
-            return features, tuple(new_carry), nn.relu(dense(h.reshape(b, t, -1)))
-        return features, tuple(new_carry)
+        b = h.shape[0]
+        last = h[:, every - 1 :: every] if every else h[:, -1:]
+        features = nn.relu(dense(last.reshape(b, last.shape[1], -1)))
+        return (features if every else features[:, 0]), tuple(new_carry)
 
     def initial_carry(self, batch: int, height: int, width: int):
         return zero_carry(batch, height, width, self.channels, self.kernels, self.strides, self.padding)

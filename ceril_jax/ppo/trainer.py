@@ -109,6 +109,17 @@ class Transition(NamedTuple):
     features: jax.Array  # the encoder's features in the rollout (cached for the heads)
 
 
+class ProjectionBatch(NamedTuple):
+    """What the encoder's projection loss reads: decisions [B], or sequences [B, K] of
+    consecutive decisions with the carry before the first."""
+
+    obs: jax.Array
+    valid: jax.Array
+    reset: jax.Array
+    physics: jax.Array
+    carry: Any
+
+
 class EvalCarry(NamedTuple):
     state: Any  # batched env State
     carry: Any  # encoder carry
@@ -129,6 +140,7 @@ class Trainer(NamedTuple):
     rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
     train_chunk: Any  # Runner -> (Runner, metrics)
     greedy_step: Any  # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
+    projection_loss: Any  # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
     evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
 
 
@@ -253,42 +265,67 @@ def make_train(cfg: TrainConfig) -> Trainer:
         approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
         return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
 
-    def projection_error(projection, mb: Transition):
+    def projection_error(projection, physics):
         # Target: mu at the same time as the observation, per environment. Optionally
         # each component in units of its spread in the minibatch, so that a small-range
         # component (CartPole's angle, +-0.21 rad) weighs as much as a large one.
-        err = jnp.abs(projection - mb.physics)
+        err = jnp.abs(projection - physics)
         if p.proj_normalize:
-            err = err / (jax.lax.stop_gradient(jnp.std(mb.physics, axis=0)) + 1e-3)
+            spread = jnp.std(physics.reshape(-1, physics.shape[-1]), axis=0)
+            err = err / (jax.lax.stop_gradient(spread) + 1e-3)
         return jnp.mean(err)
 
     def joint_loss(params, mb, advantages, returns):
         out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
         loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns)
-        proj = projection_error(out.projection, mb)
+        proj = projection_error(out.projection, mb.physics)
         return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
 
     def heads_loss(heads, mb, advantages, returns):
         policy, value = agent.apply({"params": {"heads": heads}}, mb.features, method=agent.heads_only)
         return ppo_terms(policy, value, mb, advantages, returns)
 
+    K = p.proj_sequence
+
     def body_loss(body, heads, mb):
-        out = agent.apply(join_params(jax.lax.stop_gradient(heads), body), mb.obs, mb.carry, mb.reset, mb.valid)
-        proj = projection_error(out.projection, mb)
+        params = join_params(jax.lax.stop_gradient(heads), body)
+        if K == 1:
+            projection = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid).projection
+        else:
+            # mb: sequences [S, K, ...] of consecutive decisions from the carry before the
+            # first; the bins of all K run as one sequence, episode starts cut inside it.
+            S = mb.reset.shape[0]
+            starts = jnp.zeros(mb.valid.shape, bool).at[:, :, 0].set(mb.reset)
+            bins = lambda x: x.reshape((S, K * N) + x.shape[3:])
+            projection = agent.apply(params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N).projection
+        proj = projection_error(projection, mb.physics)
         return p.proj_coef * proj, dict(projection_loss=proj)
+
+    def decision_sequences(traj: Transition) -> ProjectionBatch:
+        """[T, E] decisions -> [T / K * E] sequences of K consecutive decisions of one env
+        (with K = 1: the decisions, flat), with the carry before each sequence."""
+        def split(x):
+            x = jnp.swapaxes(x.reshape((T // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
+            x = x.reshape((T // K * E, K) + x.shape[3:])
+            return x[:, 0] if K == 1 else x
+
+        carry = jax.tree.map(lambda c: split(c)[:, 0] if K > 1 else split(c), traj.carry)
+        return ProjectionBatch(obs=split(traj.obs), valid=split(traj.valid), reset=split(traj.reset), physics=split(traj.physics), carry=carry)
 
     def apply_grads(grads, state, tree):
         updates, state = optimizer.update(grads, state, tree)
         return optax.apply_updates(tree, updates), state
 
     def epochs(n_epochs, step_fn, carry, flat, key):
-        """`n_epochs` passes over shuffled minibatches of `flat`, through `step_fn`."""
+        """`n_epochs` passes over `num_minibatches` shuffled minibatches of `flat` (items
+        along the leading axis), through `step_fn`."""
+        items = jax.tree.leaves(flat)[0].shape[0]
 
         def epoch(state, _):
             carry, key = state
             key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, batch)
-            shuffled = jax.tree.map(lambda x: x[perm].reshape((num_minibatches, p.minibatch_size) + x.shape[1:]), flat)
+            perm = jax.random.permutation(k_perm, items)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape((num_minibatches, items // num_minibatches) + x.shape[1:]), flat)
             carry, metrics = jax.lax.scan(step_fn, carry, shuffled)
             return (carry, key), metrics
 
@@ -325,7 +362,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
             def body_step(carry, mb):
                 body, state = carry
-                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb[0])
+                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb)
                 return apply_grads(grads, state, body), metrics
 
             trained, metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
@@ -333,7 +370,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             # heads do not chase features that are still forming.
             warm = runner.update < p.warmup_updates
             heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
-            (body, body_state), body_metrics = epochs(p.proj_epochs, body_step, (body, body_state), flat, k_body)
+            (body, body_state), body_metrics = epochs(p.proj_epochs, body_step, (body, body_state), decision_sequences(traj), k_body)
             metrics.update(body_metrics)
         else:
             def joint_step(carry, mb):
@@ -404,9 +441,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         )
         return jax.lax.while_loop(running, body, init).episode_return
 
+    def projection_loss(params, traj: Transition):
+        heads, body = split_params(params)
+        return body_loss(body, heads, decision_sequences(traj))[1]["projection_loss"]
+
     return Trainer(
         config=cfg, model=model, env=env, eval_env=eval_env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout,
-        train_chunk=train_chunk, greedy_step=greedy_step, evaluate=evaluate,
+        train_chunk=train_chunk, greedy_step=greedy_step, projection_loss=projection_loss, evaluate=evaluate,
     )
 
 
