@@ -62,6 +62,7 @@ class ModelConfig:
     hidden: tuple[int, ...] = (64, 64)
     decay_init: tuple[float, ...] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
     padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
+    integrate: float = 0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
 
 
@@ -70,6 +71,7 @@ class PPOConfig:
     num_envs: int = 8
     num_steps: int = 32
     lr: float = 1e-3
+    encoder_lr: Optional[float] = None  # the encoder and projection head's learning rate (None: lr)
     anneal_lr: bool = False
     gamma: float = 0.98
     gae_lambda: float = 0.8
@@ -226,7 +228,7 @@ def validate(cfg: TrainConfig) -> None:
            "ppo.proj_sequence", p.proj_sequence, f"integers >= 1 dividing ppo.num_steps = {p.num_steps} and ppo.minibatch_size = {p.minibatch_size}")
     _check((p.num_envs * p.num_steps) % p.minibatch_size == 0, "ppo.minibatch_size", p.minibatch_size,
            f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}")
-    for name in ("lr", "clip", "max_grad_norm"):
+    for name in ("lr", "clip", "max_grad_norm") + (("encoder_lr",) if p.encoder_lr is not None else ()):
         v = getattr(p, name)
         _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
     for name in ("gamma", "gae_lambda"):
@@ -255,6 +257,7 @@ def validate(cfg: TrainConfig) -> None:
            "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)")
     _check(p.proj_sequence == 1 or (detached and cfg.model == "ceril"), "ppo.proj_sequence", p.proj_sequence,
            "1 unless model=ceril with a detached encoder")
+    _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
     pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
     _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)

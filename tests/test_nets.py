@@ -274,3 +274,28 @@ def test_sequence_projection_equals_streaming_decisions():
     starts = jnp.zeros((2, k, n), bool).at[:, :, 0].set(resets).reshape(2, k * n)
     seq = spec.module.apply(params, x.reshape(2, k * n, 36, 36, 2), carry, jnp.zeros(2, bool), valid.reshape(2, k * n), starts, n)
     np.testing.assert_allclose(seq.projection, jnp.stack(stream, 1), atol=1e-4)
+
+
+def test_integral_channel_is_a_leaky_sum_of_signed_events():
+    """net.integrate: the encoder reads a third channel, sum over bins of decay^age *
+    (positive - negative) from the carried integral, reset at episode start; checked by
+    feeding a NumPy loop's integral as an explicit third channel to the same weights."""
+    lam, n = 0.9, 4
+    x = jax.random.poisson(jax.random.PRNGKey(1), 0.7, (3, n, 20, 20, 2)).astype(jnp.float32)
+    opts = dict(channels=(4, 8), kernels=(3, 3), strides=(2, 1), features=8)
+    enc = nets.EDeNN(integrate=lam, **opts)
+    carry = jax.tree.map(lambda c: c + 0.5, enc.initial_carry(3, 20, 20))
+    reset = jnp.array([False, True, False])
+    params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
+    features, new_carry = enc.apply(params, x, carry, reset)
+    signed, h = np.asarray(x[..., 0] - x[..., 1]), np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
+    integral = np.zeros((3, n, 20, 20))
+    for t in range(n):
+        h = lam * h + signed[:, t]
+        integral[:, t] = h
+    plain = nets.EDeNN(**opts)
+    want, want_carry = plain.apply(params, jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1), carry[1:], reset)
+    np.testing.assert_allclose(features, want, atol=1e-4)
+    np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-4)
+    for a, b in zip(new_carry[1:], want_carry):
+        np.testing.assert_allclose(a, b, atol=1e-4)

@@ -26,7 +26,7 @@ from ceril_jax.nets.heads import ActorCritic, Projection
 MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_frame", "snn": "volume", "state": "state"}
 # Encoder options a user may set per model (the rest of the agent: heads, detach).
 ENCODER_OPTIONS = {
-    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding"),
+    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding", "integrate"),
     "naturecnn": ("channels", "kernels", "strides", "features"),
     "naturecnn_e": ("channels", "kernels", "strides", "features"),
     "snn": ("channels", "kernels", "strides", "leak", "threshold"),

@@ -136,6 +136,11 @@ class EDeNN(nn.Module):
     # (low_0, high_0, low_1, high_1, ...), e.g. a long memory in the first layer only.
     decay_init: tuple[float, ...] = (-1.0, 1.0)
     padding: str = "valid"  # "same" keeps a spatial map to the last layer on small frames
+    # > 0: an extra input channel, a fixed leaky integral of the signed events with this
+    # decay per bin (a log-intensity change image in units of C, Scheerlinck et al.'s
+    # direct integration). It holds where static edges are, which the learned decays,
+    # trained through one decision at a time, do not keep.
+    integrate: float = 0.0
 
     def decay_ranges(self) -> list[tuple[float, float]]:
         bounds, n = tuple(self.decay_init), len(self.channels)
@@ -157,6 +162,11 @@ class EDeNN(nn.Module):
         """
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
+        if self.integrate:
+            integral = decay_recurrence(x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts)
+            h = jnp.concatenate([x, integral], axis=-1)
+            new_carry.append(integral[:, -1])
+            carry = carry[1:]
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
             y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, name=f"edec_{i}")(h, carry[i], valid, starts)
             h = nn.relu(y)
@@ -168,4 +178,5 @@ class EDeNN(nn.Module):
         return (features if every else features[:, 0]), tuple(new_carry)
 
     def initial_carry(self, batch: int, height: int, width: int):
-        return zero_carry(batch, height, width, self.channels, self.kernels, self.strides, self.padding)
+        layers = zero_carry(batch, height, width, self.channels, self.kernels, self.strides, self.padding)
+        return ((jnp.zeros((batch, height, width, 1)),) if self.integrate else ()) + layers

@@ -155,7 +155,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         if cfg.model != "snn":
             options["features"] = m.features
         if cfg.model == "ceril":
-            options.update(decay_init=tuple(m.decay_init), padding=m.padding)
+            options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
     return nets.make_model(
         cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
         state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, **options,
@@ -172,15 +172,18 @@ def make_train(cfg: TrainConfig) -> Trainer:
     num_minibatches = batch // p.minibatch_size
     num_updates = max(1, cfg.total_steps // (E * T))  # as if each decision held one env step
 
-    schedule = (
-        optax.linear_schedule(p.lr, 0.0, num_updates * p.epochs * num_minibatches) if p.anneal_lr else p.lr
-    )
-    # Two parameter groups with their own optimiser states: the heads (actor, critic)
-    # and the body (encoder, projection). With a detached encoder they learn from
-    # different losses, and a shared Adam would keep moving the body on the heads'
-    # zero gradients through its momentum.
-    optimizer = optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(schedule, eps=1e-5))
     split_mode = model.module.detach_encoder and model.module.encoder is not None
+
+    def adam(lr, epochs_per_update):
+        rate = optax.linear_schedule(lr, 0.0, num_updates * epochs_per_update * num_minibatches) if p.anneal_lr else lr
+        return optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(rate, eps=1e-5))
+
+    # Two parameter groups with their own optimisers: the heads (actor, critic) and the
+    # body (encoder, projection). With a detached encoder they learn from different
+    # losses, and a shared Adam would keep moving the body on the heads' zero gradients
+    # through its momentum.
+    heads_opt = adam(p.lr, p.epochs)
+    body_opt = adam(p.lr if p.encoder_lr is None else p.encoder_lr, p.proj_epochs if split_mode else p.epochs)
     vstep = jax.vmap(env.step)
     vview = jax.vmap(env.view)
 
@@ -190,7 +193,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         heads, body = split_params(params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
-            params=params, opt_state=(optimizer.init(heads), optimizer.init(body)), env_state=env_state,
+            params=params, opt_state=(heads_opt.init(heads), body_opt.init(body)), env_state=env_state,
             carry=model.initial_carry(E), reset=jnp.ones(E, bool),
             stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0),
         )
@@ -312,7 +315,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         carry = jax.tree.map(lambda c: split(c)[:, 0] if K > 1 else split(c), traj.carry)
         return ProjectionBatch(obs=split(traj.obs), valid=split(traj.valid), reset=split(traj.reset), physics=split(traj.physics), carry=carry)
 
-    def apply_grads(grads, state, tree):
+    def apply_grads(grads, state, tree, optimizer):
         updates, state = optimizer.update(grads, state, tree)
         return optax.apply_updates(tree, updates), state
 
@@ -358,12 +361,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 heads, state = carry
                 tr, adv, ret = mb
                 grads, metrics = jax.grad(heads_loss, has_aux=True)(heads, tr, adv, ret)
-                return apply_grads(grads, state, heads), metrics
+                return apply_grads(grads, state, heads, heads_opt), metrics
 
             def body_step(carry, mb):
                 body, state = carry
                 grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb)
-                return apply_grads(grads, state, body), metrics
+                return apply_grads(grads, state, body, body_opt), metrics
 
             trained, metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
             # Warm-up: the encoder first learns on the initial policy's rollouts, so the
@@ -378,8 +381,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 tr, adv, ret = mb
                 grads, metrics = jax.grad(joint_loss, has_aux=True)(join_params(heads, body), tr, adv, ret)
                 g_heads, g_body = split_params(grads)
-                heads, hs = apply_grads(g_heads, hs, heads)
-                body, bs = apply_grads(g_body, bs, body)
+                heads, hs = apply_grads(g_heads, hs, heads, heads_opt)
+                body, bs = apply_grads(g_body, bs, body, body_opt)
                 return (heads, body, hs, bs), metrics
 
             (heads, body, heads_state, body_state), metrics = epochs(
