@@ -158,8 +158,7 @@ def _to_dataclass(cls, values: dict):
     return cls(**kwargs)
 
 
-def parse(argv: list[str]) -> TrainConfig:
-    """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError)."""
+def _dotlist(argv: list[str]) -> list[str]:
     dotlist = []
     for arg in argv:
         if "=" not in arg:
@@ -168,12 +167,20 @@ def parse(argv: list[str]) -> TrainConfig:
         head, _, rest = key.partition(".")
         key = CLI_ALIASES.get(head, head) + ("." + rest if rest else "")
         dotlist.append(f"{key}={value}")
+    return dotlist
+
+
+def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
+    """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError): on
+    top of the env's preset, or of `base` (a saved run's config) when given."""
+    dotlist = _dotlist(argv)
     schema = _schema()
     try:
         cli = OmegaConf.from_dotlist(dotlist)
-        env = cli.get("env", TrainConfig.env)
+        env = cli.get("env", TrainConfig.env if base is None else base.env)
         _check_env(env)
-        merged = OmegaConf.merge(schema, OmegaConf.create(PRESETS.get(env, {})), cli)
+        start = OmegaConf.create(PRESETS.get(env, {}) if base is None else to_dict(base))
+        merged = OmegaConf.merge(schema, start, cli)
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
         allowed = _allowed_keys(schema, key)

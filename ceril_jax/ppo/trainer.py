@@ -110,8 +110,8 @@ class Transition(NamedTuple):
 
 
 class ProjectionBatch(NamedTuple):
-    """What the encoder's projection loss reads: decisions [B], or sequences [B, K] of
-    consecutive decisions with the carry before the first."""
+    """What the encoder's projection loss reads: sequences [B, K] of consecutive
+    decisions (K = ppo.proj_sequence), with the carry [B] before the first."""
 
     obs: jax.Array
     valid: jax.Array
@@ -292,8 +292,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     def body_loss(body, heads, mb):
         params = join_params(jax.lax.stop_gradient(heads), body)
-        if K == 1:
-            projection = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid).projection
+        if K == 1:  # one decision from its stored carry (any encoder)
+            projection = agent.apply(params, mb.obs[:, 0], mb.carry, mb.reset[:, 0], mb.valid[:, 0]).projection[:, None]
         else:
             # mb: sequences [S, K, ...] of consecutive decisions from the carry before the
             # first; the bins of all K run as one sequence, episode starts cut inside it.
@@ -305,14 +305,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return p.proj_coef * proj, dict(projection_loss=proj)
 
     def decision_sequences(traj: Transition) -> ProjectionBatch:
-        """[T, E] decisions -> [T / K * E] sequences of K consecutive decisions of one env
-        (with K = 1: the decisions, flat), with the carry before each sequence."""
+        """[T, E] decisions -> [T / K * E] sequences of K consecutive decisions of one env,
+        with the carry before each sequence."""
         def split(x):
             x = jnp.swapaxes(x.reshape((T // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
-            x = x.reshape((T // K * E, K) + x.shape[3:])
-            return x[:, 0] if K == 1 else x
+            return x.reshape((T // K * E, K) + x.shape[3:])
 
-        carry = jax.tree.map(lambda c: split(c)[:, 0] if K > 1 else split(c), traj.carry)
+        carry = jax.tree.map(lambda c: split(c)[:, 0], traj.carry)
         return ProjectionBatch(obs=split(traj.obs), valid=split(traj.valid), reset=split(traj.reset), physics=split(traj.physics), carry=carry)
 
     def apply_grads(grads, state, tree, optimizer):

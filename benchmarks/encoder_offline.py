@@ -1,0 +1,107 @@
+"""The encoder's projection learning on its own, without RL: how fast and how far the
+per-component error falls for a given encoder / projection-loss setting.
+
+    python benchmarks/encoder_offline.py runs/NAME [--rollouts 10] [--steps 300] [--lr 1e-3] [key=value ...]
+
+Collects `--rollouts` training rollouts with the policy of a run's `best` checkpoint
+(a fixed dataset), then trains a freshly initialised encoder and projection head of the
+configuration given by the `key=value` overrides (on top of the run's config: e.g.
+`ppo.proj_normalize=true`, `ppo.proj_sequence=8`, `net.integrate=0.99`) with the
+trainer's own projection loss on the first 80% of each env's decisions, `--lr`, Adam.
+The carries are those of the current encoder, streamed over the dataset every 50 steps;
+the last 20% are held out. Prints the held-out mean absolute error per component
+(x, x_dot, theta, theta_dot for CartPole) and in units of each component's spread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from omegaconf import OmegaConf
+
+from ceril_jax import config as C
+from ceril_jax.evaluate import load_run
+from ceril_jax.ppo.trainer import ProjectionBatch, make_train
+
+
+def collect(run: Path, rollouts: int):
+    trainer, runner = load_run(run, "best")
+    rollout = jax.jit(trainer.rollout)
+    parts = []
+    for _ in range(rollouts):
+        runner, traj = rollout(runner)
+        parts.append((traj.obs.astype(jnp.uint8), traj.reset, traj.valid, traj.physics))
+    return [jnp.concatenate(p) for p in zip(*parts)]  # [T, E, ...] each
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--rollouts", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--minibatch", type=int, default=512)
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args()
+    obs, reset, valid, physics = collect(args.run, args.rollouts)
+    saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(args.run / "config.yaml")))
+    cfg = C.parse(args.overrides, base=saved)
+    trainer = make_train(cfg)
+    agent, model, K = trainer.model.module, trainer.model, cfg.ppo.proj_sequence
+    T, E = reset.shape
+    train_t = int(T * 0.8) // K * K
+    spread = np.asarray(jnp.std(physics[:train_t].reshape(-1, physics.shape[-1]), 0))
+    params = model.init(jax.random.PRNGKey(0), 1)
+    optimizer = optax.chain(optax.clip_by_global_norm(cfg.ppo.max_grad_norm), optax.adam(args.lr, eps=1e-5))
+    opt_state = optimizer.init(params)
+
+    @jax.jit
+    def stream(params):
+        """The current encoder over the whole dataset: the carry before every decision and its projection."""
+        def step(carry, x):
+            o, r, v = x
+            out = agent.apply(params, o.astype(jnp.float32), carry, r, v)
+            return out.carry, (carry, out.projection)
+
+        return jax.lax.scan(step, model.initial_carry(E), (obs, reset, valid))[1]
+
+    @jax.jit
+    def train_step(params, opt_state, carries, key):
+        # Minibatch: windows of K consecutive decisions of random envs, the carry before each.
+        n = args.minibatch // K
+        t = jax.random.randint(key, (n,), 0, train_t // K) * K
+        e = jax.random.randint(jax.random.fold_in(key, 1), (n,), 0, E)
+        # In a rollout's layout [K, n, ...]; of the carries only the first decision's is read.
+        window = lambda x: jax.vmap(lambda ti, ei: jax.lax.dynamic_slice_in_dim(x[:, ei], ti, K, 0), out_axes=1)(t, e)
+        first = jax.tree.map(lambda c: jnp.broadcast_to(c[t, e], (K,) + c[t, e].shape), carries)
+        mb = ProjectionBatch(obs=window(obs).astype(jnp.float32), valid=window(valid), reset=window(reset), physics=window(physics), carry=first)
+        grads = jax.grad(trainer.projection_loss)(params, mb)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    key, start = jax.random.PRNGKey(1), time.time()
+    print(f"# {args.run} best policy, {T * E} decisions ({train_t * E} train), overrides {args.overrides}, lr {args.lr}")
+    print("| step | s | x | x_dot | theta | theta_dot | (in units of spread) |")
+    print("|---|---|---|---|---|---|---|")
+    for step in range(args.steps + 1):
+        if step % 50 == 0:
+            carries, projection = stream(params)
+            error = np.abs(np.asarray(projection[train_t:] - physics[train_t:])).reshape(-1, physics.shape[-1]).mean(0)
+            cols = " | ".join(f"{v:.4f}" for v in error)
+            print(f"| {step} | {time.time() - start:.0f} | {cols} | {np.round(error / spread, 2).tolist()} |", flush=True)
+        if step < args.steps:
+            key, k = jax.random.split(key)
+            params, opt_state = train_step(params, opt_state, carries, k)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""How accurate must an encoder be? PPO on CartPole's true state with Gaussian noise of
+a given size added to what the policy sees, in training and evaluation.
+
+    python benchmarks/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000]
+
+`--scale` multiplies, per component (x, x_dot, theta, theta_dot), the mean absolute
+projection error a `model=ceril` run's encoder reached (`--error`, by default the
+`proj_epochs=3` run's in docs/RESULTS.md). The noise is a fixed function of the state (a
+hash of its bits seeds it), so, like an encoder's error, a state seen twice is seen the
+same way. Prints the evaluation returns against env steps, then the best.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax
+import jax.numpy as jnp
+
+from ceril_jax import train
+from ceril_jax.ppo import trainer
+
+ENCODER_ERROR = "0.074,0.135,0.029,0.220"  # `proj_epochs=3` seed 0, best checkpoint
+
+
+def noisy_view(std):
+    plain = trainer.TrainEnv.view
+
+    def view(self, obs):
+        if self.input != "state":
+            return plain(self, obs)
+        bits = jax.lax.bitcast_convert_type(obs, jnp.uint32)
+        key = jax.random.PRNGKey(jnp.sum(bits * jnp.arange(1, obs.shape[-1] + 1, dtype=jnp.uint32)))
+        return obs + std * jax.random.normal(key, obs.shape)
+
+    return view
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scale", default="1,1,1,1")
+    parser.add_argument("--error", default=ENCODER_ERROR)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=300_000)
+    args = parser.parse_args()
+    parse = lambda text: jnp.array([float(v) for v in text.split(",")])
+    std = parse(args.scale) * parse(args.error)
+    trainer.TrainEnv.view = noisy_view(std)
+    with tempfile.TemporaryDirectory() as out:
+        argv = ["env=cartpole", "model=state", f"seed={args.seed}", f"total_steps={args.steps}", f"out={out}/run"]
+        if train.main(argv) != 0:
+            sys.exit("training failed")
+        evals = json.loads((Path(out) / "run" / "evals.json").read_text())
+    print(f"noise std {[round(float(s), 4) for s in std]}, seed {args.seed}")
+    print("evaluations (k env steps: mean return):", ", ".join(f"{e['env_steps'] / 1000:.0f}k: {e['mean_return']:.0f}" for e in evals))
+    print(f"best {max(e['mean_return'] for e in evals):.1f}")
+
+
+if __name__ == "__main__":
+    main()
