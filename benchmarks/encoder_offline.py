@@ -39,6 +39,8 @@ def collect(run: Path, rollouts: int):
     parts = []
     for _ in range(rollouts):
         runner, traj = rollout(runner)
+        if float(traj.obs.max()) > 255:  # counts per bin and pixel, kept as bytes
+            raise ValueError(f"{run}: more than 255 events in one pixel and bin; uint8 storage would wrap")
         parts.append((traj.obs.astype(jnp.uint8), traj.reset, traj.valid, traj.physics))
     return [jnp.concatenate(p) for p in zip(*parts)]  # [T, E, ...] each
 
@@ -51,7 +53,7 @@ def main():
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--minibatch", type=int, default=512)
     parser.add_argument("overrides", nargs="*")
-    args = parser.parse_args()
+    args = parser.parse_intermixed_args()
     obs, reset, valid, physics = collect(args.run, args.rollouts)
     saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(args.run / "config.yaml")))
     cfg = C.parse(args.overrides, base=saved)
@@ -97,7 +99,8 @@ def main():
             carries, projection = stream(params)
             error = np.abs(np.asarray(projection[train_t:] - physics[train_t:])).reshape(-1, physics.shape[-1]).mean(0)
             cols = " | ".join(f"{v:.4f}" for v in error)
-            print(f"| {step} | {time.time() - start:.0f} | {cols} | {np.round(error / spread, 2).tolist()} |", flush=True)
+            relative = ", ".join(f"{v:.2f}" for v in error / spread)
+            print(f"| {step} | {time.time() - start:.0f} | {cols} | {relative} |", flush=True)
         if step < args.steps:
             key, k = jax.random.split(key)
             params, opt_state = train_step(params, opt_state, carries, k)

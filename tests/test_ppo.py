@@ -163,3 +163,17 @@ def test_sequence_projection_loss_matches_single_decisions():
     np.testing.assert_allclose(got, want, rtol=1e-5)
     shifted = traj._replace(physics=jnp.roll(traj.physics, 1, axis=0))
     assert abs(float(single.projection_loss(runner.params, shifted)) - float(want)) > 1e-3
+
+
+def test_encoder_lr_moves_only_the_body():
+    """ppo.encoder_lr is the body's own learning rate: with a detached encoder the heads'
+    update is unchanged and the body's differs."""
+    from ceril_jax.ppo.trainer import make_train, split_params
+
+    runs = []
+    for extra in ({}, {"ppo.encoder_lr": 1e-2}):
+        trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **extra))
+        runs.append(split_params(trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0].params))
+    (heads_a, body_a), (heads_b, body_b) = runs
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(heads_a), jax.tree.leaves(heads_b)))
+    assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body_a), jax.tree.leaves(body_b)))

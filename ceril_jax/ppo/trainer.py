@@ -307,9 +307,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def decision_sequences(traj: Transition) -> ProjectionBatch:
         """[T, E] decisions -> [T / K * E] sequences of K consecutive decisions of one env,
         with the carry before each sequence."""
+        steps, envs = traj.reset.shape
+
         def split(x):
-            x = jnp.swapaxes(x.reshape((T // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
-            return x.reshape((T // K * E, K) + x.shape[3:])
+            x = jnp.swapaxes(x.reshape((steps // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
+            return x.reshape((steps // K * envs, K) + x.shape[3:])
 
         carry = jax.tree.map(lambda c: split(c)[:, 0], traj.carry)
         return ProjectionBatch(obs=split(traj.obs), valid=split(traj.valid), reset=split(traj.reset), physics=split(traj.physics), carry=carry)
