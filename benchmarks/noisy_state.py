@@ -1,13 +1,15 @@
 """How accurate must an encoder be? PPO on CartPole's true state with Gaussian noise of
 a given size added to what the policy sees, in training and evaluation.
 
-    python benchmarks/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000]
+    python benchmarks/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000] [key=value ...]
 
 `--scale` multiplies, per component (x, x_dot, theta, theta_dot), the mean absolute
 projection error a `model=ceril` run's encoder reached (`--error`, by default the
 `proj_epochs=3` run's in docs/RESULTS.md). The noise is a fixed function of the state (a
 hash of its bits seeds it), so, like an encoder's error, a state seen twice is seen the
-same way. Prints the evaluation returns against env steps, then the best.
+same way. Extra `key=value` arguments are trainer overrides (for example `ppo.lr=3e-4`),
+so head-side PPO settings can be screened for robustness to an encoder's error at the
+cost of a state run. Prints the evaluation returns against env steps, then the best.
 """
 
 from __future__ import annotations
@@ -49,16 +51,16 @@ def main():
     parser.add_argument("--error", default=ENCODER_ERROR)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=300_000)
-    args = parser.parse_args()
+    args, overrides = parser.parse_known_args()
     parse = lambda text: jnp.array([float(v) for v in text.split(",")])
     std = parse(args.scale) * parse(args.error)
     trainer.TrainEnv.view = noisy_view(std)
     with tempfile.TemporaryDirectory() as out:
-        argv = ["env=cartpole", "model=state", f"seed={args.seed}", f"total_steps={args.steps}", f"out={out}/run"]
+        argv = ["env=cartpole", "model=state", f"seed={args.seed}", f"total_steps={args.steps}", f"out={out}/run", *overrides]
         if train.main(argv) != 0:
             sys.exit("training failed")
         evals = json.loads((Path(out) / "run" / "evals.json").read_text())
-    print(f"noise std {[round(float(s), 4) for s in std]}, seed {args.seed}")
+    print(f"noise std {[round(float(s), 4) for s in std]}, seed {args.seed}, overrides {overrides}")
     print("evaluations (k env steps: mean return):", ", ".join(f"{e['env_steps'] / 1000:.0f}k: {e['mean_return']:.0f}" for e in evals))
     print(f"best {max(e['mean_return'] for e in evals):.1f}")
 

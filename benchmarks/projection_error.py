@@ -42,7 +42,7 @@ def main():
         mu = np.asarray(flat(traj.physics))
         errors.append(np.abs(np.asarray(out.projection) - mu))
         targets.append(mu)
-        features.append(np.asarray(flat(traj.features)))
+        features.append(np.asarray(out.features))
     error, mu, f = np.concatenate(errors), np.concatenate(targets), np.concatenate(features)
     print(f"# {args.run} ({args.checkpoint}, update {int(runner.update)}), {len(mu)} decisions")
     print("| component | mean abs error | std of mu | error / std |")

@@ -64,6 +64,7 @@ class ModelConfig:
     padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
     integrate: float = 0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
+    head_input: str = "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
 
 
 @dataclass(frozen=True)
@@ -266,6 +267,11 @@ def validate(cfg: TrainConfig) -> None:
            "1 unless model=ceril with a detached encoder")
     _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
+    from ceril_jax.nets import HEAD_INPUTS
+
+    _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
+    _check(m.head_input == "features" or cfg.model != "state", "net.head_input", m.head_input,
+           "'features' for model=state (its input is mu already)")
     pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
     _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)
            and all(low <= high for low, high in pairs), "net.decay_init", m.decay_init,

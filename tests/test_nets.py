@@ -299,3 +299,33 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events():
     np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-4)
     for a, b in zip(new_carry[1:], want_carry):
         np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+@pytest.mark.parametrize("head_input", ["projection", "both"])
+def test_heads_can_read_the_projection(head_input):
+    """With net.head_input=projection (or both), actor and critic read the projection
+    head's estimate of mu (or it after the features): checked against a NumPy forward
+    pass of the heads from the features; still no gradient from them into the encoder."""
+    spec = nets.make_model(
+        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
+        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16, hidden=(8, 8), head_input=head_input,
+    )
+    params = spec.init(jax.random.PRNGKey(0), 3)
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (3,) + spec.obs_shape)
+    carry, reset = spec.initial_carry(3), jnp.zeros(3, bool)
+    out = spec.module.apply(params, obs, carry, reset)
+    p = jax.tree.map(np.asarray, params["params"])
+    dense = lambda x, layer: x @ layer["kernel"] + layer["bias"]
+    f = np.asarray(out.features)
+    mu = dense(f, p["projection"]["projection"])
+    x = mu if head_input == "projection" else np.concatenate([f, mu], axis=-1)
+    h = p["heads"]
+    actor = np.tanh(dense(np.tanh(dense(x, h["actor_0"])), h["actor_1"]))
+    critic = np.tanh(dense(np.tanh(dense(x, h["critic_0"])), h["critic_1"]))
+    np.testing.assert_allclose(out.policy.logits, dense(actor, h["actor_out"]), atol=1e-5)
+    np.testing.assert_allclose(out.value, dense(critic, h["critic_out"])[:, 0], atol=1e-5)
+    np.testing.assert_allclose(out.head_input, x, atol=1e-5)
+    grad = jax.grad(lambda q: spec.module.apply(q, obs, carry, reset).value.sum())(params)["params"]
+    assert all(float(jnp.abs(g).sum()) == 0.0 for g in jax.tree.leaves(grad["encoder"]) + jax.tree.leaves(grad["projection"]))
+    with pytest.raises(ValueError, match="head_input"):
+        nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_input="mu")

@@ -35,6 +35,8 @@ TINY = [
         ("ppo.minibatch_size=7", "ppo.minibatch_size"),
         ("ppo.proj_sequence=3", "ppo.proj_sequence"),  # does not divide the preset's 32 steps
         ("model=state ppo.proj_sequence=2", "ppo.proj_sequence"),  # no encoder to train on sequences
+        ("net.head_input=mu", "net.head_input"),
+        ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read
     ],
 )
 def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):

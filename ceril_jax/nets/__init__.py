@@ -24,6 +24,8 @@ from ceril_jax.nets.heads import ActorCritic, Projection
 # What each model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
 # [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
 MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_frame", "snn": "volume", "state": "state"}
+# What the actor and critic may read (see Agent.head_input).
+HEAD_INPUTS = ("features", "projection", "both")
 # Encoder options a user may set per model (the rest of the agent: heads, detach).
 ENCODER_OPTIONS = {
     "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding", "integrate"),
@@ -40,6 +42,7 @@ class AgentOutput:
     value: jax.Array  # [B]
     projection: jax.Array  # [B, state_size]: the projection head's estimate of mu
     features: jax.Array  # [B, F]: the encoder's output (before any detach)
+    head_input: jax.Array  # what the actor and critic read (before any detach): see Agent.head_input
     carry: Any  # the encoder's recurrent state for the next decision (() if none)
 
 
@@ -49,6 +52,10 @@ class Agent(nn.Module):
     state_size: int
     recurrent: bool
     detach_encoder: bool
+    # The heads read "features" (the encoder's, as in the paper), "projection" (the
+    # projection head's estimate of mu: a few numbers whose meaning does not drift while
+    # the encoder learns), or "both" (concatenated).
+    head_input: str = "features"
 
     @nn.compact
     def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0):
@@ -66,16 +73,18 @@ class Agent(nn.Module):
             features = self.encoder(obs)
         projection = Projection(self.state_size, name="projection")(features)
         if every:
-            return AgentOutput(policy=None, value=None, projection=projection, features=features, carry=carry)
+            return AgentOutput(policy=None, value=None, projection=projection, features=features, head_input=None, carry=carry)
+        head_input = {"features": features, "projection": projection}.get(self.head_input)
+        if head_input is None:
+            head_input = jnp.concatenate([features, projection], axis=-1)
         # The paper trains the encoder by the projection loss alone: policy and value
-        # read features that carry no gradient back into it.
-        head_input = jax.lax.stop_gradient(features) if self.detach_encoder else features
-        policy, value = self.heads(head_input)
-        return AgentOutput(policy=policy, value=value, projection=projection, features=features, carry=carry)
+        # read inputs that carry no gradient back into it.
+        policy, value = self.heads(jax.lax.stop_gradient(head_input) if self.detach_encoder else head_input)
+        return AgentOutput(policy=policy, value=value, projection=projection, features=features, head_input=head_input, carry=carry)
 
-    def heads_only(self, features):
-        """Policy and value from given features (the trainer's cached-feature PPO epochs)."""
-        return self.heads(features)
+    def heads_only(self, head_input):
+        """Policy and value from a given head input (the trainer's cached-input PPO epochs)."""
+        return self.heads(head_input)
 
 
 @dataclass(frozen=True)
@@ -106,6 +115,7 @@ def make_model(
     state_size: int,
     detach_encoder: bool | None = None,
     hidden: tuple = (64, 64),
+    head_input: str = "features",
     **encoder_options,
 ) -> ModelSpec:
     """Build a registered model. `obs_shape` is one env's input for that model (see
@@ -113,6 +123,8 @@ def make_model(
     for the baselines, which learn end to end as in stable-baselines3."""
     if name not in MODEL_INPUTS:
         raise ValueError(f"model={name!r} is invalid: allowed values are {sorted(MODEL_INPUTS)}")
+    if head_input not in HEAD_INPUTS:
+        raise ValueError(f"head_input={head_input!r} is invalid: allowed values are {list(HEAD_INPUTS)}")
     unknown = sorted(set(encoder_options) - set(ENCODER_OPTIONS[name]))
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
@@ -125,11 +137,12 @@ def make_model(
         state_size=state_size,
         recurrent=name in ("ceril", "snn"),
         detach_encoder=detach,
+        head_input=head_input,
     )
     return ModelSpec(name=name, input=MODEL_INPUTS[name], module=agent, obs_shape=tuple(obs_shape))
 
 
 __all__ = [
-    "make_model", "ModelSpec", "Agent", "AgentOutput", "MODEL_INPUTS", "EDeC", "EDeNN", "NatureCNN", "SNN",
+    "make_model", "ModelSpec", "Agent", "AgentOutput", "MODEL_INPUTS", "HEAD_INPUTS", "EDeC", "EDeNN", "NatureCNN", "SNN",
     "ActorCritic", "Projection", "Categorical", "Gaussian", "decay_recurrence", "reset_carry", "lif", "spike",
 ]

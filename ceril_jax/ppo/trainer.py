@@ -106,7 +106,7 @@ class Transition(NamedTuple):
     episode_length: jax.Array
     events: jax.Array  # events in the interval
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
-    features: jax.Array  # the encoder's features in the rollout (cached for the heads)
+    head_input: jax.Array  # what the heads read in the rollout (cached for the heads' epochs)
 
 
 class ProjectionBatch(NamedTuple):
@@ -158,7 +158,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
             options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
     return nets.make_model(
         cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
-        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, **options,
+        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, head_input=m.head_input, **options,
     )
 
 
@@ -247,7 +247,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             obs=obs, valid=valid, carry=runner.carry, reset=runner.reset, action=action, log_prob=out.policy.log_prob(action),
             value=out.value, next_value=final_value, reward=reward, delta=delta, terminated=terminated,
             done=done, physics=state.info["physics"], episode_return=ep_return * done, episode_length=ep_length * done,
-            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), features=out.features,
+            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), head_input=out.head_input,
             dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
         )
         stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
@@ -285,7 +285,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
 
     def heads_loss(heads, mb, advantages, returns):
-        policy, value = agent.apply({"params": {"heads": heads}}, mb.features, method=agent.heads_only)
+        policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, method=agent.heads_only)
         return ppo_terms(policy, value, mb, advantages, returns)
 
     K = p.proj_sequence
