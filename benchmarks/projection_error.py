@@ -5,7 +5,9 @@
 Restores the checkpoint, runs `--rollouts` training rollouts (num_envs x num_steps
 decisions each) with that policy, and compares the projection head's estimate with the
 physics state mu at each observation: mean absolute error per component, the
-component's spread, and their ratio; then the scale and sparsity of the features.
+component's spread, their ratio, the correlation of estimate and truth, and the
+autocorrelation of the error one decision apart within an episode (independent noise:
+near 0; a persistent error: near 1); then the scale and sparsity of the features.
 """
 
 from __future__ import annotations
@@ -35,20 +37,30 @@ def main():
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])
 
-    errors, targets, features = [], [], []
+    errors, targets, estimates, features, successive = [], [], [], [], []
     for _ in range(args.rollouts):
         runner, traj = rollout(runner)
         out = agent.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
         mu = np.asarray(flat(traj.physics))
-        errors.append(np.abs(np.asarray(out.projection) - mu))
+        estimate = np.asarray(out.projection)
+        errors.append(np.abs(estimate - mu))
         targets.append(mu)
+        estimates.append(estimate)
         features.append(np.asarray(out.features))
+        # Signed error at decisions k and k+1 of the same episode ([T, E] layout).
+        signed = (estimate - mu).reshape(traj.physics.shape)
+        same_episode = np.asarray(traj.done)[:-1] == 0
+        successive.append((signed[:-1][same_episode], signed[1:][same_episode]))
     error, mu, f = np.concatenate(errors), np.concatenate(targets), np.concatenate(features)
+    estimate = np.concatenate(estimates)
+    now, then = (np.concatenate(x) for x in zip(*successive))
     print(f"# {args.run} ({args.checkpoint}, update {int(runner.update)}), {len(mu)} decisions")
-    print("| component | mean abs error | std of mu | error / std |")
-    print("|---|---|---|---|")
+    print("| component | mean abs error | std of mu | error / std | corr(estimate, mu) | error autocorr (1 decision) |")
+    print("|---|---|---|---|---|---|")
     for i, (e, s) in enumerate(zip(error.mean(0), mu.std(0))):
-        print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} |")
+        corr = np.corrcoef(estimate[:, i], mu[:, i])[0, 1]
+        auto = np.corrcoef(now[:, i], then[:, i])[0, 1]
+        print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} |")
     print(f"features: mean {f.mean():.3f}, median per-unit std {np.median(f.std(0)):.3f}, exact zeros {np.mean(f == 0):.2f}")
 
 
