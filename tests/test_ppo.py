@@ -177,3 +177,21 @@ def test_encoder_lr_moves_only_the_body():
     (heads_a, body_a), (heads_b, body_b) = runs
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(heads_a), jax.tree.leaves(heads_b)))
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body_a), jax.tree.leaves(body_b)))
+
+
+def test_heads_train_on_the_cached_projection():
+    """net.head_input=projection: the rollout caches, per decision, the projection of its
+    own observation and carry (what the heads' epochs then train on), and one update
+    moves the heads."""
+    from ceril_jax.ppo.trainer import make_train, split_params
+
+    trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection"}))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(trainer.rollout)(runner)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    out = trainer.model.module.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
+    assert traj.head_input.shape[-1] == 4  # CartPole's mu
+    np.testing.assert_allclose(flat(traj.head_input), out.projection, atol=1e-5)
+    after, _ = trainer.train_chunk(runner)
+    heads_before, heads_after = split_params(runner.params)[0], split_params(after.params)[0]
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(heads_before), jax.tree.leaves(heads_after)))

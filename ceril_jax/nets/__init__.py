@@ -74,8 +74,11 @@ class Agent(nn.Module):
         projection = Projection(self.state_size, name="projection")(features)
         if every:
             return AgentOutput(policy=None, value=None, projection=projection, features=features, head_input=None, carry=carry)
-        head_input = {"features": features, "projection": projection}.get(self.head_input)
-        if head_input is None:
+        if self.head_input == "features":
+            head_input = features
+        elif self.head_input == "projection":
+            head_input = projection
+        else:
             head_input = jnp.concatenate([features, projection], axis=-1)
         # The paper trains the encoder by the projection loss alone: policy and value
         # read inputs that carry no gradient back into it.
