@@ -51,7 +51,9 @@ def main():
     parser.add_argument("--error", default=ENCODER_ERROR)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=300_000)
-    args, overrides = parser.parse_known_args()
+    parser.add_argument("overrides", nargs="*", help="trainer key=value overrides")
+    args = parser.parse_intermixed_args()
+    overrides = args.overrides
     parse = lambda text: jnp.array([float(v) for v in text.split(",")])
     std = parse(args.scale) * parse(args.error)
     trainer.TrainEnv.view = noisy_view(std)
