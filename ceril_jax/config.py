@@ -65,6 +65,7 @@ class ModelConfig:
     integrate: float = 0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
     head_input: str = "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
+    head_stack: int = 1  # with head_input=projection: the heads read the last this many decisions' projections
 
 
 @dataclass(frozen=True)
@@ -272,6 +273,8 @@ def validate(cfg: TrainConfig) -> None:
     _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
     _check(m.head_input == "features" or cfg.model != "state", "net.head_input", m.head_input,
            "'features' for model=state (its input is mu already)")
+    _check(m.head_stack == 1 or (m.head_stack > 1 and m.head_input == "projection"), "net.head_stack", m.head_stack,
+           "1, or an integer > 1 with net.head_input=projection")
     pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
     _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)
            and all(low <= high for low, high in pairs), "net.decay_init", m.decay_init,

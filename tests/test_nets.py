@@ -301,6 +301,17 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events():
         np.testing.assert_allclose(a, b, atol=1e-4)
 
 
+def numpy_dense(x, layer):
+    return x @ layer["kernel"] + layer["bias"]
+
+
+def numpy_heads(h, x):
+    """Actor logits and critic value of the (tanh, tanh) heads, in NumPy."""
+    actor = np.tanh(numpy_dense(np.tanh(numpy_dense(x, h["actor_0"])), h["actor_1"]))
+    critic = np.tanh(numpy_dense(np.tanh(numpy_dense(x, h["critic_0"])), h["critic_1"]))
+    return numpy_dense(actor, h["actor_out"]), numpy_dense(critic, h["critic_out"])[:, 0]
+
+
 @pytest.mark.parametrize("head_input", ["projection", "both"])
 def test_heads_can_read_the_projection(head_input):
     """With net.head_input=projection (or both), actor and critic read the projection
@@ -315,17 +326,45 @@ def test_heads_can_read_the_projection(head_input):
     carry, reset = spec.initial_carry(3), jnp.zeros(3, bool)
     out = spec.module.apply(params, obs, carry, reset)
     p = jax.tree.map(np.asarray, params["params"])
-    dense = lambda x, layer: x @ layer["kernel"] + layer["bias"]
     f = np.asarray(out.features)
-    mu = dense(f, p["projection"]["projection"])
+    mu = numpy_dense(f, p["projection"]["projection"])
     x = mu if head_input == "projection" else np.concatenate([f, mu], axis=-1)
-    h = p["heads"]
-    actor = np.tanh(dense(np.tanh(dense(x, h["actor_0"])), h["actor_1"]))
-    critic = np.tanh(dense(np.tanh(dense(x, h["critic_0"])), h["critic_1"]))
-    np.testing.assert_allclose(out.policy.logits, dense(actor, h["actor_out"]), atol=1e-5)
-    np.testing.assert_allclose(out.value, dense(critic, h["critic_out"])[:, 0], atol=1e-5)
+    logits, value = numpy_heads(p["heads"], x)
+    np.testing.assert_allclose(out.policy.logits, logits, atol=1e-5)
+    np.testing.assert_allclose(out.value, value, atol=1e-5)
     np.testing.assert_allclose(out.head_input, x, atol=1e-5)
     grad = jax.grad(lambda q: spec.module.apply(q, obs, carry, reset).value.sum())(params)["params"]
     assert all(float(jnp.abs(g).sum()) == 0.0 for g in jax.tree.leaves(grad["encoder"]) + jax.tree.leaves(grad["projection"]))
     with pytest.raises(ValueError, match="head_input"):
         nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_input="mu")
+
+
+def test_heads_can_read_the_last_few_projections():
+    """net.head_stack=3: the heads read this decision's projection after the two before
+    it in the same episode, oldest first; an episode's first decision repeats itself in
+    the earlier places. Checked against projections collected one decision at a time
+    and a NumPy forward pass of the heads."""
+    spec = nets.make_model(
+        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
+        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16, hidden=(8, 8), head_input="projection", head_stack=3,
+    )
+    params = spec.init(jax.random.PRNGKey(0), 2)
+    p = jax.tree.map(np.asarray, params["params"])
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (6, 2) + spec.obs_shape)
+    resets = np.array([[1, 1], [0, 0], [0, 1], [0, 0], [1, 0], [0, 0]], bool)  # env 1 restarts at 2, env 0 at 4
+    apply = jax.jit(spec.module.apply)
+    carry, projections, start = spec.initial_carry(2), [], np.zeros(2, int)
+    for t in range(6):
+        out = apply(params, obs[t], carry, jnp.asarray(resets[t]))
+        carry = out.carry
+        projections.append(np.asarray(out.projection))
+        start = np.where(resets[t], t, start)
+        expected = np.stack([
+            np.concatenate([projections[max(t - lag, start[b])][b] for lag in (2, 1, 0)]) for b in range(2)
+        ])
+        np.testing.assert_allclose(out.head_input, expected, atol=1e-6)
+        logits, value = numpy_heads(p["heads"], expected)
+        np.testing.assert_allclose(out.policy.logits, logits, atol=1e-5)
+        np.testing.assert_allclose(out.value, value, atol=1e-5)
+    with pytest.raises(ValueError, match="head_stack"):
+        nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_stack=2)

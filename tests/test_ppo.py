@@ -179,19 +179,31 @@ def test_encoder_lr_moves_only_the_body():
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body_a), jax.tree.leaves(body_b)))
 
 
-def test_heads_train_on_the_cached_projection():
+@pytest.mark.parametrize("stack", [1, 2])
+def test_heads_train_on_the_cached_projection(stack):
     """net.head_input=projection: the rollout caches, per decision, the projection of its
-    own observation and carry (what the heads' epochs then train on), and one update
-    moves the heads."""
+    own observation and carry (what the heads' epochs then train on), with head_stack=2
+    after the previous decision's in the same env (its own at an episode's start), and
+    one update moves the heads."""
     from ceril_jax.ppo.trainer import make_train, split_params
 
-    trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection"}))
+    trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection", "net.head_stack": stack}))
     runner = trainer.init(jax.random.PRNGKey(0))
-    _, traj = jax.jit(trainer.rollout)(runner)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    out = trainer.model.module.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
-    assert traj.head_input.shape[-1] == 4  # CartPole's mu
-    np.testing.assert_allclose(flat(traj.head_input), out.projection, atol=1e-5)
+    rollout, flat = jax.jit(trainer.rollout), lambda x: x.reshape((-1,) + x.shape[2:])
+    cached, projection, reset, later = [], [], [], runner
+    for _ in range(6):  # consecutive rollouts: the history carries across them, and episodes restart
+        later, traj = rollout(later)
+        out = trainer.model.module.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
+        cached.append(traj.head_input)
+        projection.append(np.asarray(out.projection).reshape(traj.head_input.shape[:2] + (4,)))  # CartPole's mu
+        reset.append(np.asarray(traj.reset)[..., None])
+    cached, projection, reset = (np.concatenate(x) for x in (cached, projection, reset))
+    expected = projection
+    if stack == 2:
+        assert reset[0].all() and reset[1:].any()  # decision 0 starts every episode; some restart later
+        previous = np.concatenate([projection[:1], projection[:-1]])
+        expected = np.concatenate([np.where(reset, projection, previous), projection], axis=-1)
+    np.testing.assert_allclose(cached, expected, atol=1e-5)
     after, _ = trainer.train_chunk(runner)
     heads_before, heads_after = split_params(runner.params)[0], split_params(after.params)[0]
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(heads_before), jax.tree.leaves(heads_after)))

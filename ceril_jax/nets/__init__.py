@@ -56,6 +56,11 @@ class Agent(nn.Module):
     # projection head's estimate of mu: a few numbers whose meaning does not drift while
     # the encoder learns), or "both" (concatenated).
     head_input: str = "features"
+    # The heads read the last `head_stack` decisions' projections (oldest first), as
+    # frame stacking does for frames: from a few noisy angles they can take a velocity
+    # by difference, and the encoder's slowly varying error cancels in it. The earlier
+    # ones ride in the carry as (encoder carry, [B, head_stack - 1, state_size]).
+    head_stack: int = 1
 
     @nn.compact
     def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0):
@@ -63,16 +68,20 @@ class Agent(nn.Module):
         decisions of N bins each, `starts` marking episode starts: then only the
         projection at the end of each decision [B, K, state_size] is computed, with
         gradients through the recurrence across the sequence's decisions."""
+        history = None
+        if self.head_stack > 1:
+            carry, history = carry
+        reset = jnp.zeros(obs.shape[0], bool) if reset is None else reset
         if self.encoder is None:
             features = obs
         elif self.recurrent:
-            reset = jnp.zeros(obs.shape[0], bool) if reset is None else reset
             sequence = dict(starts=starts, every=every) if every else {}
             features, carry = self.encoder(obs, carry, reset, valid, **sequence)
         else:
             features = self.encoder(obs)
         projection = Projection(self.state_size, name="projection")(features)
         if every:
+            carry = carry if history is None else (carry, history)
             return AgentOutput(policy=None, value=None, projection=projection, features=features, head_input=None, carry=carry)
         if self.head_input == "features":
             head_input = features
@@ -80,6 +89,13 @@ class Agent(nn.Module):
             head_input = projection
         else:
             head_input = jnp.concatenate([features, projection], axis=-1)
+        if history is not None:
+            # An episode's first decision fills the history with itself (as gymnasium's
+            # FrameStack repeats the first observation), so no stale episode leaks in.
+            history = jnp.where(reset[:, None, None], head_input[:, None], history)
+            stacked = jnp.concatenate([history, head_input[:, None]], axis=1)
+            carry = (carry, stacked[:, 1:])
+            head_input = stacked.reshape(stacked.shape[0], -1)
         # The paper trains the encoder by the projection loss alone: policy and value
         # read inputs that carry no gradient back into it.
         policy, value = self.heads(jax.lax.stop_gradient(head_input) if self.detach_encoder else head_input)
@@ -98,11 +114,11 @@ class ModelSpec:
     obs_shape: tuple  # one env's observation, as `module` reads it (without batch)
 
     def initial_carry(self, batch: int):
-        enc = self.module.encoder
-        if not self.module.recurrent:
-            return ()
-        height, width = self.obs_shape[1], self.obs_shape[2]
-        return enc.initial_carry(batch, height, width)
+        agent = self.module
+        carry = agent.encoder.initial_carry(batch, self.obs_shape[1], self.obs_shape[2]) if agent.recurrent else ()
+        if agent.head_stack > 1:
+            carry = (carry, jnp.zeros((batch, agent.head_stack - 1, agent.state_size)))
+        return carry
 
     def init(self, key, batch: int = 1):
         obs = jnp.zeros((batch,) + tuple(self.obs_shape))
@@ -119,6 +135,7 @@ def make_model(
     detach_encoder: bool | None = None,
     hidden: tuple = (64, 64),
     head_input: str = "features",
+    head_stack: int = 1,
     **encoder_options,
 ) -> ModelSpec:
     """Build a registered model. `obs_shape` is one env's input for that model (see
@@ -128,6 +145,8 @@ def make_model(
         raise ValueError(f"model={name!r} is invalid: allowed values are {sorted(MODEL_INPUTS)}")
     if head_input not in HEAD_INPUTS:
         raise ValueError(f"head_input={head_input!r} is invalid: allowed values are {list(HEAD_INPUTS)}")
+    if head_stack < 1 or (head_stack > 1 and head_input != "projection"):
+        raise ValueError(f"head_stack={head_stack!r} is invalid: 1, or more with head_input='projection'")
     unknown = sorted(set(encoder_options) - set(ENCODER_OPTIONS[name]))
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
@@ -141,6 +160,7 @@ def make_model(
         recurrent=name in ("ceril", "snn"),
         detach_encoder=detach,
         head_input=head_input,
+        head_stack=head_stack,
     )
     return ModelSpec(name=name, input=MODEL_INPUTS[name], module=agent, obs_shape=tuple(obs_shape))
 

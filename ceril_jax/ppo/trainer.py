@@ -158,7 +158,8 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
             options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
     return nets.make_model(
         cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
-        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, head_input=m.head_input, **options,
+        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, head_input=m.head_input,
+        head_stack=m.head_stack, **options,
     )
 
 
