@@ -1,6 +1,6 @@
-"""End-to-end training throughput (decisions/s) of every model on CartPole at defaults.
+"""End-to-end training throughput (decisions/s) of every model on CartPole at defaults (or with overrides).
 
-    python benchmarks/train_throughput.py [--models ceril state] [--updates 4]
+    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [key=value ...]
 
 Times jitted chunks of PPO updates (rollout with physics, rendering, events and the
 encoder; GAE; all epochs) after compilation, and prints beside them the FLOP rate the
@@ -52,7 +52,7 @@ def encoder_flops(cfg, model) -> float:
     enc = model.module.encoder
     shape = model.obs_shape
     bins, (h, w, cin) = (shape[0], shape[1:]) if len(shape) == 4 else (1, shape)
-    flops, c_prev = 0.0, cin
+    flops, c_prev = 0.0, cin + (1 if getattr(enc, "integrate", 0.0) else 0)  # the event integral is one more input channel
     for (ho, wo, c), k in zip(stack_shapes(h, w, enc.channels, enc.kernels, enc.strides), enc.kernels):
         flops += 2 * ho * wo * k * k * c_prev * c * bins
         c_prev = c
@@ -67,19 +67,21 @@ def main():
     parser.add_argument("--models", nargs="+", default=list(C.MODELS))
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI")
     args = parser.parse_args()
     print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
     print("| model | decisions/s | compile s | encoder GFLOP/s | settings |")
     print("|---|---|---|---|---|")
     for model in args.models:
-        cfg = C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}"])
+        cfg = C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides])
         trainer = make_train(cfg)
         runner = trainer.init(jax.random.PRNGKey(0))
         t0 = time.perf_counter()
         compiled = trainer.train_chunk.lower(runner).compile()
         compile_s = time.perf_counter() - t0
-        passes = 1 + 3 * (cfg.ppo.proj_epochs if trainer.model.module.detach_encoder else cfg.ppo.epochs)
+        split = trainer.model.module.detach_encoder and trainer.model.module.encoder is not None
+        passes = 1 + 3 * (cfg.ppo.proj_epochs if split else cfg.ppo.epochs)
         flops_per_decision = passes * encoder_flops(cfg, trainer.model)
         runner, _ = compiled(runner)
         jax.block_until_ready(runner)
@@ -92,7 +94,7 @@ def main():
         dt = float(np.median(times))
         decisions = args.updates * cfg.ppo.num_envs * cfg.ppo.num_steps
         p, s = cfg.ppo, cfg.sim
-        settings = f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}"
+        settings = f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}" + (f", projection epochs {p.proj_epochs}" if split else "")
         print(f"| {model} | {decisions / dt:,.0f} | {compile_s:.0f} | {flops_per_decision * decisions / dt / 1e9:.1f} | {settings} |", flush=True)
 
 
