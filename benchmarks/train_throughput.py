@@ -80,7 +80,7 @@ def main():
         t0 = time.perf_counter()
         compiled = trainer.train_chunk.lower(runner).compile()
         compile_s = time.perf_counter() - t0
-        split = trainer.model.module.detach_encoder and trainer.model.module.encoder is not None
+        split = trainer.model.module.separate_encoder_update
         passes = 1 + 3 * (cfg.ppo.proj_epochs if split else cfg.ppo.epochs)
         flops_per_decision = passes * encoder_flops(cfg, trainer.model)
         runner, _ = compiled(runner)

@@ -62,6 +62,12 @@ class Agent(nn.Module):
     # ones ride in the carry as (encoder carry, [B, head_stack - 1, state_size]).
     head_stack: int = 1
 
+    @property
+    def separate_encoder_update(self) -> bool:
+        """The encoder learns from the projection loss alone, in its own epochs (the PPO
+        epochs train only the heads)."""
+        return self.detach_encoder and self.encoder is not None
+
     @nn.compact
     def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0):
         """One decision per batch entry; or, with `every` = N (EDeNN only), sequences of

@@ -173,7 +173,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
     num_minibatches = batch // p.minibatch_size
     num_updates = max(1, cfg.total_steps // (E * T))  # as if each decision held one env step
 
-    split_mode = model.module.detach_encoder and model.module.encoder is not None
+    split_mode = model.module.separate_encoder_update
 
     def adam(lr, epochs_per_update):
         rate = optax.linear_schedule(lr, 0.0, num_updates * epochs_per_update * num_minibatches) if p.anneal_lr else lr
