@@ -1,6 +1,6 @@
 """End-to-end training throughput (decisions/s) of every model on CartPole at defaults (or with overrides).
 
-    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [key=value ...]
+    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [--sb3 auto|off] [key=value ...]
 
 Times jitted chunks of PPO updates (rollout with physics, rendering, events and the
 encoder; GAE; all epochs) after compilation, and prints beside them the FLOP rate the
@@ -8,27 +8,37 @@ encoder achieves (its multiply-adds counted from the layer shapes: one forward p
 decision in the rollout, and about three forward passes' worth for each training pass
 over it) and this machine's matmul FLOP rate measured in the same run, so the gap to the
 hardware shows. (XLA's own cost analysis counts a loop body once, so it is not used.)
-stable-baselines3 is not a dependency; when it is installed, its PPO + NatureCNN on
-gymnasium-rendered event frames could be timed beside (not implemented here: it is not
-installed on the development machine).
+
+When stable-baselines3 is installed (`pip install .[bench]`), the same run is timed
+beside it: SB3's PPO with its stock NatureCNN on event frames that a conventional CPU
+pipeline makes from gymnasium's own CartPole-v1 (`GymEventFrames`: N sub-steps of tau / N,
+each rendered by pygame, cropped, greyed and resized with PIL, ESIM event counts in
+NumPy), with the same envs, rollout length, epochs, minibatch, heads and PPO constants.
+ceril_jax's `naturecnn_e` is timed again at SB3's NatureCNN widths (32-64-64), and the
+ratios are printed.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import importlib.util
 import os
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygame draws off-screen
 
+import gymnasium as gym
 import jax
-import jax.numpy as jnp
 import numpy as np
+from PIL import Image
 
 from ceril_jax import config as C
+from ceril_jax.events.simulator import EventConfig
 from ceril_jax.ppo.trainer import make_train
 from common import machine
+
+SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
 
 def matmul_gflops(n=2048, repeats=5):
@@ -61,41 +71,165 @@ def encoder_flops(cfg, model) -> float:
     return flops
 
 
+class GymEventFrames(gym.Wrapper):
+    """gymnasium's CartPole-v1 seen by an event camera, the way a CPU pipeline would do it.
+
+    One step is one decision: N sub-steps of tau / N (the Euler step ceril_jax's CartPole
+    takes), each rendered by gymnasium (pygame, 600 x 400), cropped to `sim.crop`, greyed
+    (BT.601) and resized (antialiased bilinear) with PIL; ESIM's per-pixel rule in NumPy
+    (an event per threshold crossed of the log intensity, the reference following).
+    Observation: uint8 [2, H, W] counts of positive and negative events in the decision.
+    """
+
+    def __init__(self, cfg: C.TrainConfig):
+        s, e = cfg.sim, cfg.events
+        env = gym.make("CartPole-v1", render_mode="rgb_array", max_episode_steps=500 * s.substeps)
+        env.unwrapped.tau /= s.substeps
+        super().__init__(env)
+        self.substeps, self.size, self.crop = s.substeps, (s.width, s.height), s.crop
+        self.thresholds = np.array([e.threshold_pos, e.threshold_neg], np.float32)[:, None, None]
+        self.observation_space = gym.spaces.Box(0, 255, (2, s.height, s.width), np.uint8)
+
+    def _log_intensity(self):
+        rgb = Image.fromarray(self.env.render())
+        w, h = rgb.size
+        left, right, bottom, top = self.crop  # y up
+        box = (round(left * w), round((1 - top) * h), round(right * w), round((1 - bottom) * h))
+        grey = np.asarray(rgb.crop(box).convert("L").resize(self.size, Image.BILINEAR), np.float32) / 255.0
+        return np.log(EventConfig.log_eps + grey)
+
+    def reset(self, **kwargs):
+        _, info = self.env.reset(**kwargs)
+        self.reference = self._log_intensity()
+        return np.zeros(self.observation_space.shape, np.uint8), info
+
+    def step(self, action):
+        counts, reward = np.zeros(self.observation_space.shape, np.float32), 0.0
+        for _ in range(self.substeps):
+            _, r, terminated, truncated, info = self.env.step(action)
+            reward += r / self.substeps
+            diff = self._log_intensity() - self.reference
+            polarity = np.stack([diff > 0, diff < 0])
+            crossed = np.floor(np.abs(diff) / self.thresholds) * polarity
+            counts += crossed
+            self.reference += crossed[0] * self.thresholds[0] - crossed[1] * self.thresholds[1]
+            if terminated or truncated:
+                break
+        return np.minimum(counts, 255).astype(np.uint8), reward, terminated, truncated, info
+
+
+def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
+    """Decisions/s of jitted chunks of `cfg.updates_per_chunk` updates, after compilation."""
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    t0 = time.perf_counter()
+    compiled = trainer.train_chunk.lower(runner).compile()
+    compile_s = time.perf_counter() - t0
+    runner, _ = compiled(runner)
+    jax.block_until_ready(runner)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        runner, m = compiled(runner)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    decisions = cfg.updates_per_chunk * cfg.ppo.num_envs * cfg.ppo.num_steps
+    return dict(decisions_per_s=decisions / float(np.median(times)), compile_s=compile_s, trainer=trainer)
+
+
+def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
+    """Decisions/s of SB3 PPO + NatureCNN on `GymEventFrames`, `cfg.updates_per_chunk`
+    updates per timing, after one untimed update; the PPO settings are `cfg`'s."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    p, hidden = cfg.ppo, list(cfg.model_cfg.hidden)
+    venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=dict(cfg=cfg))
+    model = PPO(
+        "CnnPolicy", venv, learning_rate=p.lr, n_steps=p.num_steps, batch_size=p.minibatch_size, n_epochs=p.epochs,
+        gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip, ent_coef=p.ent_coef, vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm, normalize_advantage=p.normalize_advantages, seed=cfg.seed, device="cpu",
+        # Event counts are read raw, as ceril_jax's naturecnn_e reads them (not / 255).
+        policy_kwargs=dict(features_extractor_kwargs=dict(features_dim=cfg.model_cfg.features),
+                           net_arch=dict(pi=hidden, vf=hidden), normalize_images=False),
+    )
+    per_update = p.num_envs * p.num_steps
+    model.learn(per_update)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.learn(cfg.updates_per_chunk * per_update, reset_num_timesteps=False)
+        times.append(time.perf_counter() - t0)
+    venv.close()
+    return cfg.updates_per_chunk * per_update / float(np.median(times))
+
+
+def time_gym_frames(cfg: C.TrainConfig, decisions: int = 300) -> float:
+    """Decisions/s of one `GymEventFrames` env alone, random actions: the pipeline's own cost."""
+    env, rng = GymEventFrames(cfg), np.random.default_rng(cfg.seed)
+    env.reset(seed=cfg.seed)
+    t0 = time.perf_counter()
+    for _ in range(decisions):
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+        if terminated or truncated:
+            env.reset()
+    return decisions / (time.perf_counter() - t0)
+
+
+def settings(cfg: C.TrainConfig, split: bool) -> str:
+    p, s = cfg.ppo, cfg.sim
+    return (f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}"
+            + (f", projection epochs {p.proj_epochs}" if split else ""))
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="cartpole")
     parser.add_argument("--models", nargs="+", default=list(C.MODELS))
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sb3", choices=("auto", "off"), default="auto",
+                        help="time stable-baselines3 beside (auto: when it is installed; CartPole only)")
     parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI")
-    args = parser.parse_args()
+    args = parser.parse_intermixed_args()
+    parse = lambda model, *extra: C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra])
+    overrides_as_models = [m for m in args.models if "=" in m]
+    if overrides_as_models:
+        parser.error(f"--models got {overrides_as_models}: give key=value overrides before --models, or after --")
+    try:  # every override is checked before anything is timed
+        configs = {model: parse(model) for model in args.models}
+    except ValueError as e:
+        parser.error(str(e))
+    sb3 = args.sb3 == "auto" and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
     print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
     print("| model | decisions/s | compile s | encoder GFLOP/s | settings |")
     print("|---|---|---|---|---|")
-    for model in args.models:
-        cfg = C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides])
-        trainer = make_train(cfg)
-        runner = trainer.init(jax.random.PRNGKey(0))
-        t0 = time.perf_counter()
-        compiled = trainer.train_chunk.lower(runner).compile()
-        compile_s = time.perf_counter() - t0
+    rates = {}
+    for model, cfg in configs.items():
+        result = time_ceril_jax(cfg, args.repeats)
+        trainer, rates[model] = result["trainer"], result["decisions_per_s"]
         split = trainer.model.module.separate_encoder_update
         passes = 1 + 3 * (cfg.ppo.proj_epochs if split else cfg.ppo.epochs)
-        flops_per_decision = passes * encoder_flops(cfg, trainer.model)
-        runner, _ = compiled(runner)
-        jax.block_until_ready(runner)
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            runner, m = compiled(runner)
-            jax.block_until_ready(m)
-            times.append(time.perf_counter() - t0)
-        dt = float(np.median(times))
-        decisions = args.updates * cfg.ppo.num_envs * cfg.ppo.num_steps
-        p, s = cfg.ppo, cfg.sim
-        settings = f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}" + (f", projection epochs {p.proj_epochs}" if split else "")
-        print(f"| {model} | {decisions / dt:,.0f} | {compile_s:.0f} | {flops_per_decision * decisions / dt / 1e9:.1f} | {settings} |", flush=True)
+        gflops = passes * encoder_flops(cfg, trainer.model) * rates[model] / 1e9
+        print(f"| {model} | {rates[model]:,.0f} | {result['compile_s']:.0f} | {gflops:.1f} | {settings(cfg, split)} |", flush=True)
+    if not sb3:
+        print("# stable-baselines3 side by side: not run (" + ("--sb3 off" if args.sb3 == "off" else
+              "CartPole only" if args.env != "cartpole" else "not installed: pip install .[bench]") + ")")
+        return
+    wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
+    cfg = parse("naturecnn_e", f"net.channels=[{wide}]")
+    rates["naturecnn_e (32-64-64)"] = time_ceril_jax(cfg, args.repeats)["decisions_per_s"]
+    print(f"| naturecnn_e (32-64-64) | {rates['naturecnn_e (32-64-64)']:,.0f} | | | {settings(cfg, False)}, SB3's NatureCNN widths |", flush=True)
+    import stable_baselines3
+    import torch
+
+    sb3_rate = time_sb3(cfg, args.repeats)
+    print(f"| SB3 PPO + NatureCNN, gymnasium event frames | {sb3_rate:,.0f} | | | {settings(cfg, False)}; "
+          f"stable-baselines3 {stable_baselines3.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads) |")
+    print(f"# GymEventFrames alone (one env, random actions, no learning): {time_gym_frames(cfg):,.0f} decisions/s")
+    for name, rate in rates.items():
+        print(f"# {name} / SB3: {rate / sb3_rate:.1f}x")
 
 
 if __name__ == "__main__":
