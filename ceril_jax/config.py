@@ -106,6 +106,10 @@ class TrainConfig:
     updates_per_chunk: int = 10  # updates per jitted call (between logs/checkpoints)
     eval_every: int = 2  # chunks between evaluations
     eval_episodes: int = 20
+    # Evaluate the policy's mode (SB3's `deterministic=True`), or sample from it, as
+    # rl-baselines3-zoo does for Atari, where a near-uniform policy's mode can be one
+    # fixed action.
+    eval_deterministic: bool = True
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)

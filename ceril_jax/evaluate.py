@@ -1,8 +1,9 @@
 """Evaluate a trained run and film one episode.
 
-    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123] [video_decisions=1000]
+    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123] [video_decisions=1000] [deterministic=true|false]
 
-Reloads the run's config and checkpoint, runs the greedy policy on `episodes` fresh envs
+Reloads the run's config and checkpoint, runs the policy (greedy, or sampled with
+`deterministic=false`; default: the run's `eval_deterministic`) on `episodes` fresh envs
 (their own seeds), writes `evaluate.json` and `episode.gif`: per sub-step, the grey
 frame, the events (ON blue, OFF red) for event-based models, and the action stream as a
 bar underneath (its position shows the action; Pendulum: the torque).
@@ -28,7 +29,7 @@ from ceril_jax import config as C
 from ceril_jax.events.show import event_image
 from ceril_jax.train import Checkpoints, atomic_write
 
-DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000}
+DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000, "deterministic": None}
 
 
 def load_run(out: Path, checkpoint: str = "best", **overrides):
@@ -44,7 +45,7 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
 
 
 def film_episode(trainer, params, key, max_decisions=None):
-    """One greedy episode (its first `max_decisions` decisions at most), stepped as the
+    """One evaluation episode (its first `max_decisions` decisions at most), stepped as the
     trainer's evaluation steps it: grey frames, event volumes and actions per decision."""
     env = trainer.eval_env
     steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
@@ -55,7 +56,7 @@ def film_episode(trainer, params, key, max_decisions=None):
 
         def body(carry, k):
             state, enc, reset = carry
-            nxt, out, action = trainer.greedy_step(params, state, enc, reset, k)
+            nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
             frames = jax.vmap(lambda s: _frames(env, s))(nxt)
             return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs[0], frames[0], action[0], nxt.info["frame_valid"][0], nxt.done[0])
 
@@ -117,10 +118,17 @@ def main(argv: list[str]) -> int:
     if cfg_cli.checkpoint not in ("best", "latest"):
         print("error: checkpoint must be 'best' or 'latest'", file=sys.stderr)
         return 2
+    if cfg_cli.deterministic not in (None, True, False):
+        print("error: deterministic must be true or false", file=sys.stderr)
+        return 2
     out = Path(cfg_cli.out)
-    trainer, runner = load_run(out, cfg_cli.checkpoint, eval_episodes=int(cfg_cli.episodes))
+    overrides = {"eval_episodes": int(cfg_cli.episodes)}
+    if cfg_cli.deterministic is not None:
+        overrides["eval_deterministic"] = bool(cfg_cli.deterministic)
+    trainer, runner = load_run(out, cfg_cli.checkpoint, **overrides)
     returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
-    result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "mean_return": float(returns.mean()),
+    result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "deterministic": trainer.config.eval_deterministic,
+              "mean_return": float(returns.mean()),
               "std_return": float(returns.std()), "episodes": int(returns.size), "returns": returns.tolist()}
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if cfg_cli.video:

@@ -127,6 +127,26 @@ def test_evaluation_covers_the_longest_episode(control, expected):
     assert episode_decisions(tiny(**control), 500) == expected
 
 
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_evaluation_acts_greedily_unless_told_to_sample(deterministic):
+    """`eval_deterministic` picks each env's most likely action (NumPy argmax of the
+    logits); `false` samples, so near the start, where the policy is near uniform, many
+    of 256 envs act otherwise."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", eval_deterministic=deterministic))
+    params, n = trainer.init(jax.random.PRNGKey(0)).params, 256
+    state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
+    step = jax.jit(trainer.eval_step)
+    _, out, action = step(params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
+    argmax = np.argmax(np.asarray(out.policy.logits), axis=-1)
+    differs = np.mean(np.asarray(action) != argmax)
+    if deterministic:
+        assert differs == 0
+    else:
+        assert 0.2 < differs < 0.8
+
+
 def test_warmup_trains_only_the_encoder_first():
     """With ppo.warmup_updates=1 the first update leaves the heads (and their Adam state)
     at init while the encoder learns; the second update trains the heads too."""

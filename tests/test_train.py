@@ -38,6 +38,7 @@ TINY = [
         ("net.head_input=mu", "net.head_input"),
         ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read
         ("net.head_stack=2", "net.head_stack"),  # stacks projections only
+        ("eval_deterministic=maybe", "eval_deterministic"),
     ],
 )
 def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):
@@ -72,8 +73,10 @@ def test_smoke_run_writes_every_output(model, tmp_path):
     if model in ("ceril", "naturecnn"):  # reload, evaluate and film (event and RGB inputs)
         from ceril_jax.evaluate import main as evaluate
 
-        assert evaluate([f"out={out}", "episodes=3"]) == 0
-        assert json.loads((out / "evaluate.json").read_text())["episodes"] == 3
+        sampled = model == "naturecnn"  # the run's greedy default, and sampling asked for on the CLI
+        assert evaluate([f"out={out}", "episodes=3"] + (["deterministic=false"] if sampled else [])) == 0
+        result = json.loads((out / "evaluate.json").read_text())
+        assert result["episodes"] == 3 and result["deterministic"] is not sampled
         assert (out / "episode.gif").stat().st_size > 0
 
 

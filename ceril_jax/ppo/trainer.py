@@ -139,7 +139,7 @@ class Trainer(NamedTuple):
     init: Any  # key -> Runner
     rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
     train_chunk: Any  # Runner -> (Runner, metrics)
-    greedy_step: Any  # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
+    eval_step: Any  # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
     projection_loss: Any  # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
     evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
 
@@ -415,16 +415,19 @@ def make_train(cfg: TrainConfig) -> Trainer:
     eval_env = TrainEnv(cfg, model.input) if getattr(env.base, "host_backed", False) else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
 
-    def greedy_step(params, state, carry, reset, key):
-        """One greedy decision of a batch of evaluation envs (no auto-reset), at the
-        configured decision intervals: (next state, agent output, action)."""
-        out, action = act(params, jax.vmap(eval_env.view)(state.obs), carry, reset, key, greedy=True, valid=state.info["frame_valid"])
-        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, key))
+    def eval_step(params, state, carry, reset, key):
+        """One decision of a batch of evaluation envs (no auto-reset), greedy unless
+        `eval_deterministic=false`, at the configured decision intervals: (next state,
+        agent output, action)."""
+        k_act, k_interval = jax.random.split(key)
+        obs = jax.vmap(eval_env.view)(state.obs)
+        out, action = act(params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"])
+        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, k_interval))
         return state, out, action
 
     @jax.jit
     def evaluate(params, key):
-        """Greedy policy on `eval_episodes` fresh envs with their own seeds, until every
+        """The policy on `eval_episodes` fresh envs with their own seeds, until every
         episode has ended (at most `max_decisions` decisions)."""
         n = cfg.eval_episodes
         k_reset, k_run = jax.random.split(key)
@@ -434,7 +437,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
         def body(c: EvalCarry):
             k_step, key = jax.random.split(c.key)
-            state, out, _ = greedy_step(params, c.state, c.carry, c.reset, k_step)
+            state, out, _ = eval_step(params, c.state, c.carry, c.reset, k_step)
             return EvalCarry(
                 state=state, carry=out.carry, reset=jnp.zeros(n, bool), episode_return=c.episode_return + c.alive * state.reward,
                 alive=c.alive * (1.0 - state.done), decisions=c.decisions + 1, key=key,
@@ -452,7 +455,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     return Trainer(
         config=cfg, model=model, env=env, eval_env=eval_env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout,
-        train_chunk=train_chunk, greedy_step=greedy_step, projection_loss=projection_loss, evaluate=evaluate,
+        train_chunk=train_chunk, eval_step=eval_step, projection_loss=projection_loss, evaluate=evaluate,
     )
 
 
