@@ -134,7 +134,8 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     decisions = cfg.updates_per_chunk * cfg.ppo.num_envs * cfg.ppo.num_steps
-    return dict(decisions_per_s=decisions / float(np.median(times)), compile_s=compile_s, trainer=trainer)
+    return dict(decisions_per_s=decisions / float(np.median(times)), compile_s=compile_s, trainer=trainer,
+                events_per_frame=float(np.mean(m["events_per_frame"])))
 
 
 def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
@@ -164,16 +165,19 @@ def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
     return cfg.updates_per_chunk * per_update / float(np.median(times))
 
 
-def time_gym_frames(cfg: C.TrainConfig, decisions: int = 300) -> float:
-    """Decisions/s of one `GymEventFrames` env alone, random actions: the pipeline's own cost."""
+def time_gym_frames(cfg: C.TrainConfig, decisions: int = 300) -> tuple[float, float]:
+    """One `GymEventFrames` env alone, random actions (the pipeline's own cost):
+    decisions/s and events per frame (sub-step)."""
     env, rng = GymEventFrames(cfg), np.random.default_rng(cfg.seed)
     env.reset(seed=cfg.seed)
+    events = 0.0
     t0 = time.perf_counter()
     for _ in range(decisions):
-        _, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+        events += float(obs.sum())
         if terminated or truncated:
             env.reset()
-    return decisions / (time.perf_counter() - t0)
+    return decisions / (time.perf_counter() - t0), events / (decisions * cfg.sim.substeps)
 
 
 def settings(cfg: C.TrainConfig, split: bool) -> str:
@@ -219,7 +223,8 @@ def main():
         return
     wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
     cfg = parse("naturecnn_e", f"net.channels=[{wide}]")
-    rates["naturecnn_e (32-64-64)"] = time_ceril_jax(cfg, args.repeats)["decisions_per_s"]
+    wide_result = time_ceril_jax(cfg, args.repeats)
+    rates["naturecnn_e (32-64-64)"] = wide_result["decisions_per_s"]
     print(f"| naturecnn_e (32-64-64) | {rates['naturecnn_e (32-64-64)']:,.0f} | | | {settings(cfg, False)}, SB3's NatureCNN widths |", flush=True)
     import stable_baselines3
     import torch
@@ -227,7 +232,10 @@ def main():
     sb3_rate = time_sb3(cfg, args.repeats)
     print(f"| SB3 PPO + NatureCNN, gymnasium event frames | {sb3_rate:,.0f} | | | {settings(cfg, False)}; "
           f"stable-baselines3 {stable_baselines3.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads) |")
-    print(f"# GymEventFrames alone (one env, random actions, no learning): {time_gym_frames(cfg):,.0f} decisions/s")
+    alone, gym_events = time_gym_frames(cfg)
+    print(f"# GymEventFrames alone (one env, random actions, no learning): {alone:,.0f} decisions/s")
+    print(f"# events per frame: GymEventFrames {gym_events:.1f} (random actions), "
+          f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's timed rollouts)")
     for name, rate in rates.items():
         print(f"# {name} / SB3: {rate / sb3_rate:.1f}x")
 
