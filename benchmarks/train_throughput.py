@@ -36,7 +36,8 @@ from PIL import Image
 from ceril_jax import config as C
 from ceril_jax.events.simulator import EventConfig
 from ceril_jax.ppo.trainer import make_train
-from common import machine
+from ceril_jax.sim import render as R
+from common import machine, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
@@ -86,16 +87,16 @@ class GymEventFrames(gym.Wrapper):
         env = gym.make("CartPole-v1", render_mode="rgb_array", max_episode_steps=500 * s.substeps)
         env.unwrapped.tau /= s.substeps
         super().__init__(env)
-        self.substeps, self.size, self.crop = s.substeps, (s.width, s.height), s.crop
+        self.substeps, self.size = s.substeps, (s.width, s.height)
+        screen = (env.unwrapped.screen_width, env.unwrapped.screen_height)
+        rows, cols = R.Viewport(s.height, s.width, screen, s.crop).screen_slices()
+        self.box = (cols.start, rows.start, cols.stop, rows.stop)  # PIL's (left, upper, right, lower)
         self.thresholds = np.array([e.threshold_pos, e.threshold_neg], np.float32)[:, None, None]
         self.observation_space = gym.spaces.Box(0, 255, (2, s.height, s.width), np.uint8)
 
     def _log_intensity(self):
         rgb = Image.fromarray(self.env.render())
-        w, h = rgb.size
-        left, right, bottom, top = self.crop  # y up
-        box = (round(left * w), round((1 - top) * h), round(right * w), round((1 - bottom) * h))
-        grey = np.asarray(rgb.crop(box).convert("L").resize(self.size, Image.BILINEAR), np.float32) / 255.0
+        grey = np.asarray(rgb.crop(self.box).convert("L").resize(self.size, Image.BILINEAR), np.float32) / 255.0
         return np.log(EventConfig.log_eps + grey)
 
     def reset(self, **kwargs):
@@ -125,17 +126,11 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
     t0 = time.perf_counter()
     compiled = trainer.train_chunk.lower(runner).compile()
     compile_s = time.perf_counter() - t0
-    runner, _ = compiled(runner)
-    jax.block_until_ready(runner)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        runner, m = compiled(runner)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
+    runner, metrics = jax.block_until_ready(compiled(runner))  # untimed: from a state past init
+    seconds = median_seconds(compiled, runner, repeats=repeats, warmup=False)
     decisions = cfg.updates_per_chunk * cfg.ppo.num_envs * cfg.ppo.num_steps
-    return dict(decisions_per_s=decisions / float(np.median(times)), compile_s=compile_s, trainer=trainer,
-                events_per_frame=float(np.mean(m["events_per_frame"])))
+    return dict(decisions_per_s=decisions / seconds, compile_s=compile_s, trainer=trainer,
+                events_per_frame=float(np.mean(metrics["events_per_frame"])))
 
 
 def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
@@ -156,13 +151,10 @@ def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
     )
     per_update = p.num_envs * p.num_steps
     model.learn(per_update)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        model.learn(cfg.updates_per_chunk * per_update, reset_num_timesteps=False)
-        times.append(time.perf_counter() - t0)
+    # reset_num_timesteps=False: each call runs `updates_per_chunk` more updates from where the last stopped
+    seconds = median_seconds(lambda: model.learn(cfg.updates_per_chunk * per_update, reset_num_timesteps=False), repeats=repeats, warmup=False)
     venv.close()
-    return cfg.updates_per_chunk * per_update / float(np.median(times))
+    return cfg.updates_per_chunk * per_update / seconds
 
 
 def time_gym_frames(cfg: C.TrainConfig, decisions: int = 300) -> tuple[float, float]:
@@ -235,7 +227,7 @@ def main():
     alone, gym_events = time_gym_frames(cfg)
     print(f"# GymEventFrames alone (one env, random actions, no learning): {alone:,.0f} decisions/s")
     print(f"# events per frame: GymEventFrames {gym_events:.1f} (random actions), "
-          f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's timed rollouts)")
+          f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's rollouts, the chunk before the timed ones)")
     for name, rate in rates.items():
         print(f"# {name} / SB3: {rate / sb3_rate:.1f}x")
 

@@ -274,10 +274,7 @@ class GymBridge(Env):
         height, width = resolution if resolution is not None else info["default_resolution"]
         sh, sw = info["screen"]
         self.viewport = R.Viewport(int(height), int(width), (sw, sh), tuple(crop), rgb)
-        left, right, bottom, top = crop  # y up, as the rasteriser's crop
-        rows = slice(int(round((1 - top) * sh)), int(round((1 - bottom) * sh)))
-        cols = slice(int(round(left * sw)), int(round(right * sw)))
-        self.host = HostVector(name, info, substeps, rows, cols)
+        self.host = HostVector(name, info, substeps, *self.viewport.screen_slices())
         self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = info["discrete"], info["num_actions"]
         self.max_steps = -(-info["max_episode_steps"] // substeps)

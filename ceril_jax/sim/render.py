@@ -40,6 +40,13 @@ class Viewport:
     def channels(self) -> int:
         return 3 if self.rgb else 1
 
+    def screen_slices(self) -> tuple[slice, slice]:
+        """The crop as row and column slices of the screen's image (row 0 on top)."""
+        sw, sh = self.screen
+        left, right, bottom, top = self.crop
+        rows = slice(int(round((1 - top) * sh)), int(round((1 - bottom) * sh)))
+        return rows, slice(int(round(left * sw)), int(round(right * sw)))
+
     def grid(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Pixel-centre coordinates sx [1, W], sy [H, 1] (screen units) and pixel size."""
         sw, sh = self.screen
