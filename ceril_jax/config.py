@@ -63,6 +63,9 @@ class ModelConfig:
     decay_init: tuple[float, ...] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
     padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
     integrate: float = 0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
+    # ceril, naturecnn_e, snn: the first convolution gathers at most this many occupied
+    # stride x stride blocks of each bin (events are sparse), dense when a batch holds more; 0: always dense
+    sparse_blocks: int = 32
     detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
     head_input: str = "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
     head_stack: int = 1  # with head_input=projection: the heads read the last this many decisions' projections
@@ -272,6 +275,7 @@ def validate(cfg: TrainConfig) -> None:
            "1 unless model=ceril with a detached encoder")
     _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
+    _check(m.sparse_blocks >= 0, "net.sparse_blocks", m.sparse_blocks, "integers >= 0 (0: dense)")
     from ceril_jax.nets import HEAD_INPUTS
 
     _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))

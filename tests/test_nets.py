@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from ceril_jax import nets
-from ceril_jax.nets.layers import conv2d
+from ceril_jax.nets import layers
+from ceril_jax.nets.layers import block_sparse_conv2d, conv2d
 
 
 def numpy_conv(x, w, stride):
@@ -47,7 +48,7 @@ def edec():
     return layer, params, x
 
 
-@pytest.mark.parametrize("recurrence", ["associative", "scan"])
+@pytest.mark.parametrize("recurrence", ["unroll", "associative", "scan"])
 def test_edec_matches_numpy_loop(edec, recurrence):
     layer, params, x = edec
     layer = layer.clone(recurrence=recurrence)
@@ -219,8 +220,7 @@ def test_decay_recurrence_paths_agree_with_masks():
     valid = jax.random.bernoulli(jax.random.PRNGKey(2), 0.6, (3, 7))
     starts = jnp.zeros((3, 7), bool).at[0, 4].set(True).at[1, 0].set(True).at[2, 2].set(True)
     valid = valid | starts  # an episode starts at a bin that holds time
-    a = nets.decay_recurrence(z, h0, d, "associative", valid, starts)
-    b = nets.decay_recurrence(z, h0, d, "scan", valid, starts)
+    paths = [nets.decay_recurrence(z, h0, d, method, valid, starts) for method in ("unroll", "associative", "scan")]
     ref = np.zeros((3, 7, 4))
     for i in range(3):
         h = np.asarray(h0[i])
@@ -230,8 +230,10 @@ def test_decay_recurrence_paths_agree_with_masks():
             if valid[i, t]:
                 h = np.asarray(z[i, t]) + np.asarray(d) * h
             ref[i, t] = h
-    np.testing.assert_allclose(a, ref, atol=1e-5)
-    np.testing.assert_allclose(b, ref, atol=1e-5)
+    for y in paths:
+        np.testing.assert_allclose(y, ref, atol=1e-5)
+    with pytest.raises(ValueError, match="recurrence"):
+        nets.decay_recurrence(z, h0, d, "parallel")
 
 
 def test_decay_init_sets_each_layers_memory():
@@ -368,3 +370,79 @@ def test_heads_can_read_the_last_few_projections():
         np.testing.assert_allclose(out.value, value, atol=1e-5)
     with pytest.raises(ValueError, match="head_stack"):
         nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_stack=2)
+
+
+def sparse_events(key, shape, blocks_per_image, block=4):
+    """Event counts [..., H, W, C] in `blocks_per_image` random block x block cells of each
+    image (a few pixels each), zeros elsewhere."""
+    *lead, h, w, c = shape
+    n = int(np.prod(lead))
+    rng = np.random.default_rng(key)
+    x = np.zeros((n, h, w, c), np.float32)
+    for i in range(n):
+        cells = rng.choice((h // block) * (w // block), blocks_per_image, replace=False)
+        for cell in cells:
+            y0, x0 = (cell // (w // block)) * block, (cell % (w // block)) * block
+            for _ in range(3):
+                x[i, y0 + rng.integers(block), x0 + rng.integers(block), rng.integers(c)] += rng.integers(1, 4)
+    return jnp.asarray(x.reshape(shape))
+
+
+def lax_conv(x, w, stride, padding):
+    lead = x.shape[:-3]
+    out = jax.lax.conv_general_dilated(x.reshape((-1,) + x.shape[-3:]), w, (stride, stride), padding.upper(),
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return out.reshape(lead + out.shape[1:])
+
+
+@pytest.mark.parametrize("kernel,stride,padding,shape", [
+    (8, 4, "valid", (2, 3, 41, 83, 2)),  # sizes that leave rows and columns unread
+    (4, 2, "valid", (4, 12, 18, 3)),
+    (8, 4, "same", (2, 40, 80, 2)),
+])
+def test_block_sparse_conv2d_matches_lax_conv(monkeypatch, kernel, stride, padding, shape):
+    """Within capacity the gathered blocks alone give lax.conv's output and weight
+    gradient; above it the dense fallback runs. The dense conv2d is replaced by NaNs to
+    show which branch computed each result. (5 cells of events per image occupy at most
+    5 blocks, or 20 where "same" padding shifts the block grid: capacity 20 fits, 3 not.)"""
+    x = sparse_events(0, shape, blocks_per_image=5, block=stride)
+    w = jax.random.normal(jax.random.PRNGKey(1), (kernel, kernel, shape[-1], 6))
+    cot = jax.random.normal(jax.random.PRNGKey(2), lax_conv(x, w, stride, padding).shape)
+    want = lax_conv(x, w, stride, padding)
+    want_grad = jax.grad(lambda w: jnp.sum(lax_conv(x, w, stride, padding) * cot))(w)
+    grad = lambda capacity: jax.grad(lambda w: jnp.sum(block_sparse_conv2d(x, w, stride, capacity, padding) * cot))(w)
+    np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 20, padding), want, atol=1e-4)
+    np.testing.assert_allclose(grad(20), want_grad, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 3, padding), want, atol=1e-4)  # fallback
+    np.testing.assert_allclose(grad(3), want_grad, rtol=1e-4, atol=1e-3)
+    monkeypatch.setattr(layers, "conv2d", lambda x, w, s, padding="valid": conv2d(x, w, s, padding) * jnp.nan)
+    np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 20, padding), want, atol=1e-4)
+    np.testing.assert_allclose(grad(20), want_grad, rtol=1e-4, atol=1e-3)
+    assert np.all(np.isnan(np.asarray(block_sparse_conv2d(x, w, stride, 3, padding))))
+
+
+@pytest.mark.parametrize("name", ["ceril", "naturecnn_e", "snn"])
+def test_event_models_sparse_first_layer_equals_dense(name):
+    """The models that read events take the block-sparse first layer by default: outputs
+    and gradients equal those of the same parameters with sparse_blocks=0 (dense)."""
+    shape = (5, 40, 80, 2) if name != "naturecnn_e" else (40, 80, 2)
+    opts = dict(obs_shape=shape, action_size=2, discrete=True, state_size=4, channels=(4, 8, 8), detach_encoder=False)
+    sparse, dense = nets.make_model(name, **opts), nets.make_model(name, **opts, sparse_blocks=0)
+    assert sparse.module.encoder.sparse_blocks == layers.SPARSE_BLOCKS and dense.module.encoder.sparse_blocks == 0
+    params = sparse.init(jax.random.PRNGKey(0), 3)
+    x = sparse_events(3, (3,) + shape, blocks_per_image=6)
+    carry = jax.tree.map(lambda c: c + 0.1, sparse.initial_carry(3))
+
+    def run(spec):
+        def loss(p):
+            out = spec.module.apply(p, x, carry, jnp.zeros(3, bool))
+            return jnp.sum(out.value) + jnp.sum(out.projection ** 2), out
+        return jax.grad(loss, has_aux=True)(params)
+
+    (g_sparse, out_sparse), (g_dense, out_dense) = run(sparse), run(dense)
+    np.testing.assert_allclose(out_sparse.features, out_dense.features, rtol=1e-4, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_sparse), jax.tree.leaves(g_dense)):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+    encoder = g_sparse["params"]["encoder"]
+    first = encoder["edec_0"]["conv"] if name == "ceril" else encoder["conv_0"]
+    assert np.abs(np.asarray(first["kernel"])).max() > 0  # the gradient reaches the sparse layer's kernel

@@ -38,6 +38,7 @@ TINY = [
         ("net.head_input=mu", "net.head_input"),
         ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read
         ("net.head_stack=2", "net.head_stack"),  # stacks projections only
+        ("net.sparse_blocks=-1", "net.sparse_blocks"),
         ("eval_deterministic=maybe", "eval_deterministic"),
     ],
 )

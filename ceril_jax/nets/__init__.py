@@ -20,6 +20,7 @@ from ceril_jax.nets.baselines import SNN, NatureCNN, lif, spike
 from ceril_jax.nets.distributions import Categorical, Gaussian
 from ceril_jax.nets.edec import EDeC, EDeNN, decay_recurrence, reset_carry
 from ceril_jax.nets.heads import ActorCritic, Projection
+from ceril_jax.nets.layers import SPARSE_BLOCKS
 
 # What each model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
 # [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
@@ -28,10 +29,10 @@ MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_fra
 HEAD_INPUTS = ("features", "projection", "both")
 # Encoder options a user may set per model (the rest of the agent: heads, detach).
 ENCODER_OPTIONS = {
-    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding", "integrate"),
+    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding", "integrate", "sparse_blocks"),
     "naturecnn": ("channels", "kernels", "strides", "features"),
-    "naturecnn_e": ("channels", "kernels", "strides", "features"),
-    "snn": ("channels", "kernels", "strides", "leak", "threshold"),
+    "naturecnn_e": ("channels", "kernels", "strides", "features", "sparse_blocks"),
+    "snn": ("channels", "kernels", "strides", "leak", "threshold", "sparse_blocks"),
     "state": (),
 }
 
@@ -157,6 +158,8 @@ def make_model(
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
     encoders = {"ceril": EDeNN, "naturecnn": NatureCNN, "naturecnn_e": NatureCNN, "snn": SNN}
+    if name == "naturecnn_e":  # NatureCNN's first layer is dense for RGB, block-sparse for events
+        encoder_options.setdefault("sparse_blocks", SPARSE_BLOCKS)
     encoder = encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()}) if name in encoders else None
     detach = (name == "ceril") if detach_encoder is None else detach_encoder
     agent = Agent(

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from ceril_jax.nets.edec import reset_carry, zero_carry
-from ceril_jax.nets.layers import Conv, relu_init, time_major_mask
+from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, relu_init, time_major_mask
 
 
 class NatureCNN(nn.Module):
@@ -20,12 +20,14 @@ class NatureCNN(nn.Module):
     kernels: Sequence[int] = (8, 4, 3)
     strides: Sequence[int] = (4, 2, 1)
     features: int = 512
+    sparse_blocks: int = 0  # > 0 for event frames: the first convolution is block-sparse (see EDeNN)
 
     @nn.compact
     def __call__(self, x):
         """x [B, H, W, C] -> features [B, F]."""
         for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
-            x = nn.relu(Conv(c, k, s, name=f"conv_{i}")(x) + self.param(f"bias_{i}", nn.initializers.zeros, (c,)))
+            conv = Conv(c, k, s, sparse_blocks=self.sparse_blocks if i == 0 else 0, name=f"conv_{i}")
+            x = nn.relu(conv(x) + self.param(f"bias_{i}", nn.initializers.zeros, (c,)))
         return nn.relu(nn.Dense(self.features, kernel_init=relu_init, name="dense")(x.reshape(x.shape[0], -1)))
 
 
@@ -77,13 +79,14 @@ class SNN(nn.Module):
     strides: Sequence[int] = (4, 2, 1)
     leak: float = 0.9
     threshold: float = 1.0
+    sparse_blocks: int = SPARSE_BLOCKS  # the first convolution reads events: block-sparse (see EDeNN)
 
     @nn.compact
     def __call__(self, x, carry, reset, valid=None, return_spikes: bool = False):
         carry = reset_carry(carry, reset)
         h, new_carry, spikes = x, [], []
         for i, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
-            current = Conv(c, k, s, name=f"conv_{i}")(h)
+            current = Conv(c, k, s, sparse_blocks=self.sparse_blocks if i == 0 else 0, name=f"conv_{i}")(h)
             h, v, v_last = lif(current, carry[i], self.leak, self.threshold, valid)
             new_carry.append(v_last)
             spikes.append(h)

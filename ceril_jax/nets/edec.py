@@ -6,9 +6,10 @@ bins with one learned decay per output channel (REFERENCE.md, "EDeC layer"):
     y_0 = conv(x_0) + d * h_prev,   y_t = conv(x_t) + d * y_(t-1),   out_t = y_t + bias
 
 with d = softsign(w) in (-1, 1). The convolutions of all bins run at once (time folded
-into the batch) and only the cheap elementwise decay is scanned: `lax.scan` or, since
-the recurrence is linear, `lax.associative_scan`. `step` is the streaming form, one bin
-at a time, with the carry h kept between decisions.
+into the batch) and only the cheap elementwise decay is scanned: unrolled for a few bins
+(one fused loop, forward and backward), else `lax.scan` or, since the recurrence is
+linear, `lax.associative_scan`. `step` is the streaming form, one bin at a time, with
+the carry h kept between decisions.
 """
 
 from __future__ import annotations
@@ -19,18 +20,38 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ceril_jax.nets.layers import Conv, conv2d, conv_output_size, relu_init, time_major_mask
+from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, conv2d, conv_output_size, relu_init, time_major_mask
 
-RECURRENCES = ("associative", "scan")
+RECURRENCES = ("auto", "unroll", "associative", "scan")
+UNROLL_LIMIT = 16  # "auto" unrolls sequences of up to this many bins, else associative
 
 
-def decay_recurrence(z, h0, d, method: str = "associative", valid=None, starts=None):
+def decay_recurrence(z, h0, d, method: str = "auto", valid=None, starts=None):
     """y_t = z_t + d * y_(t-1) over axis 1 of z [B, T, ...], with y_(-1) = h0 [B, ...].
 
     `valid` [B, T] marks the bins that hold time: an invalid bin (after an irregular
     decision interval ended) leaves y unchanged instead of decaying it. `starts` [B, T]
     marks bins where an episode starts inside the sequence: the history before is cut.
     """
+    if method not in RECURRENCES:
+        raise ValueError(f"recurrence={method!r} is invalid: allowed values are {list(RECURRENCES)}")
+    if method == "auto":
+        method = "unroll" if z.shape[1] <= UNROLL_LIMIT else "associative"
+    if method == "unroll":
+        # Straight-line code on the batch-major arrays: XLA fuses the few steps into
+        # one loop, forward and backward, with no transposes to time-major and back
+        # (for N = 5 bins it halved the encoder update's recurrence cost here).
+        mask = lambda m, t: m[:, t].reshape((-1,) + (1,) * (z.ndim - 2))
+        h, ys = h0, []
+        for t in range(z.shape[1]):
+            z_t, a_t = z[:, t], d
+            if valid is not None:
+                z_t, a_t = jnp.where(mask(valid, t), z_t, 0.0), jnp.where(mask(valid, t), a_t, 1.0)
+            if starts is not None:
+                a_t = jnp.where(mask(starts, t), 0.0, a_t)
+            h = z_t + a_t * h
+            ys.append(h)
+        return jnp.stack(ys, axis=1)
     z = jnp.moveaxis(z, 1, 0)
     a = jnp.broadcast_to(d, z.shape)
     if valid is not None:
@@ -46,15 +67,13 @@ def decay_recurrence(z, h0, d, method: str = "associative", valid=None, starts=N
             return h, h
 
         _, y = jax.lax.scan(body, h0, (z, a))
-    elif method == "associative":
+    else:  # associative
         z = z.at[0].add(a[0] * h0)
 
         def combine(left, right):  # composition of affine maps h -> a h + b
             return left[0] * right[0], right[0] * left[1] + right[1]
 
         _, y = jax.lax.associative_scan(combine, (a, z))
-    else:
-        raise ValueError(f"recurrence={method!r} is invalid: allowed values are {list(RECURRENCES)}")
     return jnp.moveaxis(y, 0, 1)
 
 
@@ -73,12 +92,13 @@ class EDeC(nn.Module):
     kernel: int
     stride: int
     partial: bool = False  # partial convolution: mask empty inputs, renormalise by valid taps
-    recurrence: str = "associative"
+    recurrence: str = "auto"
     decay_init: tuple[float, float] = (-1.0, 1.0)  # range of the decay weight w at init
     padding: str = "valid"
+    sparse_blocks: int = 0  # > 0: the input is mostly zeros (events): see layers.block_sparse_conv2d
 
     def setup(self):
-        self.conv = Conv(self.features, self.kernel, self.stride, self.padding)
+        self.conv = Conv(self.features, self.kernel, self.stride, self.padding, self.sparse_blocks)
         self.decay_weight = self.param("decay", decay_weight_init(*self.decay_init), (self.features,))
         self.bias = self.param("bias", nn.initializers.zeros, (self.features,))
 
@@ -131,7 +151,7 @@ class EDeNN(nn.Module):
     strides: Sequence[int] = (4, 2, 1)
     features: int = 512
     partial: bool = False
-    recurrence: str = "associative"
+    recurrence: str = "auto"
     # Decay weight init range: (low, high) for every layer, or one pair per layer
     # (low_0, high_0, low_1, high_1, ...), e.g. a long memory in the first layer only.
     decay_init: tuple[float, ...] = (-1.0, 1.0)
@@ -141,6 +161,10 @@ class EDeNN(nn.Module):
     # direct integration). It holds where static edges are, which the learned decays,
     # trained through one decision at a time, do not keep.
     integrate: float = 0.0
+    # > 0: the first layer reads the event volume through a block-sparse convolution
+    # that gathers at most this many occupied stride x stride blocks per bin, with the
+    # dense convolution as the exact fallback when a batch holds a fuller bin. 0: dense.
+    sparse_blocks: int = SPARSE_BLOCKS
 
     def decay_ranges(self) -> list[tuple[float, float]]:
         bounds, n = tuple(self.decay_init), len(self.channels)
@@ -168,7 +192,8 @@ class EDeNN(nn.Module):
             new_carry.append(integral[:, -1])
             carry = carry[1:]
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, name=f"edec_{i}")(h, carry[i], valid, starts)
+            sparse = self.sparse_blocks if i == 0 else 0  # later layers' inputs are dense
+            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}")(h, carry[i], valid, starts)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -22,6 +22,9 @@ value_init = nn.initializers.orthogonal(1.0)
 
 
 PADDINGS = ("valid", "same")
+# Block capacity per image of the event models' first convolution (block_sparse_conv2d):
+# a CartPole bin at 40 x 80 occupies 3-5 of its 200 4 x 4 blocks on average, 15 at most.
+SPARSE_BLOCKS = 32
 
 
 def conv_output_size(size: int, kernel: int, stride: int, padding: str = "valid") -> int:
@@ -92,17 +95,69 @@ def conv2d(x, kernel_weights, stride: int, padding: str = "valid"):
     return out
 
 
+def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: str = "valid"):
+    """`conv2d` for inputs that are mostly zeros, such as event counts.
+
+    With k % s == 0 every output reads whole s x s blocks of the input (m = k / s per
+    axis), and each block feeds the m x m outputs around it. So each image's occupied
+    blocks (at most `capacity`, found in raster order) are gathered, multiplied by the
+    kernel once ([s s C] x [m m F]) and added into the outputs they reach: the products of
+    conv2d less the zero blocks', summed in another order. When some image of the batch
+    has more occupied blocks than `capacity`, the dense `conv2d` runs instead (one
+    `lax.cond` for the batch), so the result is exact either way.
+    """
+    k, _, cin, cout = kernel_weights.shape
+    if padding == "same":
+        x = same_padding(x, k, stride)
+    if capacity <= 0 or stride == 1 or k % stride:
+        return conv2d(x, kernel_weights, stride)
+    s, m = stride, k // stride
+    ho, wo = conv_output_size(x.shape[-3], k, s), conv_output_size(x.shape[-2], k, s)
+    bh, bw = ho + m - 1, wo + m - 1  # the block rows and columns the outputs read
+    lead = x.shape[:-3]
+    images = x.reshape((-1,) + x.shape[-3:])[:, : bh * s, : bw * s]
+    n = images.shape[0]
+    blocks = images.reshape(n, bh, s, bw, s * cin)  # a pure reshape: [image, row, y in block, column, (x in block, c)]
+    occupied = jnp.any(blocks != 0, axis=(2, 4)).reshape(n, bh * bw)
+
+    def sparse():
+        rows = jnp.arange(n)[:, None]
+        # Block ids in slots 0..capacity-1; a free slot holds the id bh * bw, a zero block.
+        slot = jnp.where(occupied, jnp.cumsum(occupied, axis=1) - 1, capacity)
+        ids = jnp.full((n, capacity + 1), bh * bw, jnp.int32).at[rows, slot].set(jnp.arange(bh * bw, dtype=jnp.int32)[None])
+        by, bx = ids[:, :capacity] // bw, ids[:, :capacity] % bw
+        padded = jnp.pad(blocks, ((0, 0), (0, 1), (0, 0), (0, 0), (0, 0)))  # block row bh: zeros
+        gathered = padded[rows, by, :, bx, :].reshape(n, capacity, s * s * cin)  # (y, x, c) in block
+        # kernel [(i, y), (j, x), c, F] -> [(y, x, c), (i, j, F)]: tap (i, j) of block (by, bx) is output (by - i, bx - j)
+        w = kernel_weights.reshape(m, s, m, s, cin, cout).transpose(1, 3, 4, 0, 2, 5).reshape(s * s * cin, m * m * cout)
+        products = (gathered @ w).reshape(n, capacity, m, m, cout)
+        taps = jnp.arange(m)
+        # Targets outside the output (edge blocks, free slots) are dropped; negative ones
+        # are moved past the end first (indexing would wrap them around).
+        oy, ox = by[:, :, None] - taps, bx[:, :, None] - taps
+        oy, ox = jnp.where(oy < 0, ho, oy), jnp.where(ox < 0, wo, ox)
+        out = jnp.zeros((n, ho, wo, cout), products.dtype)
+        return out.at[rows[:, :, None, None], oy[:, :, :, None], ox[:, :, None, :]].add(products, mode="drop")
+
+    out = jax.lax.cond(jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: conv2d(images, kernel_weights, s))
+    return out.reshape(lead + out.shape[1:])
+
+
 class Conv(nn.Module):
-    """A bias-free convolution through `conv2d` (the callers add their own bias)."""
+    """A bias-free convolution through `conv2d` (the callers add their own bias); with
+    `sparse_blocks` > 0 through `block_sparse_conv2d`, for inputs that are mostly zeros."""
 
     features: int
     kernel: int
     stride: int
     padding: str = "valid"
+    sparse_blocks: int = 0
 
     @nn.compact
     def __call__(self, x):
         w = self.param("kernel", relu_init, (self.kernel, self.kernel, x.shape[-1], self.features))
+        if self.sparse_blocks:
+            return block_sparse_conv2d(x, w, self.stride, self.sparse_blocks, self.padding)
         return conv2d(x, w, self.stride, self.padding)
 
 

@@ -154,6 +154,8 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         options = dict(channels=m.channels, kernels=m.kernels, strides=m.strides)
         if cfg.model != "snn":
             options["features"] = m.features
+        if cfg.model != "naturecnn":  # the models that read events
+            options["sparse_blocks"] = m.sparse_blocks
         if cfg.model == "ceril":
             options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
     return nets.make_model(
@@ -326,12 +328,16 @@ def make_train(cfg: TrainConfig) -> Trainer:
         along the leading axis), through `step_fn`."""
         items = jax.tree.leaves(flat)[0].shape[0]
 
+        def minibatch_step(carry, indices):
+            # Gather each minibatch where it is used: a shuffled copy of the whole batch
+            # (event volumes: 256 MB at the CartPole defaults) would cost a pass more.
+            return step_fn(carry, jax.tree.map(lambda x: x[indices], flat))
+
         def epoch(state, _):
             carry, key = state
             key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, items)
-            shuffled = jax.tree.map(lambda x: x[perm].reshape((num_minibatches, items // num_minibatches) + x.shape[1:]), flat)
-            carry, metrics = jax.lax.scan(step_fn, carry, shuffled)
+            perm = jax.random.permutation(k_perm, items).reshape(num_minibatches, items // num_minibatches)
+            carry, metrics = jax.lax.scan(minibatch_step, carry, perm)
             return (carry, key), metrics
 
         (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
