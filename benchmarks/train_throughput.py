@@ -1,13 +1,16 @@
 """End-to-end training throughput (decisions/s) of every model on CartPole at defaults (or with overrides).
 
-    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [--sb3 auto|off] [key=value ...]
+    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [--sb3 auto|off] [--dense] [key=value ...]
 
 Times jitted chunks of PPO updates (rollout with physics, rendering, events and the
 encoder; GAE; all epochs) after compilation, and prints beside them the FLOP rate the
-encoder achieves (its multiply-adds counted from the layer shapes: one forward pass per
-decision in the rollout, and about three forward passes' worth for each training pass
-over it) and this machine's matmul FLOP rate measured in the same run, so the gap to the
-hardware shows. (XLA's own cost analysis counts a loop body once, so it is not used.)
+encoder achieves (its multiply-adds counted from the layer shapes, as if dense: one
+forward pass per decision in the rollout, and about three forward passes' worth for
+each training pass over it) and this machine's matmul FLOP rate measured in the same
+run, so the gap to the hardware shows. (XLA's own cost analysis counts a loop body once,
+so it is not used.) The event models' first layer is block-sparse by default, so their
+rate is a dense-equivalent one; `--dense` times each of them again right after with
+`net.sparse_blocks=0` and prints the ratio.
 
 When stable-baselines3 is installed (`pip install .[bench]`), the same run is timed
 beside it: SB3's PPO with its stock NatureCNN on event frames that a conventional CPU
@@ -186,6 +189,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sb3", choices=("auto", "off"), default="auto",
                         help="time stable-baselines3 beside (auto: when it is installed; CartPole only)")
+    parser.add_argument("--dense", action="store_true",
+                        help="also time each event model with a dense first layer (net.sparse_blocks=0), side by side")
     parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI")
     args = parser.parse_intermixed_args()
     parse = lambda model, *extra: C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra])
@@ -199,16 +204,24 @@ def main():
     sb3 = args.sb3 == "auto" and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
     print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
-    print("| model | decisions/s | compile s | encoder GFLOP/s | settings |")
+    print("| model | decisions/s | compile s | encoder GFLOP/s (dense-equivalent) | settings |")
     print("|---|---|---|---|---|")
-    rates = {}
+    rates, dense_ratios = {}, {}
     for model, cfg in configs.items():
-        result = time_ceril_jax(cfg, args.repeats)
-        trainer, rates[model] = result["trainer"], result["decisions_per_s"]
-        split = trainer.model.module.separate_encoder_update
-        passes = 1 + 3 * (cfg.ppo.proj_epochs if split else cfg.ppo.epochs)
-        gflops = passes * encoder_flops(cfg, trainer.model) * rates[model] / 1e9
-        print(f"| {model} | {rates[model]:,.0f} | {result['compile_s']:.0f} | {gflops:.1f} | {settings(cfg, split)} |", flush=True)
+        variants = [(model, cfg)]
+        if args.dense and model in ("ceril", "naturecnn_e", "snn") and cfg.model_cfg.sparse_blocks:
+            variants.append((f"{model} (dense first layer)", parse(model, "net.sparse_blocks=0")))
+        for name, variant in variants:
+            result = time_ceril_jax(variant, args.repeats)
+            trainer, rates[name] = result["trainer"], result["decisions_per_s"]
+            split = trainer.model.module.separate_encoder_update
+            passes = 1 + 3 * (variant.ppo.proj_epochs if split else variant.ppo.epochs)
+            gflops = passes * encoder_flops(variant, trainer.model) * rates[name] / 1e9
+            print(f"| {name} | {rates[name]:,.0f} | {result['compile_s']:.0f} | {gflops:.1f} | {settings(variant, split)} |", flush=True)
+        if len(variants) == 2:
+            dense_ratios[model] = rates[model] / rates[variants[1][0]]
+    for model, ratio in dense_ratios.items():
+        print(f"# {model}: block-sparse / dense first layer: {ratio:.2f}x")
     if not sb3:
         print("# stable-baselines3 side by side: not run (" + ("--sb3 off" if args.sb3 == "off" else
               "CartPole only" if args.env != "cartpole" else "not installed: pip install .[bench]") + ")")

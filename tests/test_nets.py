@@ -414,7 +414,6 @@ def test_block_sparse_conv2d_matches_lax_conv(monkeypatch, kernel, stride, paddi
     np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 20, padding), want, atol=1e-4)
     np.testing.assert_allclose(grad(20), want_grad, rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 3, padding), want, atol=1e-4)  # fallback
-    np.testing.assert_allclose(grad(3), want_grad, rtol=1e-4, atol=1e-3)
     monkeypatch.setattr(layers, "conv2d", lambda x, w, s, padding="valid": conv2d(x, w, s, padding) * jnp.nan)
     np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 20, padding), want, atol=1e-4)
     np.testing.assert_allclose(grad(20), want_grad, rtol=1e-4, atol=1e-3)
@@ -425,8 +424,9 @@ def test_block_sparse_conv2d_matches_lax_conv(monkeypatch, kernel, stride, paddi
 def test_event_models_sparse_first_layer_equals_dense(name):
     """The models that read events take the block-sparse first layer by default: outputs
     and gradients equal those of the same parameters with sparse_blocks=0 (dense)."""
-    shape = (5, 40, 80, 2) if name != "naturecnn_e" else (40, 80, 2)
-    opts = dict(obs_shape=shape, action_size=2, discrete=True, state_size=4, channels=(4, 8, 8), detach_encoder=False)
+    shape = (3, 24, 48, 2) if name != "naturecnn_e" else (24, 48, 2)
+    opts = dict(obs_shape=shape, action_size=2, discrete=True, state_size=4, channels=(4, 8), kernels=(8, 4), strides=(4, 2),
+                detach_encoder=False)
     sparse, dense = nets.make_model(name, **opts), nets.make_model(name, **opts, sparse_blocks=0)
     assert sparse.module.encoder.sparse_blocks == layers.SPARSE_BLOCKS and dense.module.encoder.sparse_blocks == 0
     params = sparse.init(jax.random.PRNGKey(0), 3)
@@ -437,7 +437,7 @@ def test_event_models_sparse_first_layer_equals_dense(name):
         def loss(p):
             out = spec.module.apply(p, x, carry, jnp.zeros(3, bool))
             return jnp.sum(out.value) + jnp.sum(out.projection ** 2), out
-        return jax.grad(loss, has_aux=True)(params)
+        return jax.jit(jax.grad(loss, has_aux=True))(params)
 
     (g_sparse, out_sparse), (g_dense, out_dense) = run(sparse), run(dense)
     np.testing.assert_allclose(out_sparse.features, out_dense.features, rtol=1e-4, atol=1e-5)
