@@ -38,6 +38,7 @@ from PIL import Image
 
 from ceril_jax import config as C
 from ceril_jax.events.simulator import EventConfig
+from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
 from common import machine, median_seconds
@@ -209,7 +210,7 @@ def main():
     rates, dense_ratios = {}, {}
     for model, cfg in configs.items():
         variants = [(model, cfg)]
-        if args.dense and model in ("ceril", "naturecnn_e", "snn") and cfg.model_cfg.sparse_blocks:
+        if args.dense and "sparse_blocks" in ENCODER_OPTIONS[model] and cfg.model_cfg.sparse_blocks:
             variants.append((f"{model} (dense first layer)", parse(model, "net.sparse_blocks=0")))
         for name, variant in variants:
             result = time_ceril_jax(variant, args.repeats)

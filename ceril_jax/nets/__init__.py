@@ -158,7 +158,7 @@ def make_model(
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
     encoders = {"ceril": EDeNN, "naturecnn": NatureCNN, "naturecnn_e": NatureCNN, "snn": SNN}
-    if name == "naturecnn_e":  # NatureCNN's first layer is dense for RGB, block-sparse for events
+    if "sparse_blocks" in ENCODER_OPTIONS[name]:  # the models that read events (NatureCNN's default is dense, for RGB)
         encoder_options.setdefault("sparse_blocks", SPARSE_BLOCKS)
     encoder = encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()}) if name in encoders else None
     detach = (name == "ceril") if detach_encoder is None else detach_encoder

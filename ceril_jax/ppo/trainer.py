@@ -154,7 +154,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         options = dict(channels=m.channels, kernels=m.kernels, strides=m.strides)
         if cfg.model != "snn":
             options["features"] = m.features
-        if cfg.model != "naturecnn":  # the models that read events
+        if "sparse_blocks" in nets.ENCODER_OPTIONS[cfg.model]:  # the models that read events
             options["sparse_blocks"] = m.sparse_blocks
         if cfg.model == "ceril":
             options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
