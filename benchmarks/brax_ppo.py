@@ -11,14 +11,11 @@ continuous actions in [-1, 1], so it runs on Pendulum (torque = 2 x action).
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import brax
 import jax
-import jax.numpy as jnp
 from brax.envs.base import Wrapper
 
 from ceril_jax import sim

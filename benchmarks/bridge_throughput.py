@@ -12,10 +12,8 @@ Random actions. Figures are medians of `--repeats` timings taken in this run.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import gymnasium as gym
 import jax

@@ -16,11 +16,9 @@ the last 20% are held out. Prints the held-out mean absolute error per component
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
 import jax.numpy as jnp

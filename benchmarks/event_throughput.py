@@ -12,10 +12,8 @@ below. Medians of `--repeats` timings in this run.
 
 from __future__ import annotations
 
-import os
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import gymnasium as gym
 import jax

@@ -13,13 +13,10 @@ are slow (the models use patches + matmul instead). Medians of --repeats.
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ceril_jax import nets
 from common import machine, median_seconds

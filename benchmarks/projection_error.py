@@ -13,10 +13,8 @@ near 0; a persistent error: near 1); then the scale and sparsity of the features
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
 import numpy as np

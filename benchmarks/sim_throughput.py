@@ -11,10 +11,8 @@ user would write today. Figures are medians of `--repeats` timings taken in this
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import gymnasium as gym
 import jax

@@ -28,7 +28,6 @@ import importlib.util
 import os
 import time
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygame draws off-screen
 
 import gymnasium as gym

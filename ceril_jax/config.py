@@ -1,8 +1,8 @@
 """Typed, frozen training configuration, per-env presets, and command-line parsing.
 
 `python -m ceril_jax.train env=pendulum model=ceril ppo.lr=3e-4 events.threshold_pos=0.3`
-Presets (the authors' PPO settings from REFERENCE.md, tuned where noted) are applied
-first, then the command line. omegaconf checks keys and types; `validate` checks ranges,
+The preset of the env and model (`preset=best`, the best recipe measured, or
+`preset=paper`, the authors' PPO table) is applied first, then the command line. omegaconf checks keys and types; `validate` checks ranges,
 all before anything is compiled.
 """
 
@@ -93,6 +93,8 @@ class PPOConfig:
     vf_coef: float = 0.5
     proj_coef: float = 1.0
     proj_normalize: bool = False  # projection L1 per component in units of its batch std
+    normalize_obs: bool = False  # model=state: running mean / variance normalisation of mu (SB3's VecNormalize)
+    normalize_targets: bool = False  # the projection head predicts mu normalised by its running mean / variance
     max_grad_norm: float = 0.5
     value_loss: str = "mse"  # "mse" or "l1" (paper eq. 6)
     normalize_advantages: bool = True
@@ -102,9 +104,10 @@ class PPOConfig:
 class TrainConfig:
     env: str = "cartpole"
     model: str = "ceril"
+    preset: str = "best"  # "best": the best recipe measured per env and model; "paper": the authors' PPO table
     seed: int = 0
     total_steps: int = 300_000  # env steps (decisions x interval), over all envs
-    out: str = "runs/default"
+    out: str = ""  # run folder; empty: a new numbered folder runs/<env>_<model>_<n>
     resume: str = ""
     updates_per_chunk: int = 10  # updates per jitted call (between logs/checkpoints)
     eval_every: int = 2  # chunks between evaluations
@@ -120,31 +123,73 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
-# The authors' settings (REFERENCE.md); CartPole frames are cropped to the band the pole
-# sweeps (the authors cropped to 40-80% of the height), 40 x 80 pixels.
-PRESETS: dict[str, dict[str, Any]] = {
-    "cartpole": {
-        "sim": {"height": 40, "width": 80, "crop": (0.1, 0.9, 0.2, 0.8)},
-        "ppo": {"num_envs": 64, "num_steps": 32, "lr": 1e-3, "gamma": 0.98, "gae_lambda": 0.8, "epochs": 4, "minibatch_size": 512, "ent_coef": 0.0},
-        "total_steps": 600_000,
-    },
-    "pendulum": {
-        "ppo": {"num_envs": 16, "num_steps": 256, "lr": 1e-3, "gamma": 0.9, "gae_lambda": 0.95, "epochs": 10, "minibatch_size": 256},
-        "total_steps": 400_000,
-    },
+PRESET_NAMES = ("best", "paper")
+
+# Per env, shared by every preset: the frame geometry and the env-step budget (the same
+# for every model, so that the models compare at one budget). CartPole frames are cropped
+# to the band the pole sweeps (the authors cropped to 40-80% of the height): 40 x 80.
+ENV_SETTINGS: dict[str, dict[str, Any]] = {
+    "cartpole": {"sim": {"height": 40, "width": 80, "crop": (0.1, 0.9, 0.2, 0.8)}, "total_steps": 720_000},
+    "pendulum": {"total_steps": 400_000},
+    "mountaincar": {"sim": {"height": 40, "width": 80}, "total_steps": 1_000_000},
     # Pong through the host bridge: N = 4 emulator frames per decision (Atari's usual
-    # frame skip), 84 x 84 grey frames, the authors' Pong PPO row.
-    "pong": {
-        "sim": {"substeps": 4, "height": 84, "width": 84},
-        "ppo": {"num_envs": 8, "num_steps": 128, "lr": 2.5e-4, "gamma": 0.98, "gae_lambda": 0.8, "epochs": 4, "clip": 0.1, "ent_coef": 0.01, "minibatch_size": 256},
-        "total_steps": 1_000_000,
-    },
-    "mountaincar": {
-        "sim": {"height": 40, "width": 80},
-        "ppo": {"num_envs": 16, "num_steps": 16, "lr": 3e-4, "gamma": 0.99, "gae_lambda": 0.95, "epochs": 4, "minibatch_size": 64},
-        "total_steps": 1_000_000,
-    },
+    # frame skip), 84 x 84 grey frames.
+    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_000_000},
 }
+
+
+def _ppo_row(num_envs, num_steps, lr, gamma, gae_lambda, epochs, clip, ent_coef, minibatch_size) -> dict:
+    return dict(num_envs=num_envs, num_steps=num_steps, lr=lr, gamma=gamma, gae_lambda=gae_lambda, epochs=epochs,
+                clip=clip, ent_coef=ent_coef, minibatch_size=minibatch_size, vf_coef=0.5, max_grad_norm=0.5, proj_coef=1.0)
+
+
+# `preset=paper`: the PPO settings the CERiL authors used (their stable-baselines3
+# configuration), row for row; everything else at its default.
+PAPER_PPO: dict[str, dict[str, Any]] = {
+    "cartpole": _ppo_row(8, 32, 1e-3, 0.98, 0.8, 20, 0.2, 0.0, 256),
+    "pendulum": _ppo_row(4, 1024, 1e-3, 0.9, 0.95, 10, 0.2, 0.0, 256),
+    "mountaincar": _ppo_row(16, 16, 3e-4, 0.99, 0.95, 4, 0.2, 0.0, 64),
+    "pong": _ppo_row(8, 128, 2.5e-4, 0.98, 0.8, 4, 0.1, 0.01, 256),
+}
+
+# `preset=best` (the default): the best recipe measured on this code (docs/RESULTS.md),
+# per env, then per (env, model) where a model needs its own.
+BEST: dict[Any, dict[str, Any]] = {
+    "cartpole": {
+        "events": {"threshold_pos": 0.1, "threshold_neg": 0.1},
+        "ppo": {"num_envs": 64, "num_steps": 32, "lr": 1e-3, "gamma": 0.98, "gae_lambda": 0.95, "epochs": 4, "minibatch_size": 512},
+    },
+    ("cartpole", "ceril"): {
+        "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True},
+        "model_cfg": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
+    },
+    ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
+    "pendulum": {"ppo": {"num_envs": 16, "num_steps": 256, "lr": 1e-3, "gamma": 0.9, "gae_lambda": 0.95, "epochs": 10, "minibatch_size": 256}},
+    # The heads read the encoder's estimate of mu in units of mu's running statistics.
+    ("pendulum", "ceril"): {
+        "ppo": {"normalize_targets": True, "encoder_lr": 3e-3},
+        "model_cfg": {"head_input": "projection", "head_stack": 2},
+    },
+    # rl-baselines3-zoo's MountainCar-v0 PPO: observations normalised, lambda 0.98.
+    "mountaincar": {"ppo": {"num_envs": 16, "num_steps": 16, "lr": 3e-4, "gamma": 0.99, "gae_lambda": 0.98, "epochs": 4, "minibatch_size": 64}},
+    ("mountaincar", "state"): {"ppo": {"normalize_obs": True}},
+    ("mountaincar", "ceril"): {
+        "ppo": {"normalize_targets": True, "encoder_lr": 1e-3},
+        "model_cfg": {"head_input": "projection", "head_stack": 2},
+    },
+    "pong": {"ppo": PAPER_PPO["pong"]},
+}
+
+
+def preset(env: str, model: str, name: str = "best") -> dict[str, Any]:
+    """The preset `name` of (env, model) as nested overrides of the defaults."""
+    layers = [ENV_SETTINGS.get(env, {})]
+    if name == "paper":
+        layers.append({"ppo": PAPER_PPO[env]} if env in PAPER_PPO else {})
+    else:
+        layers += [BEST.get(env, {}), BEST.get((env, model), {})]
+    return OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.create(layer) for layer in layers]))
+
 
 # CLI names: `model` picks the registry entry, `model.*` would clash, so the encoder's
 # options live under `net.*` on the command line.
@@ -188,7 +233,12 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
         cli = OmegaConf.from_dotlist(dotlist)
         env = cli.get("env", TrainConfig.env if base is None else base.env)
         _check_env(env)
-        start = OmegaConf.create(PRESETS.get(env, {}) if base is None else to_dict(base))
+        if base is None:
+            name = cli.get("preset", TrainConfig.preset)
+            _check(name in PRESET_NAMES, "preset", name, str(list(PRESET_NAMES)))
+            start = OmegaConf.create(preset(env, cli.get("model", TrainConfig.model), name))
+        else:
+            start = OmegaConf.create(to_dict(base))
         merged = OmegaConf.merge(schema, start, cli)
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
@@ -229,6 +279,7 @@ def _check_env(env) -> None:
 def validate(cfg: TrainConfig) -> None:
     _check_env(cfg.env)
     _check(cfg.model in MODELS, "model", cfg.model, str(list(MODELS)))
+    _check(cfg.preset in PRESET_NAMES, "preset", cfg.preset, str(list(PRESET_NAMES)))
     _check(cfg.total_steps > 0, "total_steps", cfg.total_steps, "> 0")
     _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
     _check(cfg.eval_every >= 1, "eval_every", cfg.eval_every, ">= 1")
@@ -254,6 +305,10 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(p, name)
         _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
     _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
+    _check(not p.normalize_obs or cfg.model == "state", "ppo.normalize_obs", p.normalize_obs,
+           "false unless model=state (the other models read pixels or events)")
+    _check(not p.normalize_targets or cfg.model != "state", "ppo.normalize_targets", p.normalize_targets,
+           "false for model=state (it has no projection head; see ppo.normalize_obs)")
     c = cfg.control
     _check(c.mode in CONTROL_MODES, "control.mode", c.mode, str(list(CONTROL_MODES)))
     n_max = c.max_substeps or s.substeps

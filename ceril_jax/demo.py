@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import sys
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import imageio.v3 as iio
 import jax

@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import imageio.v3 as iio
 import jax
@@ -27,7 +25,7 @@ from omegaconf import OmegaConf
 
 from ceril_jax import config as C
 from ceril_jax.events.show import event_image
-from ceril_jax.train import Checkpoints, atomic_write
+from ceril_jax.run_folder import Checkpoints, RunFolderError, atomic_write
 
 DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000, "deterministic": None}
 
@@ -37,11 +35,20 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
     of its `best` (if any was saved, else `latest`) or `latest` checkpoint."""
     from ceril_jax.ppo.trainer import make_train
 
-    cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(Path(out) / "config.yaml")))
-    trainer = make_train(dataclasses.replace(cfg, **overrides))
-    ckpt = Checkpoints(Path(out))
+    out = Path(out)
+    if not (out / "config.yaml").exists():
+        raise RunFolderError(f"out={out} is not a run folder: it has no config.yaml")
+    try:
+        cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
+    except Exception as e:
+        raise RunFolderError(f"out={out}: config.yaml was written by an incompatible version of ceril_jax ({e})") from None
+    ckpt = Checkpoints(out, create=False)
     manager = ckpt.best if checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
-    return trainer, ckpt.restore(manager, trainer.init(jax.random.PRNGKey(cfg.seed)))
+    if manager.latest_step() is None:
+        raise RunFolderError(f"out={out} has no checkpoint (checkpoints/ and best/ are empty): train it first, or resume={out}")
+    trainer = make_train(dataclasses.replace(cfg, **overrides))
+    _, runner = ckpt.restore_latest_good(manager, trainer.init(jax.random.PRNGKey(cfg.seed)), set_aside=False)
+    return trainer, runner
 
 
 def film_episode(trainer, params, key, max_decisions=None):
@@ -125,7 +132,11 @@ def main(argv: list[str]) -> int:
     overrides = {"eval_episodes": int(cfg_cli.episodes)}
     if cfg_cli.deterministic is not None:
         overrides["eval_deterministic"] = bool(cfg_cli.deterministic)
-    trainer, runner = load_run(out, cfg_cli.checkpoint, **overrides)
+    try:
+        trainer, runner = load_run(out, cfg_cli.checkpoint, **overrides)
+    except RunFolderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
     result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "deterministic": trainer.config.eval_deterministic,
               "mean_return": float(returns.mean()),

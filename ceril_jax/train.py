@@ -2,15 +2,17 @@
 
 Writes to `out`: config.yaml, metrics.csv (one row per update), TensorBoard scalars
 (tb/), orbax checkpoints (checkpoints/, best/), evals.json, eval.json and curve.png.
-`resume=runs/NAME` continues from the last checkpoint; SIGINT / SIGTERM save one and
-exit; a NaN loss stops the run, naming the update, with the last good checkpoint kept.
+Without `out=` a new folder `runs/<env>_<model>_<n>` is numbered; a folder that already
+holds a run is refused. `resume=runs/NAME` continues from the last good checkpoint;
+SIGINT / SIGTERM save one and exit; a NaN loss or a full disk stops the run, naming the
+update or the file, with the last good checkpoint kept (ceril_jax.run_folder).
 """
 
 from __future__ import annotations
 
 import csv
-import io
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -18,49 +20,17 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
 import jax
 import numpy as np
 
 from ceril_jax import config as C
+from ceril_jax.run_folder import Checkpoints, DiskFullError, RunFolderError, atomic_write, check_fresh, numbered_folder, remove_temporaries
 
 METRIC_KEYS = (
     "update", "env_steps", "decisions", "wall_s", "episode_return", "episode_length", "episodes", "loss",
     "policy_loss", "value_loss", "entropy", "projection_loss", "approx_kl", "events_per_frame",
     "dropped_events", "steps_per_s",
 )
-
-
-def atomic_write(path: Path, data: str | bytes) -> None:
-    """Write to a temporary file and rename it over `path`: readers never see half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data.encode() if isinstance(data, str) else data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-class Checkpoints:
-    """orbax checkpoint managers: the latest two under checkpoints/, the best under best/."""
-
-    def __init__(self, out: Path):
-        import orbax.checkpoint as ocp
-
-        self._ocp = ocp
-        opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
-        self.latest = ocp.CheckpointManager((out / "checkpoints").absolute(), options=opts)
-        self.best = ocp.CheckpointManager((out / "best").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
-
-    def save(self, manager, step: int, runner) -> None:
-        manager.save(step, args=self._ocp.args.StandardSave(runner), force=True)
-        manager.wait_until_finished()
-
-    def restore(self, manager, runner_template, step=None):
-        step = manager.latest_step() if step is None else step
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x, runner_template)
-        return manager.restore(step, args=self._ocp.args.StandardRestore(abstract))
 
 
 def _read_rows(path: Path) -> list[dict]:
@@ -103,26 +73,38 @@ def plot_curve(evals: list[dict], path: Path, title: str) -> None:
     atomic_write(path, buf.getvalue())
 
 
+# Options a resumed run may change: when it ends, how often it logs and evaluates. The
+# rest would change the program or its numbers.
+RESUMABLE = ("total_steps", "eval_every", "eval_episodes", "eval_deterministic", "updates_per_chunk")
+
+
 def load_config(argv: list[str]) -> C.TrainConfig:
-    """The CLI config, or for `resume=DIR` the saved one (with `total_steps` overridable)."""
+    """The CLI config, or for `resume=DIR` the saved one with the `RESUMABLE` overrides;
+    without `out=`, a new numbered folder `runs/<env>_<model>_<n>`."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
     if not resume or not resume[0]:
-        return C.parse(argv)
+        cfg = C.parse(argv)
+        if not cfg.out:
+            cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
+        return cfg
     from omegaconf import OmegaConf
 
-    path = Path(resume[0]) / "config.yaml"
+    folder = resume[0]
+    path = Path(folder) / "config.yaml"
     if not path.exists():
-        raise ValueError(f"resume={resume[0]!r} is invalid: {path} does not exist")
-    saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(path)))
+        raise RunFolderError(f"resume={folder!r} is invalid: {path} does not exist")
+    try:
+        saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(path)))
+    except Exception as e:
+        raise RunFolderError(f"resume={folder!r} is invalid: {path} was written by an incompatible version of ceril_jax ({e})") from None
     extra = [a for a in argv if not a.startswith("resume=")]
-    allowed = {"total_steps"}
     for a in extra:
-        if a.split("=", 1)[0] not in allowed:
-            raise ValueError(f"{a!r}: only {sorted(allowed)} may change on resume")
-    overrides = dict(a.split("=", 1) for a in extra)
-    saved = dataclasses.replace(saved, resume=resume[0], out=resume[0], **{k: int(v) for k, v in overrides.items()})
-    C.validate(saved)
-    return saved
+        key = a.split("=", 1)[0]
+        if key not in RESUMABLE:
+            raise ValueError(f"{key}={a.split('=', 1)[-1]!r} cannot change on resume (it would change the run's program or numbers): "
+                             f"allowed keys on resume are {list(RESUMABLE)}; start a new run with a new out= instead")
+    cfg = C.parse(extra, base=saved)
+    return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
 def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
@@ -133,14 +115,21 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     from ceril_jax.ppo.trainer import make_train
 
     out = Path(cfg.out)
+    if not cfg.resume:
+        check_fresh(out)  # before anything is written or compiled
     out.mkdir(parents=True, exist_ok=True)
+    for leftover in remove_temporaries(out):
+        print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
     atomic_write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
     trainer = make_train(cfg)
     ckpt = Checkpoints(out)
     runner = trainer.init(jax.random.PRNGKey(cfg.seed))
+    devices = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "processes": jax.process_count()}
+    print(f"training on {devices['backend']}: {', '.join(devices['devices'])}", file=sys.stderr)
     rows, evals = [], []
-    if cfg.resume and ckpt.latest.latest_step() is not None:
-        runner = ckpt.restore(ckpt.latest, runner)
+    step, restored = ckpt.restore_latest_good(ckpt.latest, runner) if cfg.resume else (None, None)
+    if step is not None:
+        runner = restored
         done_updates = int(runner.update)
         rows = [r for r in _read_rows(out / "metrics.csv") if r["update"] <= done_updates]
         evals_path = out / "evals.json"
@@ -159,6 +148,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     chunk = 0
     status = "finished"
+    saved = step  # the update of the newest checkpoint on disk
     try:
         while (rows[-1]["env_steps"] if rows else 0.0) < cfg.total_steps:
             t_chunk = time.perf_counter()
@@ -201,6 +191,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 atomic_write(out / "evals.json", json.dumps(evals, indent=1))
                 plot_curve(evals, out / "curve.png", f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
             ckpt.save(ckpt.latest, int(runner.update), runner)
+            saved = int(runner.update)
             recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk:] if r["episodes"] > 0]
             bar.update(int(np.sum(metrics["env_steps"])))
             bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{rows[-1]['steps_per_s']:.0f}",
@@ -208,6 +199,8 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             if stop["signal"] is not None:
                 status = f"interrupted by signal {stop['signal']}: checkpoint saved at update {int(runner.update)}"
                 break
+    except DiskFullError as e:
+        status = _disk_full(e, saved)
     finally:
         bar.close()
         writer.close()
@@ -220,11 +213,21 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         summary.update(
             mean_return=final["mean_return"], std_return=final["std_return"], episodes=cfg.eval_episodes,
             env_steps=final["env_steps"], wall_s=rows[-1]["wall_s"],
-            best_mean_return=best["mean_return"], best_env_steps=best["env_steps"],
+            best_mean_return=best["mean_return"], best_env_steps=best["env_steps"], **devices,
         )
-        atomic_write(out / "eval.json", json.dumps(summary, indent=1))
+        try:
+            atomic_write(out / "eval.json", json.dumps(summary, indent=1))
+        except DiskFullError as e:
+            summary["status"] = _disk_full(e, saved)
     print(json.dumps(summary))
     return summary
+
+
+def _disk_full(error: DiskFullError, saved) -> str:
+    kept = f"the last good checkpoint (update {saved}) is kept" if saved is not None else "no checkpoint had been written"
+    status = f"stopped: no space left on device writing {error.filename}; {kept}"
+    print(f"error: {status}", file=sys.stderr)
+    return status
 
 
 def _stop_on_error(error: Exception, ckpt, runner) -> str:
@@ -233,7 +236,7 @@ def _stop_on_error(error: Exception, ckpt, runner) -> str:
     # A host env's own message (it names the env and the step) is the useful line of
     # the runtime error that carries it out of the compiled program.
     reason = next((line for line in lines if "raised during step" in line), lines[0] if lines else type(error).__name__)
-    ckpt.save(ckpt.latest, int(runner.update), runner)
+    ckpt.save(ckpt.latest, int(runner.update), runner)  # runner: the state before the failed chunk
     status = f"stopped: {reason.strip()}; checkpoint saved at update {int(runner.update)}"
     print(f"error: {status}", file=sys.stderr)
     return status
@@ -249,10 +252,11 @@ def _evaluate(trainer, runner, key, row) -> dict:
 def main(argv: list[str]) -> int:
     try:
         cfg = load_config(argv)
-    except ValueError as e:
+        print(f"run folder: {cfg.out}", file=sys.stderr)
+        summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
+    except ValueError as e:  # bad options, or a run folder that cannot be used as asked
         print(f"error: {e}", file=sys.stderr)
         return 2
-    summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
     return 0 if summary["status"].startswith(("finished", "interrupted")) else 1
 
 

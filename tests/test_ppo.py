@@ -227,3 +227,87 @@ def test_heads_train_on_the_cached_projection(stack):
     after, _ = trainer.train_chunk(runner)
     heads_before, heads_after = split_params(runner.params)[0], split_params(after.params)[0]
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(heads_before), jax.tree.leaves(heads_after)))
+
+
+def test_running_stats_match_numpy_over_the_stream():
+    """Batches merged one by one give NumPy's mean and variance of the whole stream (the
+    prior's pseudo-count of 1e-4 aside), and normalising uses them with SB3's clip."""
+    from ceril_jax.ppo import normalize as N
+
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(loc=[3.0, -0.02], scale=[2.0, 0.01], size=(n, 2)) for n in (1, 7, 64, 5)]
+    stats = N.init_stats(2)
+    for b in batches:
+        stats = N.update_stats(stats, jnp.asarray(b, jnp.float32))
+    stream = np.concatenate(batches)
+    np.testing.assert_allclose(stats["mean"], stream.mean(0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(stats["var"], stream.var(0), rtol=1e-3)
+    np.testing.assert_allclose(float(stats["count"]), len(stream) + 1e-4, rtol=1e-6)
+    x = np.array([[3.0, 1.0]], np.float32)  # the second component 100 std away: clipped at 10
+    expected = np.clip((x - stream.mean(0)) / np.sqrt(stream.var(0) + 1e-8), -10, 10)
+    np.testing.assert_allclose(N.normalize(stats, jnp.asarray(x)), expected, rtol=1e-3)
+
+
+def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation():
+    """ppo.normalize_obs: the rollout merges each batch of mu into the statistics (count:
+    one per env and decision) and stores the normalised input; evaluation acts on mu
+    normalised by the saved statistics, unchanged."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"ppo.normalize_obs": True, "ppo.num_steps": 30}))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    after, traj = jax.jit(trainer.rollout)(runner)
+    stats = jax.tree.map(np.asarray, after.params["obs_stats"])
+    mu = np.asarray(traj.physics).reshape(-1, 4)  # the rollout's raw observations, 30 x 4 of them
+    np.testing.assert_allclose(float(stats["count"]), 120 + 1e-4, rtol=1e-6)
+    np.testing.assert_allclose(stats["mean"], mu.mean(0), atol=1e-5)
+    np.testing.assert_allclose(stats["var"], mu.var(0), rtol=1e-3)
+    assert np.abs(np.asarray(traj.obs)[-1] - np.asarray(traj.physics)[-1]).max() > 0.1  # stored normalised
+    n = 8
+    state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
+    _, out, _ = jax.jit(trainer.eval_step)(after.params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
+    x = np.clip((np.asarray(state.obs) - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
+    want = trainer.model.module.apply({"params": after.params["params"]}, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool))
+    np.testing.assert_allclose(out.value, want.value, rtol=1e-5, atol=1e-6)
+
+
+def test_annealed_rate_follows_env_steps_not_decisions():
+    """anneal_lr: the rate before each update is lr (1 - env steps done / total_steps),
+    so with decisions of half an env step (control.max_substeps=1 of N = 2) it is still
+    above 0 after the decision count of `total_steps` and the run is not left at lr 0."""
+    from ceril_jax.ppo.trainer import make_train
+
+    cfg = tiny(model="state", updates_per_chunk=1, **{"ppo.anneal_lr": True, "control.max_substeps": 1, "total_steps": 64, "ppo.lr": 1e-3})
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    rates, steps = [], []
+    for _ in range(4):  # 32 decisions an update of 0.5 env steps each: 16 env steps
+        steps.append(float(runner.env_steps))
+        runner, _ = trainer.train_chunk(runner)
+        rates.append(float(runner.opt_state[0].hyperparams["learning_rate"]))
+    np.testing.assert_allclose(steps, [0, 16, 32, 48], atol=1e-3)
+    np.testing.assert_allclose(rates, [1e-3 * (1 - s / 64) for s in steps], rtol=1e-5)
+    assert rates[-1] > 0  # two updates past 64 decisions, a quarter of the rate left
+
+
+def test_projection_targets_in_units_of_their_running_statistics():
+    """ppo.normalize_targets: the rollout merges mu into the target statistics and the
+    projection loss compares the head with mu in those units (NumPy, from the rollout's
+    own targets); without it, with mu in plain units."""
+    from ceril_jax.ppo.trainer import make_train
+
+    overrides = {"model": "ceril", "ppo.proj_normalize": False, "ppo.num_steps": 30}
+    trainer = make_train(tiny(**overrides, **{"ppo.normalize_targets": True}))
+    after, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
+    stats = jax.tree.map(np.asarray, after.params["target_stats"])
+    mu = np.asarray(traj.physics).reshape(-1, 4)
+    np.testing.assert_allclose(stats["mean"], mu.mean(0), atol=1e-5)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    out = trainer.model.module.apply({"params": after.params["params"]}, flat(traj.obs), jax.tree.map(flat, traj.carry),
+                                     flat(traj.reset), flat(traj.valid))
+    scaled = np.clip((mu - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
+    projection = np.asarray(out.projection)
+    np.testing.assert_allclose(trainer.projection_loss(after.params, traj), np.abs(projection - scaled).mean(), rtol=1e-5)
+    plain = make_train(tiny(**overrides))
+    plain_params = {"params": after.params["params"]}
+    np.testing.assert_allclose(plain.projection_loss(plain_params, traj), np.abs(projection - mu).mean(), rtol=1e-5)

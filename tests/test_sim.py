@@ -1,6 +1,5 @@
 """The pure-JAX envs against gymnasium itself, plus sub-stepping, rendering and brax."""
 
-from functools import partial
 
 import gymnasium as gym
 import jax

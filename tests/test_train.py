@@ -37,9 +37,11 @@ TINY = [
         ("model=state ppo.proj_sequence=2", "ppo.proj_sequence"),  # no encoder to train on sequences
         ("net.head_input=mu", "net.head_input"),
         ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read
-        ("net.head_stack=2", "net.head_stack"),  # stacks projections only
+        ("net.head_input=features net.head_stack=2", "net.head_stack"),  # stacks projections only
         ("net.sparse_blocks=-1", "net.sparse_blocks"),
         ("eval_deterministic=maybe", "eval_deterministic"),
+        ("preset=tuned", "preset"),
+        ("model=ceril ppo.normalize_obs=true", "ppo.normalize_obs"),  # the encoder reads events, not mu
     ],
 )
 def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
-import jax.numpy as jnp
 
 from ceril_jax.nets.distributions import Categorical, Gaussian
 from ceril_jax.nets.layers import mlp, policy_init, value_init

@@ -15,7 +15,6 @@ import jax.numpy as jnp
 
 def interval_reward(substep_rewards, substep_valid, substeps_per_step: int, gamma: float):
     """[..., N] sub-step rewards -> (discounted interval reward, Delta in env steps)."""
-    n = substep_rewards.shape[-1]
     offset = jnp.cumsum(substep_valid, axis=-1) - substep_valid  # sub-steps before j
     discount = gamma ** (offset / substeps_per_step)
     reward = jnp.sum(jnp.where(substep_valid, discount * substep_rewards, 0.0), axis=-1)

@@ -18,6 +18,7 @@ from flax import struct
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
+from ceril_jax.ppo import normalize as obs_norm
 from ceril_jax.ppo.gae import continuous_gae, interval_reward
 
 
@@ -86,6 +87,7 @@ class Runner:
     stats: Stats
     key: jax.Array
     update: jax.Array  # int32 updates done
+    env_steps: jax.Array  # float32 env steps done (decisions x their intervals)
 
 
 class Transition(NamedTuple):
@@ -173,32 +175,38 @@ def make_train(cfg: TrainConfig) -> Trainer:
     E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
     batch = E * T
     num_minibatches = batch // p.minibatch_size
-    num_updates = max(1, cfg.total_steps // (E * T))  # as if each decision held one env step
 
     split_mode = model.module.separate_encoder_update
 
-    def adam(lr, epochs_per_update):
-        rate = optax.linear_schedule(lr, 0.0, num_updates * epochs_per_update * num_minibatches) if p.anneal_lr else lr
-        return optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(rate, eps=1e-5))
+    def adam(lr):
+        # Annealed: the rate is a hyperparameter of the optimiser state, set before each
+        # update from the env steps done (SB3's progress_remaining), so irregular
+        # decision intervals still reach 0 exactly at `total_steps`.
+        make = lambda learning_rate: optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(learning_rate, eps=1e-5))
+        return optax.inject_hyperparams(make)(learning_rate=lr) if p.anneal_lr else make(lr)
 
     # Two parameter groups with their own optimisers: the heads (actor, critic) and the
     # body (encoder, projection). With a detached encoder they learn from different
     # losses, and a shared Adam would keep moving the body on the heads' zero gradients
     # through its momentum.
-    heads_opt = adam(p.lr, p.epochs)
-    body_opt = adam(p.lr if p.encoder_lr is None else p.encoder_lr, p.proj_epochs if split_mode else p.epochs)
+    encoder_lr = p.lr if p.encoder_lr is None else p.encoder_lr
+    heads_opt, body_opt = adam(p.lr), adam(encoder_lr)
     vstep = jax.vmap(env.step)
     vview = jax.vmap(env.view)
 
     def init(key) -> Runner:
         k_params, k_env, key = jax.random.split(key, 3)
         params = model.init(k_params, 1)
+        if p.normalize_obs:
+            params = {**params, obs_norm.COLLECTION: obs_norm.init_stats(env.base.state_size)}
+        if p.normalize_targets:
+            params = {**params, obs_norm.TARGETS: obs_norm.init_stats(env.base.state_size)}
         heads, body = split_params(params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
             params=params, opt_state=(heads_opt.init(heads), body_opt.init(body)), env_state=env_state,
             carry=model.initial_carry(E), reset=jnp.ones(E, bool),
-            stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0),
+            stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0), env_steps=jnp.float32(0),
         )
 
     c = cfg.control
@@ -218,6 +226,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
             return jnp.clip(first, c.min_substeps, n_max)
         return jnp.full(state.reward.shape, n_max, jnp.int32)
 
+    def observe(params, obs, view=vview):
+        """The model's input for a batch of env observations, normalised by the running
+        statistics where the variables hold them."""
+        obs = view(obs)
+        return obs_norm.normalize(params[obs_norm.COLLECTION], obs) if obs_norm.COLLECTION in params else obs
+
     def act(params, obs, carry, reset, key, greedy=False, valid=None):
         out = agent.apply(params, obs, carry, reset, valid)
         action = out.policy.mode() if greedy else out.policy.sample(key)
@@ -226,8 +240,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def rollout_step(runner: Runner, _):
         key, k_act, k_reset, k_interval = jax.random.split(runner.key, 4)
         state = runner.env_state
-        obs, valid = vview(state.obs), state.info["frame_valid"]
-        out, action = act(runner.params, obs, runner.carry, runner.reset, k_act, valid=valid)
+        params = runner.params
+        if p.normalize_obs:  # the statistics take each batch before normalising it (as VecNormalize)
+            params = {**params, obs_norm.COLLECTION: obs_norm.update_stats(params[obs_norm.COLLECTION], vview(state.obs))}
+        if p.normalize_targets:
+            params = {**params, obs_norm.TARGETS: obs_norm.update_stats(params[obs_norm.TARGETS], state.info["physics"])}
+        obs, valid = observe(params, state.obs), state.info["frame_valid"]
+        out, action = act(params, obs, runner.carry, runner.reset, k_act, valid=valid)
         merged, after = vstep(state, action, jax.random.split(k_reset, E), interval(state, action, k_interval))
         info = after.info
         reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], N, p.gamma)
@@ -238,10 +257,10 @@ def make_train(cfg: TrainConfig) -> Trainer:
         # decision produced. Where an episode was truncated, that is its final
         # observation; evaluated only when some env was truncated, and on its own
         # (the carry is not advanced by it: no observation is processed twice).
-        next_obs_final = vview(after.obs)
+        next_obs_final = observe(params, after.obs)
         final_value = jax.lax.cond(
             jnp.any(truncated > 0),
-            lambda: agent.apply(runner.params, next_obs_final, out.carry, jnp.zeros(E, bool), info["frame_valid"]).value,
+            lambda: agent.apply(params, next_obs_final, out.carry, jnp.zeros(E, bool), info["frame_valid"]).value,
             lambda: jnp.zeros(E),
         )
         ep_return = runner.stats.episode_return + after.reward
@@ -254,7 +273,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
         )
         stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
-        runner = runner.replace(env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
+        runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
         return runner, transition
 
     def ppo_terms(policy, value, mb: Transition, advantages, returns):
@@ -271,20 +290,24 @@ def make_train(cfg: TrainConfig) -> Trainer:
         approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
         return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
 
-    def projection_error(projection, physics):
-        # Target: mu at the same time as the observation, per environment. Optionally
-        # each component in units of its spread in the minibatch, so that a small-range
-        # component (CartPole's angle, +-0.21 rad) weighs as much as a large one.
+    def projection_error(projection, physics, target_stats):
+        # Target: mu at the same time as the observation, per environment; with
+        # normalize_targets, in units of its running mean and std (so the head, and the
+        # heads that read it, work in those units). Optionally each component's error
+        # in units of its spread in the minibatch, so that a small-range component
+        # (CartPole's angle, +-0.21 rad) weighs as much as a large one.
+        if target_stats is not None:
+            physics = obs_norm.normalize(target_stats, physics)
         err = jnp.abs(projection - physics)
         if p.proj_normalize:
             spread = jnp.std(physics.reshape(-1, physics.shape[-1]), axis=0)
             err = err / (jax.lax.stop_gradient(spread) + 1e-3)
         return jnp.mean(err)
 
-    def joint_loss(params, mb, advantages, returns):
+    def joint_loss(params, mb, advantages, returns, target_stats):
         out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
         loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns)
-        proj = projection_error(out.projection, mb.physics)
+        proj = projection_error(out.projection, mb.physics, target_stats)
         return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
 
     def heads_loss(heads, mb, advantages, returns):
@@ -293,7 +316,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     K = p.proj_sequence
 
-    def body_loss(body, heads, mb):
+    def body_loss(body, heads, mb, target_stats):
         params = join_params(jax.lax.stop_gradient(heads), body)
         if K == 1:  # one decision from its stored carry (any encoder)
             projection = agent.apply(params, mb.obs[:, 0], mb.carry, mb.reset[:, 0], mb.valid[:, 0]).projection[:, None]
@@ -304,7 +327,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             starts = jnp.zeros(mb.valid.shape, bool).at[:, :, 0].set(mb.reset)
             bins = lambda x: x.reshape((S, K * N) + x.shape[3:])
             projection = agent.apply(params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N).projection
-        proj = projection_error(projection, mb.physics)
+        proj = projection_error(projection, mb.physics, target_stats)
         return p.proj_coef * proj, dict(projection_loss=proj)
 
     def decision_sequences(traj: Transition) -> ProjectionBatch:
@@ -350,7 +373,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         runner, traj = rollout(runner)
         # V(s_(k+1)): the next decision's value, except where the episode ended there.
         last_state = runner.env_state
-        last_value = agent.apply(runner.params, vview(last_state.obs), runner.carry, runner.reset, last_state.info["frame_valid"]).value
+        last_value = agent.apply(runner.params, observe(runner.params, last_state.obs), runner.carry, runner.reset, last_state.info["frame_valid"]).value
         following = jnp.concatenate([traj.value[1:], last_value[None]])
         next_values = jnp.where(traj.done > 0, traj.next_value, following)
         advantages, returns = continuous_gae(
@@ -360,6 +383,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         key, k_heads, k_body = jax.random.split(runner.key, 3)
         heads, body = split_params(runner.params)
         heads_state, body_state = runner.opt_state
+        target_stats = runner.params.get(obs_norm.TARGETS)
+        if p.anneal_lr:
+            remaining = jnp.clip(1.0 - runner.env_steps / cfg.total_steps, 0.0, 1.0)
+            heads_state, body_state = (
+                state._replace(hyperparams={**state.hyperparams, "learning_rate": lr * remaining})
+                for state, lr in ((heads_state, p.lr), (body_state, encoder_lr))
+            )
 
         if split_mode:
             # Detached encoder: the PPO epochs train the heads on the features the
@@ -373,7 +403,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
             def body_step(carry, mb):
                 body, state = carry
-                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb)
+                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb, target_stats)
                 return apply_grads(grads, state, body, body_opt), metrics
 
             trained, metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
@@ -387,7 +417,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             def joint_step(carry, mb):
                 heads, body, hs, bs = carry
                 tr, adv, ret = mb
-                grads, metrics = jax.grad(joint_loss, has_aux=True)(join_params(heads, body), tr, adv, ret)
+                grads, metrics = jax.grad(joint_loss, has_aux=True)(join_params(heads, body), tr, adv, ret, target_stats)
                 g_heads, g_body = split_params(grads)
                 heads, hs = apply_grads(g_heads, hs, heads, heads_opt)
                 body, bs = apply_grads(g_body, bs, body, body_opt)
@@ -396,7 +426,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             (heads, body, heads_state, body_state), metrics = epochs(
                 p.epochs, joint_step, (heads, body, heads_state, body_state), flat, k_heads
             )
-        params, opt_state = join_params(heads, body), (heads_state, body_state)
+        params, opt_state = {**runner.params, **join_params(heads, body)}, (heads_state, body_state)
         metrics["loss"] = metrics["policy_loss"] + p.vf_coef * metrics["value_loss"] - p.ent_coef * metrics["entropy"] + p.proj_coef * metrics["projection_loss"]
         ended = jnp.sum(traj.done)
         # Projection error on the rollout's own observations, before this update.
@@ -409,7 +439,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
             env_steps=jnp.sum(traj.delta),
             decisions=jnp.float32(batch),
         )
-        runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
+        runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1,
+                                env_steps=runner.env_steps + metrics["env_steps"])
         return runner, metrics
 
     @jax.jit
@@ -426,7 +457,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         `eval_deterministic=false`, at the configured decision intervals: (next state,
         agent output, action)."""
         k_act, k_interval = jax.random.split(key)
-        obs = jax.vmap(eval_env.view)(state.obs)
+        obs = observe(params, state.obs, jax.vmap(eval_env.view))
         out, action = act(params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"])
         state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, k_interval))
         return state, out, action
@@ -457,7 +488,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     def projection_loss(params, traj: Transition):
         heads, body = split_params(params)
-        return body_loss(body, heads, decision_sequences(traj))[1]["projection_loss"]
+        return body_loss(body, heads, decision_sequences(traj), params.get(obs_norm.TARGETS))[1]["projection_loss"]
 
     return Trainer(
         config=cfg, model=model, env=env, eval_env=eval_env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout,

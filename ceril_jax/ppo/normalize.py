@@ -1,0 +1,41 @@
+"""Running mean and variance of a stream of vectors: observation normalisation.
+
+As stable-baselines3's `VecNormalize` (and PureJaxRL's `NormalizeVecObservation`): the
+statistics start at mean 0, variance 1 and a pseudo-count of 1e-4, take every batch of
+observations the rollout sees (Chan et al.'s parallel update), and normalise as
+`clip((x - mean) / sqrt(var + 1e-8), -10, 10)`. Evaluation reads them unchanged.
+
+The statistics are flax variable collections (`variables["obs_stats"]` and
+`variables["target_stats"]`, dicts of arrays, as `batch_stats` is), so they travel with the parameters into checkpoints,
+evaluation and `ceril_jax.evaluate`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+COLLECTION = "obs_stats"  # the model's input (model=state: mu)
+TARGETS = "target_stats"  # the projection head's targets (mu): the head predicts mu in these units
+EPSILON = 1e-8
+CLIP = 10.0
+
+
+def init_stats(size: int) -> dict:
+    return {"mean": jnp.zeros(size), "var": jnp.ones(size), "count": jnp.float32(1e-4)}
+
+
+def update_stats(stats: dict, batch: jax.Array) -> dict:
+    """Merge a batch [B, D] of observations into the statistics."""
+    batch_mean = jnp.mean(batch, axis=0)
+    batch_var = jnp.var(batch, axis=0)
+    n = jnp.float32(batch.shape[0])
+    total = stats["count"] + n
+    delta = batch_mean - stats["mean"]
+    mean = stats["mean"] + delta * n / total
+    m2 = stats["var"] * stats["count"] + batch_var * n + delta**2 * stats["count"] * n / total
+    return {"mean": mean, "var": m2 / total, "count": total}
+
+
+def normalize(stats: dict, x: jax.Array) -> jax.Array:
+    return jnp.clip((x - stats["mean"]) / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)

@@ -1,0 +1,152 @@
+"""A run folder's files: atomic writes, orbax checkpoints, and the rules that keep a run whole.
+
+- A fresh run never starts in a folder that already holds one (`check_fresh`); without
+  an `out=` the trainer numbers a new folder (`runs/<env>_<model>_<n>`, as
+  rl-baselines3-zoo does).
+- Files are written to `<name>.tmp` and renamed over `<name>`; a `.tmp` left by an
+  interrupted write is removed when a run opens the folder again.
+- A checkpoint that cannot be restored (a truncated or missing file) is skipped with a
+  warning naming it, and moved to `damaged/`; the previous one is used. orbax writes each
+  checkpoint to a temporary folder and renames it when complete, and removes temporary
+  folders it finds.
+- A write that fails for lack of disk space raises `DiskFullError`, naming the file.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+
+# Files whose presence means a folder holds a run.
+RUN_FILES = ("config.yaml", "metrics.csv", "evals.json", "eval.json", "checkpoints", "best")
+
+
+class RunFolderError(ValueError):
+    """A run folder cannot be used as asked (the message says why and what to do)."""
+
+
+class DiskFullError(OSError):
+    """No space left on the device while writing `filename`."""
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write to a temporary file and rename it over `path`: readers never see half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        _write_file(tmp, data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.errno == errno.ENOSPC:
+            raise DiskFullError(errno.ENOSPC, "no space left on device", str(path)) from e
+        raise
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def holds_run(out: Path) -> list[str]:
+    """The run files present in `out` (empty: no run there)."""
+    return [name for name in RUN_FILES if (out / name).exists()]
+
+
+def check_fresh(out: Path) -> None:
+    """Refuse to start a new run where one already is: nothing of it may be touched."""
+    found = holds_run(out)
+    if found:
+        raise RunFolderError(
+            f"out={out} already holds a run ({', '.join(found)}): continue it with resume={out}, or give a new out="
+        )
+
+
+def numbered_folder(root: Path, stem: str) -> Path:
+    """The first `root/<stem>_<n>` (n = 1, 2, ...) that does not exist yet."""
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem)
+    taken = [int(m.group(1)) for p in root.glob(f"{stem}_*") if (m := re.fullmatch(re.escape(stem) + r"_(\d+)", p.name))]
+    return root / f"{stem}_{max(taken, default=0) + 1}"
+
+
+def remove_temporaries(out: Path) -> list[Path]:
+    """Delete the `.tmp` files an interrupted `atomic_write` left in `out`."""
+    leftovers = sorted(out.glob("*.tmp"))
+    for path in leftovers:
+        path.unlink()
+    return leftovers
+
+
+def _abstract(tree):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x, tree)
+
+
+class Checkpoints:
+    """orbax checkpoint managers: the latest two under checkpoints/, the best under best/."""
+
+    def __init__(self, out: Path, create: bool = True):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.out = out
+        options = dict(create=create, cleanup_tmp_directories=True)
+        self.latest = ocp.CheckpointManager((out / "checkpoints").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=2, **options))
+        self.best = ocp.CheckpointManager((out / "best").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=1, **options))
+
+    def save(self, manager, step: int, runner) -> None:
+        try:
+            manager.save(step, args=self._ocp.args.StandardSave(runner), force=True)
+            manager.wait_until_finished()
+        except OSError as e:
+            if e.errno == errno.ENOSPC:
+                raise DiskFullError(errno.ENOSPC, "no space left on device", str(manager.directory / str(step))) from e
+            raise
+
+    def restore(self, manager, runner_template, step=None):
+        step = manager.latest_step() if step is None else step
+        return manager.restore(step, args=self._ocp.args.StandardRestore(_abstract(runner_template)))
+
+    def restore_latest_good(self, manager, runner_template, set_aside=True):
+        """(step, runner) of the newest checkpoint of `manager` that restores; damaged
+        ones newer than it are named in a warning and (with `set_aside`) moved to
+        `damaged/`. (None, None) when the manager has no checkpoint; `RunFolderError`
+        when none restores."""
+        steps = sorted(manager.all_steps(), reverse=True)
+        failures = []
+        for step in steps:
+            try:
+                runner = self.restore(manager, runner_template, step)
+            except Exception as e:  # orbax raises many types for unreadable files
+                failures.append((step, _first_line(e)))
+                continue
+            for bad, reason in failures:
+                where = manager.directory / str(bad)
+                if set_aside:
+                    self._set_aside(manager, bad)
+                print(f"warning: checkpoint {where} is damaged ({reason})" + (f"; moved to {self.out / 'damaged'}" if set_aside else "")
+                      + f"; using step {step}", file=sys.stderr)
+            return step, runner
+        if failures:
+            detail = "; ".join(f"step {s}: {r}" for s, r in failures)
+            raise RunFolderError(
+                f"no usable checkpoint in {manager.directory} (damaged, or written by an incompatible version of ceril_jax): {detail}"
+            )
+        return None, None
+
+    def _set_aside(self, manager, step: int) -> None:
+        damaged = self.out / "damaged"
+        damaged.mkdir(exist_ok=True)
+        shutil.move(str(manager.directory / str(step)), str(damaged / f"{manager.directory.name}-{step}"))
+        manager.reload()
+
+
+def _first_line(error: Exception) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return f"{type(error).__name__}: {lines[0][:200]}" if lines else type(error).__name__

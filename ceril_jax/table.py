@@ -1,0 +1,270 @@
+"""The paper's Table 1, rebuilt: every env x model x seed at its preset, one command.
+
+    python -m ceril_jax.table [envs=cartpole,pendulum,mountaincar] [models=ceril,naturecnn,naturecnn_e,snn,state]
+                              [seeds=0,1,2] [budget=1.0] [out=results] [train=true]
+
+Each run trains `python -m ceril_jax.train env=E model=M seed=S` at the preset (the same
+env-step budget for every model of an env; `budget=` scales it, for a quick look) into
+`out/runs/<env>/<model>/seed<S>/`. A finished run is skipped, a killed one resumed, one
+finished at a smaller budget extended (resume with the larger `total_steps`), and one
+whose settings differ from the current preset reported as stale and left untouched.
+`train=false` only rebuilds the table and plots from the run folders. Pong is opt-in
+(`envs=pong`). Writes `out/table.md`, `out/table.csv` and `out/<env>.png`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ceril_jax import config as C
+
+# The paper's Table 1 (best average reward), per env and model.
+PAPER_TABLE = {
+    "pendulum": {"naturecnn": -1242.2, "naturecnn_e": -1236.6, "snn": -1177.1, "ceril": -638.7},
+    "cartpole": {"naturecnn": 9.4, "naturecnn_e": 137.4, "snn": 87.3, "ceril": 438.8},
+    "pong": {"naturecnn": 17.9, "naturecnn_e": 15.04, "snn": -17.2, "ceril": 1.0},
+    "mountaincar": {"naturecnn": -200.0, "naturecnn_e": -200.0, "snn": -200.0, "ceril": -97.6},
+}
+# Solved thresholds (gymnasium's reward_threshold; MountainCar-v0: -110).
+SOLVED = {"cartpole": 475.0, "mountaincar": -110.0}
+LABELS = {"ceril": "CERiL (EDeNN, events)", "naturecnn": "NatureCNN (RGB)", "naturecnn_e": "NatureCNN-e (event frames)",
+          "snn": "SNN (events)", "state": "MLP (true state)"}
+DEFAULTS = {"envs": "cartpole,pendulum,mountaincar", "models": ",".join(C.MODELS), "seeds": "0,1,2", "budget": 1.0,
+            "out": "results", "train": True}
+# Keys that do not change what a run computes: a run that differs only in these is current.
+NOT_COMPARED = ("out", "resume", "total_steps", "eval_every", "eval_episodes", "updates_per_chunk")
+
+
+@dataclass(frozen=True)
+class Cell:
+    env: str
+    model: str
+    seed: int
+    folder: Path
+    argv: tuple[str, ...]  # the trainer's command line for a fresh run
+    total_steps: int
+
+
+def grid(envs, models, seeds, budget: float, out: Path) -> list[Cell]:
+    cells = []
+    for env in envs:
+        steps = max(1, int(round(C.preset(env, "ceril").get("total_steps", C.TrainConfig.total_steps) * budget)))
+        for model in models:
+            for seed in seeds:
+                folder = out / "runs" / env.replace(":", "_") / model / f"seed{seed}"
+                argv = (f"env={env}", f"model={model}", f"seed={seed}", f"total_steps={steps}", f"out={folder}")
+                cells.append(Cell(env, model, seed, folder, argv, steps))
+    return cells
+
+
+def _saved_config(folder: Path) -> dict | None:
+    from omegaconf import OmegaConf
+
+    path = folder / "config.yaml"
+    return OmegaConf.to_container(OmegaConf.load(path)) if path.exists() else None
+
+
+def differences(cell: Cell) -> list[str]:
+    """Settings in which the run folder's config differs from the cell's preset."""
+    saved = _saved_config(cell.folder)
+    if saved is None:
+        return []
+    want, have = C.to_dict(C.parse(list(cell.argv))), C.to_dict(C.from_dict(saved))
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            elif k not in NOT_COMPARED:
+                yield f"{prefix}{k}", v
+
+    have = dict(flat(have))
+    return sorted(k for k, v in flat(want) if have.get(k) != v)
+
+
+def status(cell: Cell) -> str:
+    """'done', 'stale', 'extend', 'resume' or 'new'."""
+    saved = _saved_config(cell.folder)
+    if saved is None:
+        return "new"
+    if differences(cell):
+        return "stale"
+    summary = cell.folder / "eval.json"
+    if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
+        return "done" if saved["total_steps"] >= cell.total_steps else "extend"
+    return "resume"
+
+
+def train(cell: Cell, state: str) -> int:
+    if state == "new":
+        argv = list(cell.argv)
+    else:  # resume a killed run, or extend a finished one to the budget
+        argv = [f"resume={cell.folder}", f"total_steps={max(cell.total_steps, _saved_config(cell.folder)['total_steps'])}"]
+    print(f"[table] {cell.env} / {cell.model} / seed {cell.seed}: {state}: python -m ceril_jax.train {' '.join(argv)}", flush=True)
+    cell.folder.parent.mkdir(parents=True, exist_ok=True)
+    with open(cell.folder.parent / f"seed{cell.seed}.log", "a") as log:
+        return subprocess.run([sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT).returncode
+
+
+def collect(cells: list[Cell]) -> list[dict]:
+    """One row per (env, model): the finished seeds' results."""
+    rows = []
+    for env in dict.fromkeys(c.env for c in cells):
+        for model in dict.fromkeys(c.model for c in cells if c.env == env):
+            mine = [c for c in cells if c.env == env and c.model == model]
+            results = []
+            for c in mine:
+                path = c.folder / "eval.json"
+                summary = json.loads(path.read_text()) if path.exists() else {}
+                if summary.get("status") == "finished" and not differences(c):
+                    results.append(summary)
+            final = np.array([r["mean_return"] for r in results])
+            best = np.array([r["best_mean_return"] for r in results])
+            rows.append(dict(
+                env=env, model=model, seeds=len(results), of=len(mine),
+                final_mean=float(final.mean()) if results else None, final_std=float(final.std()) if results else None,
+                best_mean=float(best.mean()) if results else None,
+                env_steps=float(np.mean([r["env_steps"] for r in results])) if results else None,
+                wall_s=float(np.mean([r["wall_s"] for r in results])) if results else None,
+                paper=PAPER_TABLE.get(env, {}).get(model),
+            ))
+    return rows
+
+
+def format_steps(x: float, _pos=None) -> str:
+    """Env steps as a person reads them: 0, 500, 200k, 1.2M."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:.1f}".rstrip("0").rstrip(".") + suffix
+    return f"{x:.0f}"
+
+
+def markdown(rows: list[dict]) -> str:
+    f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"
+    lines = ["| env | model | final return (mean +- std over seeds) | best evaluation (mean over seeds) | env steps | wall per run | paper (Table 1) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        final = "not run" if r["final_mean"] is None else f"{f(r['final_mean'])} +- {f(r['final_std'])}"
+        seeds = f" ({r['seeds']} of {r['of']} seeds)" if r["seeds"] != r["of"] or r["seeds"] else ""
+        wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
+        lines.append(f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {format_steps(r['env_steps']) if r['env_steps'] else '-'} "
+                     f"| {wall} | {f(r['paper'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]) if rows else ["env"])
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def plot(env: str, cells: list[Cell], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    from ceril_jax.run_folder import atomic_write
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for i, model in enumerate(dict.fromkeys(c.model for c in cells if c.env == env)):
+        colour = f"C{i}"
+        curves = []
+        for c in cells:
+            if c.env == env and c.model == model and (c.folder / "evals.json").exists() and not differences(c):
+                evals = json.loads((c.folder / "evals.json").read_text())
+                curves.append((np.array([e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals])))
+        if curves:
+            n = min(len(x) for x, _ in curves)
+            x = np.mean([x[:n] for x, _ in curves], axis=0)
+            y = np.stack([y[:n] for _, y in curves])
+            ax.plot(x, y.mean(axis=0), color=colour, label=f"{LABELS[model]} ({len(curves)} seeds)")
+            ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=colour, alpha=0.15, linewidth=0)
+        paper = PAPER_TABLE.get(env, {}).get(model)
+        if paper is not None:
+            ax.axhline(paper, color=colour, linestyle="--", linewidth=1)
+    if env in SOLVED:
+        ax.axhline(SOLVED[env], color="black", linestyle=":", linewidth=1, label=f"solved ({SOLVED[env]:g})")
+    ax.plot([], [], color="grey", linestyle="--", linewidth=1, label="paper, Table 1 (best)")
+    ax.xaxis.set_major_formatter(FuncFormatter(format_steps))
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("evaluation return (mean over seeds; band: min-max)")
+    ax.set_title(env)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write(path, buf.getvalue())
+
+
+def _parse(argv: list[str]) -> dict:
+    options = dict(DEFAULTS)
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if not sep or key not in DEFAULTS:
+            raise ValueError(f"bad option {arg!r}: give key=value with key one of {sorted(DEFAULTS)}")
+        options[key] = value
+    envs = [e for e in str(options["envs"]).split(",") if e]
+    models = [m for m in str(options["models"]).split(",") if m]
+    for env in envs:
+        C._check_env(env)
+    for model in models:
+        C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
+    try:
+        seeds = [int(s) for s in str(options["seeds"]).split(",") if s]
+        budget = float(options["budget"])
+    except ValueError:
+        raise ValueError(f"seeds={options['seeds']!r} / budget={options['budget']!r}: seeds are integers, budget a number") from None
+    C._check(budget > 0, "budget", budget, "> 0 (a fraction of each preset's env steps)")
+    train_flag = str(options["train"]).lower()
+    C._check(train_flag in ("true", "false"), "train", options["train"], "true or false")
+    return dict(envs=envs, models=models, seeds=seeds, budget=budget, out=Path(options["out"]), train=train_flag == "true")
+
+
+def main(argv: list[str]) -> int:
+    try:
+        opts = _parse(argv)
+        cells = grid(opts["envs"], opts["models"], opts["seeds"], opts["budget"], opts["out"])
+        for cell in cells:  # every preset resolves before anything runs
+            C.parse(list(cell.argv))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    failed = []
+    for cell in cells:
+        state = status(cell)
+        if state == "stale":
+            print(f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(differences(cell))}); "
+                  "left as it is and out of the table: move it away to rerun it", flush=True)
+        elif state != "done" and opts["train"] and train(cell, state) != 0:
+            failed.append(cell)
+    from ceril_jax.run_folder import atomic_write
+
+    out = opts["out"]
+    out.mkdir(parents=True, exist_ok=True)
+    rows = collect(cells)
+    atomic_write(out / "table.md", markdown(rows))
+    atomic_write(out / "table.csv", csv_text(rows))
+    for env in opts["envs"]:
+        plot(env, cells, out / f"{env.replace(':', '_')}.png")
+    print(markdown(rows))
+    for cell in failed:
+        print(f"[table] failed: {cell.folder} (log: {cell.folder.parent / f'seed{cell.seed}.log'})", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

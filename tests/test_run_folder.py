@@ -1,0 +1,163 @@
+"""Run folders never lose or mix a run: a second run into a folder, resume with overrides,
+damaged checkpoints, leftover temporary files, evaluation of folders without a usable
+checkpoint, a full disk. Every test starts from a folder the trainer wrote."""
+
+import errno
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from ceril_jax import run_folder
+from ceril_jax.evaluate import main as evaluate
+from ceril_jax.train import main
+
+# A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
+TINY = ["env=cartpole", "model=state", "ppo.num_envs=4", "ppo.num_steps=8", "ppo.minibatch_size=16", "ppo.epochs=1",
+        "updates_per_chunk=1", "eval_every=2", "eval_episodes=2", "net.hidden=[16,16]", "total_steps=128"]
+
+
+def tree_digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def latest_params(folder: Path):
+    import orbax.checkpoint as ocp
+
+    manager = ocp.CheckpointManager(folder.absolute() / "checkpoints")
+    return manager.latest_step(), manager.restore(manager.latest_step())["params"]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "first"
+    assert main(TINY + [f"out={out}"]) == 0
+    return out
+
+
+def copy_of(run: Path, tmp_path: Path, name: str = "copy") -> Path:
+    return Path(shutil.copytree(run, tmp_path / name))
+
+
+def test_second_run_into_a_folder_is_refused_and_touches_nothing(finished_run, tmp_path, capsys):
+    out = copy_of(finished_run, tmp_path)
+    before = tree_digest(out)
+    assert main(TINY + ["seed=3", "total_steps=64", f"out={out}"]) == 2
+    err = capsys.readouterr().err
+    assert f"out={out} already holds a run" in err and f"resume={out}" in err and "Traceback" not in err
+    assert tree_digest(out) == before  # files and checkpoints byte-identical
+
+
+def test_without_out_runs_are_numbered(tmp_path, monkeypatch):
+    from ceril_jax.train import load_config
+
+    monkeypatch.chdir(tmp_path)
+    assert load_config(["env=cartpole", "model=state"]).out == str(Path("runs") / "cartpole_state_1")
+    (tmp_path / "runs" / "cartpole_state_1").mkdir(parents=True)
+    (tmp_path / "runs" / "cartpole_state_7").mkdir()
+    (tmp_path / "runs" / "cartpole_state_x").mkdir()  # not a number: ignored
+    assert load_config(["env=cartpole", "model=state"]).out == str(Path("runs") / "cartpole_state_8")
+    assert load_config(["env=gym:Acrobot-v1", "model=state"]).out == str(Path("runs") / "gym_Acrobot-v1_state_1")
+
+
+def test_resume_applies_allowed_overrides_and_cleans_temporaries(finished_run, tmp_path, capsys):
+    out = copy_of(finished_run, tmp_path)
+    (out / "metrics.csv.tmp").write_text("half a file")
+    assert main([f"resume={out}", "total_steps=192", "eval_every=1"]) == 0
+    err = capsys.readouterr().err
+    assert "metrics.csv.tmp" in err and not list(out.glob("*.tmp"))
+    config = (out / "config.yaml").read_text()
+    assert "total_steps: 192" in config and "eval_every: 1" in config
+    updates = [int(float(row.split(",")[0])) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
+    first = json.loads((finished_run / "eval.json").read_text())["updates"]
+    assert updates == list(range(1, len(updates) + 1)) and len(updates) > first  # continued, no update repeated
+    assert json.loads((out / "eval.json").read_text())["env_steps"] >= 192
+
+
+@pytest.mark.parametrize("override", ["seed=3", "ppo.lr=0.1", "model=ceril", "ppo.num_envs=8"])
+def test_resume_refuses_overrides_that_change_the_program(finished_run, tmp_path, capsys, override):
+    out = copy_of(finished_run, tmp_path)
+    before = tree_digest(out)
+    assert main([f"resume={out}", override]) == 2
+    err = capsys.readouterr().err
+    assert override.split("=")[0] in err and "total_steps" in err  # names the key and the allowed ones
+    assert tree_digest(out) == before
+
+
+def test_truncated_latest_checkpoint_resumes_from_the_previous_one(finished_run, tmp_path, capsys):
+    damaged, direct = copy_of(finished_run, tmp_path, "damaged"), copy_of(finished_run, tmp_path, "direct")
+    latest = max(int(p.name) for p in (damaged / "checkpoints").iterdir())
+    for path in (damaged / "checkpoints" / str(latest)).rglob("*"):
+        if path.is_file() and path.stat().st_size > 64:
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    shutil.rmtree(direct / "checkpoints" / str(latest))  # the previous checkpoint, reached directly
+    assert main([f"resume={damaged}", "total_steps=192"]) == 0
+    err = capsys.readouterr().err
+    assert f"checkpoint {damaged / 'checkpoints' / str(latest)} is damaged" in err
+    assert (damaged / "damaged" / f"checkpoints-{latest}").is_dir()
+    assert main([f"resume={direct}", "total_steps=192"]) == 0
+    (step_a, a), (step_b, b) = latest_params(damaged), latest_params(direct)
+    assert step_a == step_b > latest
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_no_good_checkpoint_is_a_named_error(finished_run, tmp_path, capsys):
+    out = copy_of(finished_run, tmp_path)
+    for path in (out / "checkpoints").rglob("*"):
+        if path.is_file() and path.stat().st_size > 64:
+            path.write_bytes(b"")
+    assert main([f"resume={out}"]) == 2
+    err = capsys.readouterr().err
+    assert "no usable checkpoint" in err and "Traceback" not in err
+
+
+def test_evaluate_names_what_is_missing(finished_run, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert evaluate([f"out={empty}"]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+    no_checkpoint = tmp_path / "no_checkpoint"
+    no_checkpoint.mkdir()
+    shutil.copy(finished_run / "config.yaml", no_checkpoint / "config.yaml")
+    assert evaluate([f"out={no_checkpoint}"]) == 2
+    assert "has no checkpoint" in capsys.readouterr().err
+    # A checkpoint of other shapes than the config describes (as from another version).
+    other = copy_of(finished_run, tmp_path, "other")
+    config = other / "config.yaml"
+    config.write_text(config.read_text().replace("- 16\n  - 16", "- 24\n  - 24"))
+    assert evaluate([f"out={other}", "video=false"]) == 2
+    err = capsys.readouterr().err
+    assert "incompatible version" in err and "Traceback" not in err
+    future = copy_of(finished_run, tmp_path, "future")
+    (future / "config.yaml").write_text((future / "config.yaml").read_text() + "option_from_the_future: 1\n")
+    assert evaluate([f"out={future}"]) == 2
+    assert "incompatible version" in capsys.readouterr().err
+
+
+def test_full_disk_stops_the_run_and_keeps_the_last_checkpoint(finished_run, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "full"
+    real_write = run_folder._write_file
+    written = {"metrics": 0}
+
+    def write_until_full(path, data):
+        if path.name == "metrics.csv.tmp":
+            written["metrics"] += 1
+            if written["metrics"] == 3:  # the third chunk's metrics: the disk is full
+                raise OSError(errno.ENOSPC, "No space left on device")
+        real_write(path, data)
+
+    monkeypatch.setattr(run_folder, "_write_file", write_until_full)
+    assert main(TINY + [f"out={out}"]) == 1
+    err = capsys.readouterr().err
+    assert f"no space left on device writing {out / 'metrics.csv'}" in err and "update 2" in err
+    assert not list(out.glob("*.tmp")) and not (out / "eval.json").exists()
+    monkeypatch.setattr(run_folder, "_write_file", real_write)
+    step, _ = latest_params(out)
+    assert step == 2
+    assert main([f"resume={out}"]) == 0  # the kept checkpoint continues the run
+    assert json.loads((out / "eval.json").read_text())["updates"] == json.loads((finished_run / "eval.json").read_text())["updates"]
