@@ -13,13 +13,12 @@ from __future__ import annotations
 import argparse
 import time
 
-
 import brax
 import jax
 from brax.envs.base import Wrapper
+from common import machine
 
 from ceril_jax import sim
-from common import machine
 
 
 class ScaleAction(Wrapper):
@@ -51,13 +50,24 @@ def main():
     env = ScaleAction(sim.make(args.env, substeps=1, obs="state"), 2.0)
     t0 = time.perf_counter()
     _, _, metrics = ppo.train(
-        environment=env, num_timesteps=args.timesteps, episode_length=200, num_envs=64, batch_size=256,
-        num_minibatches=8, unroll_length=32, num_updates_per_batch=4, learning_rate=1e-3, discounting=0.9,
-        num_evals=5, seed=0,
+        environment=env,
+        num_timesteps=args.timesteps,
+        episode_length=200,
+        num_envs=64,
+        batch_size=256,
+        num_minibatches=8,
+        unroll_length=32,
+        num_updates_per_batch=4,
+        learning_rate=1e-3,
+        discounting=0.9,
+        num_evals=5,
+        seed=0,
     )
     wall = time.perf_counter() - t0
-    print(f"brax PPO on {args.env} (obs=state): eval reward {float(metrics['eval/episode_reward']):.1f} "
-          f"after {args.timesteps} steps in {wall:.0f} s ({args.timesteps / wall:,.0f} steps/s incl. compile)")
+    print(
+        f"brax PPO on {args.env} (obs=state): eval reward {float(metrics['eval/episode_reward']):.1f} "
+        f"after {args.timesteps} steps in {wall:.0f} s ({args.timesteps / wall:,.0f} steps/s incl. compile)"
+    )
 
 
 if __name__ == "__main__":

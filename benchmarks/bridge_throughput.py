@@ -14,16 +14,15 @@ from __future__ import annotations
 import argparse
 import time
 
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import machine, median_seconds
 
 from ceril_jax import events as ev
 from ceril_jax import sim
 from ceril_jax.sim.gym_bridge import resolve
-from common import machine, median_seconds
 
 
 def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
@@ -78,14 +77,19 @@ def main():
     env_id, kwargs, _ = resolve(args.env)
     print(machine())
     print(f"# {args.env} ({env_id}, {kwargs}): frames per second, medians of {args.repeats}")
-    print("| envs | plain gymnasium step + render | bridge | bridge / plain | bridge + events | (bridge + events) / plain |")
+    print(
+        "| envs | plain gymnasium step + render | bridge | bridge / plain | bridge + events | (bridge + events) / plain |"
+    )
     print("|---|---|---|---|---|---|")
     for n in args.num_envs:
         base = sim.make(args.env)
         plain = time_plain(env_id, kwargs, n, args.decisions * base.substeps, args.repeats)
         bridge = time_bridge(base, n, args.decisions, args.repeats)
         events = time_bridge(ev.wrap(sim.make(args.env)), n, args.decisions, args.repeats)
-        print(f"| {n} | {plain:,.0f} | {bridge:,.0f} | {bridge / plain:.2f} | {events:,.0f} | {events / plain:.2f} |", flush=True)
+        print(
+            f"| {n} | {plain:,.0f} | {bridge:,.0f} | {bridge / plain:.2f} | {events:,.0f} | {events / plain:.2f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ import argparse
 import time
 from pathlib import Path
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,6 +66,7 @@ def main():
     @jax.jit
     def stream(params):
         """The current encoder over the whole dataset: the carry before every decision and its projection."""
+
         def step(carry, x):
             o, r, v = x
             out = agent.apply(params, o.astype(jnp.float32), carry, r, v)
@@ -83,13 +83,21 @@ def main():
         # In a rollout's layout [K, n, ...]; of the carries only the first decision's is read.
         window = lambda x: jax.vmap(lambda ti, ei: jax.lax.dynamic_slice_in_dim(x[:, ei], ti, K, 0), out_axes=1)(t, e)
         first = jax.tree.map(lambda c: jnp.broadcast_to(c[t, e], (K,) + c[t, e].shape), carries)
-        mb = ProjectionBatch(obs=window(obs).astype(jnp.float32), valid=window(valid), reset=window(reset), physics=window(physics), carry=first)
+        mb = ProjectionBatch(
+            obs=window(obs).astype(jnp.float32),
+            valid=window(valid),
+            reset=window(reset),
+            physics=window(physics),
+            carry=first,
+        )
         grads = jax.grad(trainer.projection_loss)(params, mb)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
     key, start = jax.random.PRNGKey(1), time.time()
-    print(f"# {args.run} best policy, {T * E} decisions ({train_t * E} train), overrides {args.overrides}, lr {args.lr}")
+    print(
+        f"# {args.run} best policy, {T * E} decisions ({train_t * E} train), overrides {args.overrides}, lr {args.lr}"
+    )
     print("| step | s | x | x_dot | theta | theta_dot | (in units of spread) |")
     print("|---|---|---|---|---|---|---|")
     for step in range(args.steps + 1):

@@ -14,17 +14,16 @@ from __future__ import annotations
 
 import time
 
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import machine
 from PIL import Image
+from sim_throughput import GYM_IDS, random_actions, throughput_parser, time_jax
 
 from ceril_jax import events as ev
 from ceril_jax import sim
-from common import machine
-from sim_throughput import GYM_IDS, random_actions, throughput_parser, time_jax
 
 
 class NumpyESIM:
@@ -55,7 +54,9 @@ class NumpyESIM:
 def time_reference(name, resolution, seconds, repeats):
     env = gym.make(GYM_IDS[name], render_mode="rgb_array")
     env.reset(seed=0)
-    grey = lambda: np.asarray(Image.fromarray(env.render()).convert("L").resize(resolution[::-1], Image.BOX), np.float32) / 255.0
+    grey = lambda: (
+        np.asarray(Image.fromarray(env.render()).convert("L").resize(resolution[::-1], Image.BOX), np.float32) / 255.0
+    )
     prev, t = grey(), 0.0
     esim = NumpyESIM(prev)
     rates, n_events = [], 0
@@ -114,7 +115,10 @@ def main():
             for label, env in variants:
                 steps = max(2, args.frames // (n * args.substeps))
                 fps = time_jax(env, n, steps, args.repeats, make_event_run)
-                print(f"| {name} | ceril_jax physics + render + events, {label} | {n} | {fps:,.0f} | {fps / ref_fps:,.0f}x |", flush=True)
+                print(
+                    f"| {name} | ceril_jax physics + render + events, {label} | {n} | {fps:,.0f} | {fps / ref_fps:,.0f}x |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -14,19 +14,19 @@ from __future__ import annotations
 
 import argparse
 
-
 import jax
 import jax.numpy as jnp
-
-from ceril_jax import nets
 from common import machine, median_seconds
 
+from ceril_jax import nets
 
 COMPACT = {"channels": (16, 32, 32), "features": 128}
 
 
 def obs_shape(name, bins, res):
-    return {"volume": (bins, res, res, 2), "event_frame": (res, res, 2), "rgb": (res, res, 3), "state": (4,)}[nets.MODEL_INPUTS[name]]
+    return {"volume": (bins, res, res, 2), "event_frame": (res, res, 2), "rgb": (res, res, 3), "state": (4,)}[
+        nets.MODEL_INPUTS[name]
+    ]
 
 
 def main():
@@ -50,7 +50,9 @@ def main():
         spec = nets.make_model(name, obs_shape=shape, action_size=2, discrete=True, state_size=4, **options)
         params = spec.init(jax.random.PRNGKey(0), args.batch)
         n_params = sum(x.size for x in jax.tree.leaves(params))
-        obs = jax.random.poisson(jax.random.PRNGKey(1), 0.05, (args.minibatches, args.batch) + shape).astype(jnp.float32)
+        obs = jax.random.poisson(jax.random.PRNGKey(1), 0.05, (args.minibatches, args.batch) + shape).astype(
+            jnp.float32
+        )
         carry = spec.initial_carry(args.batch)
         reset = jnp.zeros(args.batch, bool)
         actions = jnp.zeros(args.batch, jnp.int32)

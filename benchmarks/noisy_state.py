@@ -20,7 +20,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-
 import jax
 import jax.numpy as jnp
 
@@ -56,12 +55,22 @@ def main():
     std = parse(args.scale) * parse(args.error)
     trainer.TrainEnv.view = noisy_view(std)
     with tempfile.TemporaryDirectory() as out:
-        argv = ["env=cartpole", "model=state", f"seed={args.seed}", f"total_steps={args.steps}", f"out={out}/run", *overrides]
+        argv = [
+            "env=cartpole",
+            "model=state",
+            f"seed={args.seed}",
+            f"total_steps={args.steps}",
+            f"out={out}/run",
+            *overrides,
+        ]
         if train.main(argv) != 0:
             sys.exit("training failed")
         evals = json.loads((Path(out) / "run" / "evals.json").read_text())
     print(f"noise std {[round(float(s), 4) for s in std]}, seed {args.seed}, overrides {overrides}")
-    print("evaluations (k env steps: mean return):", ", ".join(f"{e['env_steps'] / 1000:.0f}k: {e['mean_return']:.0f}" for e in evals))
+    print(
+        "evaluations (k env steps: mean return):",
+        ", ".join(f"{e['env_steps'] / 1000:.0f}k: {e['mean_return']:.0f}" for e in evals),
+    )
     print(f"best {max(e['mean_return'] for e in evals):.1f}")
 
 

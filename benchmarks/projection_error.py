@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
 import jax
 import numpy as np
 
@@ -38,7 +37,9 @@ def main():
     errors, targets, estimates, features, successive = [], [], [], [], []
     for _ in range(args.rollouts):
         runner, traj = rollout(runner)
-        out = agent.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
+        out = agent.apply(
+            runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
+        )
         mu = np.asarray(flat(traj.physics))
         estimate = np.asarray(out.projection)
         errors.append(np.abs(estimate - mu))
@@ -59,7 +60,9 @@ def main():
         corr = np.corrcoef(estimate[:, i], mu[:, i])[0, 1]
         auto = np.corrcoef(now[:, i], then[:, i])[0, 1]
         print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} |")
-    print(f"features: mean {f.mean():.3f}, median per-unit std {np.median(f.std(0)):.3f}, exact zeros {np.mean(f == 0):.2f}")
+    print(
+        f"features: mean {f.mean():.3f}, median per-unit std {np.median(f.std(0)):.3f}, exact zeros {np.mean(f == 0):.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygam
 import gymnasium as gym
 import jax
 import numpy as np
+from common import machine, median_seconds
 from PIL import Image
 
 from ceril_jax import config as C
@@ -40,7 +41,6 @@ from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
-from common import machine, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
@@ -66,7 +66,10 @@ def encoder_flops(cfg, model) -> float:
     enc = model.module.encoder
     shape = model.obs_shape
     bins, (h, w, cin) = (shape[0], shape[1:]) if len(shape) == 4 else (1, shape)
-    flops, c_prev = 0.0, cin + (1 if getattr(enc, "integrate", 0.0) else 0)  # the event integral is one more input channel
+    flops, c_prev = (
+        0.0,
+        cin + (1 if getattr(enc, "integrate", 0.0) else 0),
+    )  # the event integral is one more input channel
     for (ho, wo, c), k in zip(stack_shapes(h, w, enc.channels, enc.kernels, enc.strides), enc.kernels):
         flops += 2 * ho * wo * k * k * c_prev * c * bins
         c_prev = c
@@ -132,8 +135,12 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
     runner, metrics = jax.block_until_ready(compiled(runner))  # untimed: from a state past init
     seconds = median_seconds(compiled, runner, repeats=repeats, warmup=False)
     decisions = cfg.updates_per_chunk * cfg.ppo.num_envs * cfg.ppo.num_steps
-    return dict(decisions_per_s=decisions / seconds, compile_s=compile_s, trainer=trainer,
-                events_per_frame=float(np.mean(metrics["events_per_frame"])))
+    return dict(
+        decisions_per_s=decisions / seconds,
+        compile_s=compile_s,
+        trainer=trainer,
+        events_per_frame=float(np.mean(metrics["events_per_frame"])),
+    )
 
 
 def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
@@ -145,17 +152,36 @@ def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
     p, hidden = cfg.ppo, list(cfg.model_cfg.hidden)
     venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=dict(cfg=cfg))
     model = PPO(
-        "CnnPolicy", venv, learning_rate=p.lr, n_steps=p.num_steps, batch_size=p.minibatch_size, n_epochs=p.epochs,
-        gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip, ent_coef=p.ent_coef, vf_coef=p.vf_coef,
-        max_grad_norm=p.max_grad_norm, normalize_advantage=p.normalize_advantages, seed=cfg.seed, device="cpu",
+        "CnnPolicy",
+        venv,
+        learning_rate=p.lr,
+        n_steps=p.num_steps,
+        batch_size=p.minibatch_size,
+        n_epochs=p.epochs,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clip_range=p.clip,
+        ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm,
+        normalize_advantage=p.normalize_advantages,
+        seed=cfg.seed,
+        device="cpu",
         # Event counts are read raw, as ceril_jax's naturecnn_e reads them (not / 255).
-        policy_kwargs=dict(features_extractor_kwargs=dict(features_dim=cfg.model_cfg.features),
-                           net_arch=dict(pi=hidden, vf=hidden), normalize_images=False),
+        policy_kwargs=dict(
+            features_extractor_kwargs=dict(features_dim=cfg.model_cfg.features),
+            net_arch=dict(pi=hidden, vf=hidden),
+            normalize_images=False,
+        ),
     )
     per_update = p.num_envs * p.num_steps
     model.learn(per_update)
     # reset_num_timesteps=False: each call runs `updates_per_chunk` more updates from where the last stopped
-    seconds = median_seconds(lambda: model.learn(cfg.updates_per_chunk * per_update, reset_num_timesteps=False), repeats=repeats, warmup=False)
+    seconds = median_seconds(
+        lambda: model.learn(cfg.updates_per_chunk * per_update, reset_num_timesteps=False),
+        repeats=repeats,
+        warmup=False,
+    )
     venv.close()
     return cfg.updates_per_chunk * per_update / seconds
 
@@ -177,8 +203,9 @@ def time_gym_frames(cfg: C.TrainConfig, decisions: int = 300) -> tuple[float, fl
 
 def settings(cfg: C.TrainConfig, split: bool) -> str:
     p, s = cfg.ppo, cfg.sim
-    return (f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}"
-            + (f", projection epochs {p.proj_epochs}" if split else ""))
+    return f"{p.num_envs} envs x {p.num_steps}, N={s.substeps}, {s.height}x{s.width}, epochs {p.epochs}" + (
+        f", projection epochs {p.proj_epochs}" if split else ""
+    )
 
 
 def main():
@@ -187,13 +214,24 @@ def main():
     parser.add_argument("--models", nargs="+", default=list(C.MODELS))
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--sb3", choices=("auto", "off"), default="auto",
-                        help="time stable-baselines3 beside (auto: when it is installed; CartPole only)")
-    parser.add_argument("--dense", action="store_true",
-                        help="also time each event model with a dense first layer (net.sparse_blocks=0), side by side")
-    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI")
+    parser.add_argument(
+        "--sb3",
+        choices=("auto", "off"),
+        default="auto",
+        help="time stable-baselines3 beside (auto: when it is installed; CartPole only)",
+    )
+    parser.add_argument(
+        "--dense",
+        action="store_true",
+        help="also time each event model with a dense first layer (net.sparse_blocks=0), side by side",
+    )
+    parser.add_argument(
+        "overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI"
+    )
     args = parser.parse_intermixed_args()
-    parse = lambda model, *extra: C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra])
+    parse = lambda model, *extra: C.parse(
+        [f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra]
+    )
     overrides_as_models = [m for m in args.models if "=" in m]
     if overrides_as_models:
         parser.error(f"--models got {overrides_as_models}: give key=value overrides before --models, or after --")
@@ -217,30 +255,49 @@ def main():
             split = trainer.model.module.separate_encoder_update
             passes = 1 + 3 * (variant.ppo.proj_epochs if split else variant.ppo.epochs)
             gflops = passes * encoder_flops(variant, trainer.model) * rates[name] / 1e9
-            print(f"| {name} | {rates[name]:,.0f} | {result['compile_s']:.0f} | {gflops:.1f} | {settings(variant, split)} |", flush=True)
+            print(
+                f"| {name} | {rates[name]:,.0f} | {result['compile_s']:.0f} | {gflops:.1f} | {settings(variant, split)} |",
+                flush=True,
+            )
         if len(variants) == 2:
             dense_ratios[model] = rates[model] / rates[variants[1][0]]
     for model, ratio in dense_ratios.items():
         print(f"# {model}: block-sparse / dense first layer: {ratio:.2f}x")
     if not sb3:
-        print("# stable-baselines3 side by side: not run (" + ("--sb3 off" if args.sb3 == "off" else
-              "CartPole only" if args.env != "cartpole" else "not installed: pip install .[bench]") + ")")
+        print(
+            "# stable-baselines3 side by side: not run ("
+            + (
+                "--sb3 off"
+                if args.sb3 == "off"
+                else "CartPole only"
+                if args.env != "cartpole"
+                else "not installed: pip install .[bench]"
+            )
+            + ")"
+        )
         return
     wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
     cfg = parse("naturecnn_e", f"net.channels=[{wide}]")
     wide_result = time_ceril_jax(cfg, args.repeats)
     rates["naturecnn_e (32-64-64)"] = wide_result["decisions_per_s"]
-    print(f"| naturecnn_e (32-64-64) | {rates['naturecnn_e (32-64-64)']:,.0f} | | | {settings(cfg, False)}, SB3's NatureCNN widths |", flush=True)
+    print(
+        f"| naturecnn_e (32-64-64) | {rates['naturecnn_e (32-64-64)']:,.0f} | | | {settings(cfg, False)}, SB3's NatureCNN widths |",
+        flush=True,
+    )
     import stable_baselines3
     import torch
 
     sb3_rate = time_sb3(cfg, args.repeats)
-    print(f"| SB3 PPO + NatureCNN, gymnasium event frames | {sb3_rate:,.0f} | | | {settings(cfg, False)}; "
-          f"stable-baselines3 {stable_baselines3.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads) |")
+    print(
+        f"| SB3 PPO + NatureCNN, gymnasium event frames | {sb3_rate:,.0f} | | | {settings(cfg, False)}; "
+        f"stable-baselines3 {stable_baselines3.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads) |"
+    )
     alone, gym_events = time_gym_frames(cfg)
     print(f"# GymEventFrames alone (one env, random actions, no learning): {alone:,.0f} decisions/s")
-    print(f"# events per frame: GymEventFrames {gym_events:.1f} (random actions), "
-          f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's rollouts, the chunk before the timed ones)")
+    print(
+        f"# events per frame: GymEventFrames {gym_events:.1f} (random actions), "
+        f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's rollouts, the chunk before the timed ones)"
+    )
     for name, rate in rates.items():
         print(f"# {name} / SB3: {rate / sb3_rate:.1f}x")
 

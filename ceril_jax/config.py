@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -27,7 +27,9 @@ class SimConfig:
     height: int = 64
     width: int = 64
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
-    physics_index: tuple[int, ...] = ()  # host-bridged envs: components of mu kept as the projection target (empty: all)
+    physics_index: tuple[
+        int, ...
+    ] = ()  # host-bridged envs: components of mu kept as the projection target (empty: all)
 
 
 @dataclass(frozen=True)
@@ -60,14 +62,21 @@ class ModelConfig:
     strides: tuple[int, ...] = (4, 2, 1)
     features: int = 128
     hidden: tuple[int, ...] = (64, 64)
-    decay_init: tuple[float, ...] = (-1.0, 1.0)  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
+    decay_init: tuple[float, ...] = (
+        -1.0,
+        1.0,
+    )  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
     padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
-    integrate: float = 0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
+    integrate: float = (
+        0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
+    )
     # ceril, naturecnn_e, snn: the first convolution gathers at most this many occupied
     # stride x stride blocks of each bin (events are sparse), dense when a batch holds more; 0: always dense
     sparse_blocks: int = 32
-    detach_encoder: Optional[bool] = None  # None: True for ceril, False for the baselines
-    head_input: str = "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
+    detach_encoder: bool | None = None  # None: True for ceril, False for the baselines
+    head_input: str = (
+        "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
+    )
     head_stack: int = 1  # with head_input=projection: the heads read the last this many decisions' projections
 
 
@@ -76,7 +85,7 @@ class PPOConfig:
     num_envs: int = 8
     num_steps: int = 32
     lr: float = 1e-3
-    encoder_lr: Optional[float] = None  # the encoder and projection head's learning rate (None: lr)
+    encoder_lr: float | None = None  # the encoder and projection head's learning rate (None: lr)
     anneal_lr: bool = False
     gamma: float = 0.98
     gae_lambda: float = 0.8
@@ -134,13 +143,26 @@ ENV_SETTINGS: dict[str, dict[str, Any]] = {
     "mountaincar": {"sim": {"height": 40, "width": 80}, "total_steps": 1_000_000},
     # Pong through the host bridge: N = 4 emulator frames per decision (Atari's usual
     # frame skip), 84 x 84 grey frames.
-    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_000_000},
+    # Evaluations every 4 chunks: a Pong evaluation plays 20 whole games.
+    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_200_000, "eval_every": 4},
 }
 
 
 def _ppo_row(num_envs, num_steps, lr, gamma, gae_lambda, epochs, clip, ent_coef, minibatch_size) -> dict:
-    return dict(num_envs=num_envs, num_steps=num_steps, lr=lr, gamma=gamma, gae_lambda=gae_lambda, epochs=epochs,
-                clip=clip, ent_coef=ent_coef, minibatch_size=minibatch_size, vf_coef=0.5, max_grad_norm=0.5, proj_coef=1.0)
+    return dict(
+        num_envs=num_envs,
+        num_steps=num_steps,
+        lr=lr,
+        gamma=gamma,
+        gae_lambda=gae_lambda,
+        epochs=epochs,
+        clip=clip,
+        ent_coef=ent_coef,
+        minibatch_size=minibatch_size,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        proj_coef=1.0,
+    )
 
 
 # `preset=paper`: the PPO settings the CERiL authors used (their stable-baselines3
@@ -157,27 +179,63 @@ PAPER_PPO: dict[str, dict[str, Any]] = {
 BEST: dict[Any, dict[str, Any]] = {
     "cartpole": {
         "events": {"threshold_pos": 0.1, "threshold_neg": 0.1},
-        "ppo": {"num_envs": 64, "num_steps": 32, "lr": 1e-3, "gamma": 0.98, "gae_lambda": 0.95, "epochs": 4, "minibatch_size": 512},
+        "ppo": {
+            "num_envs": 64,
+            "num_steps": 32,
+            "lr": 1e-3,
+            "gamma": 0.98,
+            "gae_lambda": 0.95,
+            "epochs": 4,
+            "minibatch_size": 512,
+        },
     },
     ("cartpole", "ceril"): {
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True},
         "model_cfg": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
     },
     ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
-    "pendulum": {"ppo": {"num_envs": 16, "num_steps": 256, "lr": 1e-3, "gamma": 0.9, "gae_lambda": 0.95, "epochs": 10, "minibatch_size": 256}},
+    "pendulum": {
+        "ppo": {
+            "num_envs": 16,
+            "num_steps": 256,
+            "lr": 1e-3,
+            "gamma": 0.9,
+            "gae_lambda": 0.95,
+            "epochs": 10,
+            "minibatch_size": 256,
+        }
+    },
     # The heads read the encoder's estimate of mu in units of mu's running statistics.
     ("pendulum", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 3e-3},
         "model_cfg": {"head_input": "projection", "head_stack": 2},
     },
     # rl-baselines3-zoo's MountainCar-v0 PPO: observations normalised, lambda 0.98.
-    "mountaincar": {"ppo": {"num_envs": 16, "num_steps": 16, "lr": 3e-4, "gamma": 0.99, "gae_lambda": 0.98, "epochs": 4, "minibatch_size": 64}},
+    "mountaincar": {
+        "ppo": {
+            "num_envs": 16,
+            "num_steps": 16,
+            "lr": 3e-4,
+            "gamma": 0.99,
+            "gae_lambda": 0.98,
+            "epochs": 4,
+            "minibatch_size": 64,
+        }
+    },
     ("mountaincar", "state"): {"ppo": {"normalize_obs": True}},
     ("mountaincar", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 1e-3},
         "model_cfg": {"head_input": "projection", "head_stack": 2},
     },
     "pong": {"ppo": PAPER_PPO["pong"]},
+    # The projection targets are the labelled positions (ball x / y, both paddles' y; the
+    # scores' near-zero spread would dominate a normalised loss); the heads learn as on
+    # CartPole (lr 1e-3, ten epochs).
+    ("pong", "ceril"): {
+        "sim": {"physics_index": (49, 54, 51, 50)},
+        "ppo": {"gae_lambda": 0.95, "lr": 1e-3, "epochs": 10, "encoder_lr": 1e-3, "proj_normalize": True},
+        "model_cfg": {"head_input": "projection", "head_stack": 2},
+    },
 }
 
 
@@ -291,10 +349,18 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
         _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
     _check(p.warmup_updates >= 0, "ppo.warmup_updates", p.warmup_updates, "integers >= 0")
-    _check(p.proj_sequence >= 1 and p.num_steps % p.proj_sequence == 0 and p.minibatch_size % p.proj_sequence == 0,
-           "ppo.proj_sequence", p.proj_sequence, f"integers >= 1 dividing ppo.num_steps = {p.num_steps} and ppo.minibatch_size = {p.minibatch_size}")
-    _check((p.num_envs * p.num_steps) % p.minibatch_size == 0, "ppo.minibatch_size", p.minibatch_size,
-           f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}")
+    _check(
+        p.proj_sequence >= 1 and p.num_steps % p.proj_sequence == 0 and p.minibatch_size % p.proj_sequence == 0,
+        "ppo.proj_sequence",
+        p.proj_sequence,
+        f"integers >= 1 dividing ppo.num_steps = {p.num_steps} and ppo.minibatch_size = {p.minibatch_size}",
+    )
+    _check(
+        (p.num_envs * p.num_steps) % p.minibatch_size == 0,
+        "ppo.minibatch_size",
+        p.minibatch_size,
+        f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}",
+    )
     for name in ("lr", "clip", "max_grad_norm") + (("encoder_lr",) if p.encoder_lr is not None else ()):
         v = getattr(p, name)
         _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
@@ -305,45 +371,90 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(p, name)
         _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
     _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
-    _check(not p.normalize_obs or cfg.model == "state", "ppo.normalize_obs", p.normalize_obs,
-           "false unless model=state (the other models read pixels or events)")
-    _check(not p.normalize_targets or cfg.model != "state", "ppo.normalize_targets", p.normalize_targets,
-           "false for model=state (it has no projection head; see ppo.normalize_obs)")
+    _check(
+        not p.normalize_obs or cfg.model == "state",
+        "ppo.normalize_obs",
+        p.normalize_obs,
+        "false unless model=state (the other models read pixels or events)",
+    )
+    _check(
+        not p.normalize_targets or cfg.model != "state",
+        "ppo.normalize_targets",
+        p.normalize_targets,
+        "false for model=state (it has no projection head; see ppo.normalize_obs)",
+    )
     c = cfg.control
     _check(c.mode in CONTROL_MODES, "control.mode", c.mode, str(list(CONTROL_MODES)))
     n_max = c.max_substeps or s.substeps
-    _check(1 <= c.min_substeps <= n_max <= s.substeps, "control.min_substeps/control.max_substeps",
-           (c.min_substeps, c.max_substeps), f"1 <= min_substeps <= max_substeps <= sim.substeps = {s.substeps}")
+    _check(
+        1 <= c.min_substeps <= n_max <= s.substeps,
+        "control.min_substeps/control.max_substeps",
+        (c.min_substeps, c.max_substeps),
+        f"1 <= min_substeps <= max_substeps <= sim.substeps = {s.substeps}",
+    )
     _check(c.min_events >= 1, "control.min_events", c.min_events, "integers >= 1")
-    _check(c.mode != "events" or cfg.model in ("ceril", "naturecnn_e", "snn"), "control.mode", c.mode,
-           "'fixed' or 'random' for models that see no events")
+    _check(
+        c.mode != "events" or cfg.model in ("ceril", "naturecnn_e", "snn"),
+        "control.mode",
+        c.mode,
+        "'fixed' or 'random' for models that see no events",
+    )
     from ceril_jax.sim import is_bridged
 
     # Event-triggered decisions look ahead by stepping the env twice: a host env cannot.
-    _check(c.mode != "events" or not is_bridged(cfg.env), "control.mode", c.mode,
-           f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}")
+    _check(
+        c.mode != "events" or not is_bridged(cfg.env),
+        "control.mode",
+        c.mode,
+        f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}",
+    )
     m = cfg.model_cfg
     detached = m.detach_encoder if m.detach_encoder is not None else cfg.model == "ceril"
-    _check(p.warmup_updates == 0 or (detached and cfg.model != "state"), "ppo.warmup_updates", p.warmup_updates,
-           "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)")
-    _check(p.proj_sequence == 1 or (detached and cfg.model == "ceril"), "ppo.proj_sequence", p.proj_sequence,
-           "1 unless model=ceril with a detached encoder")
+    _check(
+        p.warmup_updates == 0 or (detached and cfg.model != "state"),
+        "ppo.warmup_updates",
+        p.warmup_updates,
+        "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)",
+    )
+    _check(
+        p.proj_sequence == 1 or (detached and cfg.model == "ceril"),
+        "ppo.proj_sequence",
+        p.proj_sequence,
+        "1 unless model=ceril with a detached encoder",
+    )
     _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
     _check(m.sparse_blocks >= 0, "net.sparse_blocks", m.sparse_blocks, "integers >= 0 (0: dense)")
     from ceril_jax.nets import HEAD_INPUTS
 
     _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
-    _check(m.head_input == "features" or cfg.model != "state", "net.head_input", m.head_input,
-           "'features' for model=state (its input is mu already)")
-    _check(m.head_stack == 1 or (m.head_stack > 1 and m.head_input == "projection"), "net.head_stack", m.head_stack,
-           "1, or an integer > 1 with net.head_input=projection")
+    _check(
+        m.head_input == "features" or cfg.model != "state",
+        "net.head_input",
+        m.head_input,
+        "'features' for model=state (its input is mu already)",
+    )
+    _check(
+        m.head_stack == 1 or (m.head_stack > 1 and m.head_input == "projection"),
+        "net.head_stack",
+        m.head_stack,
+        "1, or an integer > 1 with net.head_input=projection",
+    )
     pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
-    _check(len(m.decay_init) in (2, 2 * len(m.channels)) and all(math.isfinite(v) for v in m.decay_init)
-           and all(low <= high for low, high in pairs), "net.decay_init", m.decay_init,
-           "[low, high] with low <= high, or one such pair per layer")
-    _check(len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0, "net.channels/kernels/strides",
-           (m.channels, m.kernels, m.strides), "sequences of the same non-zero length")
+    _check(
+        len(m.decay_init) in (2, 2 * len(m.channels))
+        and all(math.isfinite(v) for v in m.decay_init)
+        and all(low <= high for low, high in pairs),
+        "net.decay_init",
+        m.decay_init,
+        "[low, high] with low <= high, or one such pair per layer",
+    )
+    _check(
+        len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0,
+        "net.channels/kernels/strides",
+        (m.channels, m.kernels, m.strides),
+        "sequences of the same non-zero length",
+    )
     # Event settings: EventConfig checks its own fields (naming them) at construction.
     from ceril_jax.events import EventConfig
     from ceril_jax.sim import validate_options

@@ -1,13 +1,12 @@
 """Render a short random-action rollout of each env and save the frames as one PNG.
 
-    python -m ceril_jax.demo [out=outputs/demo.png] [steps=6] [substeps=5] [resolution=64]
+python -m ceril_jax.demo [out=outputs/demo.png] [steps=6] [substeps=5] [resolution=64]
 """
 
 from __future__ import annotations
 
 import os
 import sys
-
 
 import imageio.v3 as iio
 import jax

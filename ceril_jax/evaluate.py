@@ -16,7 +16,6 @@ import json
 import sys
 from pathlib import Path
 
-
 import imageio.v3 as iio
 import jax
 import jax.numpy as jnp
@@ -27,7 +26,16 @@ from ceril_jax import config as C
 from ceril_jax.events.show import event_image
 from ceril_jax.run_folder import Checkpoints, RunFolderError, atomic_write
 
-DEFAULTS = {"out": "", "checkpoint": "best", "episodes": 20, "seed": 123, "video": True, "fps": 30, "video_decisions": 1000, "deterministic": None}
+DEFAULTS = {
+    "out": "",
+    "checkpoint": "best",
+    "episodes": 20,
+    "seed": 123,
+    "video": True,
+    "fps": 30,
+    "video_decisions": 1000,
+    "deterministic": None,
+}
 
 
 def load_run(out: Path, checkpoint: str = "best", **overrides):
@@ -41,11 +49,15 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
     try:
         cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
     except Exception as e:
-        raise RunFolderError(f"out={out}: config.yaml was written by an incompatible version of ceril_jax ({e})") from None
+        raise RunFolderError(
+            f"out={out}: config.yaml was written by an incompatible version of ceril_jax ({e})"
+        ) from None
     ckpt = Checkpoints(out, create=False)
     manager = ckpt.best if checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
     if manager.latest_step() is None:
-        raise RunFolderError(f"out={out} has no checkpoint (checkpoints/ and best/ are empty): train it first, or resume={out}")
+        raise RunFolderError(
+            f"out={out} has no checkpoint (checkpoints/ and best/ are empty): train it first, or resume={out}"
+        )
     trainer = make_train(dataclasses.replace(cfg, **overrides))
     _, runner = ckpt.restore_latest_good(manager, trainer.init(jax.random.PRNGKey(cfg.seed)), set_aside=False)
     return trainer, runner
@@ -65,7 +77,13 @@ def film_episode(trainer, params, key, max_decisions=None):
             state, enc, reset = carry
             nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
             frames = jax.vmap(lambda s: _frames(env, s))(nxt)
-            return (nxt, out.carry, jnp.zeros(1, bool)), (nxt.obs[0], frames[0], action[0], nxt.info["frame_valid"][0], nxt.done[0])
+            return (nxt, out.carry, jnp.zeros(1, bool)), (
+                nxt.obs[0],
+                frames[0],
+                action[0],
+                nxt.info["frame_valid"][0],
+                nxt.done[0],
+            )
 
         init = (jax.vmap(env.reset)(k_reset[None]), trainer.model.initial_carry(1), jnp.ones(1, bool))
         return jax.lax.scan(body, init, jax.random.split(key, steps))[1]
@@ -81,7 +99,9 @@ def _frames(env, state):
     if env.input == "rgb":
         return state.obs
     if getattr(env.base, "host_backed", False):
-        raise ValueError(f"no frames to film for model input {env.input!r} on host env {env.base.name!r}: use video=false")
+        raise ValueError(
+            f"no frames to film for model input {env.input!r} on host env {env.base.name!r}: use video=false"
+        )
     return jax.vmap(env.base.render)(_q_of(env.base, state.info["frame_physics"]))
 
 
@@ -102,7 +122,11 @@ def make_video(trainer, film) -> np.ndarray:
             if not valid[k, j]:
                 continue
             frame = np.clip(frames[k, j], 0, 1)
-            picture = (frame * 255).astype(np.uint8) if frame.ndim == 3 else np.repeat((frame[..., None] * 255).astype(np.uint8), 3, axis=-1)
+            picture = (
+                (frame * 255).astype(np.uint8)
+                if frame.ndim == 3
+                else np.repeat((frame[..., None] * 255).astype(np.uint8), 3, axis=-1)
+            )
             parts = [picture]
             if trainer.env.input in ("volume", "event_frame"):
                 parts.append(event_image(obs[k, j]))
@@ -138,9 +162,15 @@ def main(argv: list[str]) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
-    result = {"checkpoint": cfg_cli.checkpoint, "update": int(runner.update), "deterministic": trainer.config.eval_deterministic,
-              "mean_return": float(returns.mean()),
-              "std_return": float(returns.std()), "episodes": int(returns.size), "returns": returns.tolist()}
+    result = {
+        "checkpoint": cfg_cli.checkpoint,
+        "update": int(runner.update),
+        "deterministic": trainer.config.eval_deterministic,
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "episodes": int(returns.size),
+        "returns": returns.tolist(),
+    }
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if cfg_cli.video:
         film = film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed), int(cfg_cli.video_decisions))

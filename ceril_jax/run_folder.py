@@ -72,7 +72,9 @@ def check_fresh(out: Path) -> None:
 def numbered_folder(root: Path, stem: str) -> Path:
     """The first `root/<stem>_<n>` (n = 1, 2, ...) that does not exist yet."""
     stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem)
-    taken = [int(m.group(1)) for p in root.glob(f"{stem}_*") if (m := re.fullmatch(re.escape(stem) + r"_(\d+)", p.name))]
+    taken = [
+        int(m.group(1)) for p in root.glob(f"{stem}_*") if (m := re.fullmatch(re.escape(stem) + r"_(\d+)", p.name))
+    ]
     return root / f"{stem}_{max(taken, default=0) + 1}"
 
 
@@ -97,8 +99,12 @@ class Checkpoints:
         self._ocp = ocp
         self.out = out
         options = dict(create=create, cleanup_tmp_directories=True)
-        self.latest = ocp.CheckpointManager((out / "checkpoints").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=2, **options))
-        self.best = ocp.CheckpointManager((out / "best").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=1, **options))
+        self.latest = ocp.CheckpointManager(
+            (out / "checkpoints").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=2, **options)
+        )
+        self.best = ocp.CheckpointManager(
+            (out / "best").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=1, **options)
+        )
 
     def save(self, manager, step: int, runner) -> None:
         try:
@@ -130,8 +136,12 @@ class Checkpoints:
                 where = manager.directory / str(bad)
                 if set_aside:
                     self._set_aside(manager, bad)
-                print(f"warning: checkpoint {where} is damaged ({reason})" + (f"; moved to {self.out / 'damaged'}" if set_aside else "")
-                      + f"; using step {step}", file=sys.stderr)
+                print(
+                    f"warning: checkpoint {where} is damaged ({reason})"
+                    + (f"; moved to {self.out / 'damaged'}" if set_aside else "")
+                    + f"; using step {step}",
+                    file=sys.stderr,
+                )
             return step, runner
         if failures:
             detail = "; ".join(f"step {s}: {r}" for s, r in failures)

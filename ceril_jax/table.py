@@ -35,10 +35,21 @@ PAPER_TABLE = {
 }
 # Solved thresholds (gymnasium's reward_threshold; MountainCar-v0: -110).
 SOLVED = {"cartpole": 475.0, "mountaincar": -110.0}
-LABELS = {"ceril": "CERiL (EDeNN, events)", "naturecnn": "NatureCNN (RGB)", "naturecnn_e": "NatureCNN-e (event frames)",
-          "snn": "SNN (events)", "state": "MLP (true state)"}
-DEFAULTS = {"envs": "cartpole,pendulum,mountaincar", "models": ",".join(C.MODELS), "seeds": "0,1,2", "budget": 1.0,
-            "out": "results", "train": True}
+LABELS = {
+    "ceril": "CERiL (EDeNN, events)",
+    "naturecnn": "NatureCNN (RGB)",
+    "naturecnn_e": "NatureCNN-e (event frames)",
+    "snn": "SNN (events)",
+    "state": "MLP (true state)",
+}
+DEFAULTS = {
+    "envs": "cartpole,pendulum,mountaincar",
+    "models": ",".join(C.MODELS),
+    "seeds": "0,1,2",
+    "budget": 1.0,
+    "out": "results",
+    "train": True,
+}
 # Keys that do not change what a run computes: a run that differs only in these is current.
 NOT_COMPARED = ("out", "resume", "total_steps", "eval_every", "eval_episodes", "updates_per_chunk")
 
@@ -107,11 +118,19 @@ def train(cell: Cell, state: str) -> int:
     if state == "new":
         argv = list(cell.argv)
     else:  # resume a killed run, or extend a finished one to the budget
-        argv = [f"resume={cell.folder}", f"total_steps={max(cell.total_steps, _saved_config(cell.folder)['total_steps'])}"]
-    print(f"[table] {cell.env} / {cell.model} / seed {cell.seed}: {state}: python -m ceril_jax.train {' '.join(argv)}", flush=True)
+        argv = [
+            f"resume={cell.folder}",
+            f"total_steps={max(cell.total_steps, _saved_config(cell.folder)['total_steps'])}",
+        ]
+    print(
+        f"[table] {cell.env} / {cell.model} / seed {cell.seed}: {state}: python -m ceril_jax.train {' '.join(argv)}",
+        flush=True,
+    )
     cell.folder.parent.mkdir(parents=True, exist_ok=True)
     with open(cell.folder.parent / f"seed{cell.seed}.log", "a") as log:
-        return subprocess.run([sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT).returncode
+        return subprocess.run(
+            [sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT
+        ).returncode
 
 
 def collect(cells: list[Cell]) -> list[dict]:
@@ -128,14 +147,20 @@ def collect(cells: list[Cell]) -> list[dict]:
                     results.append(summary)
             final = np.array([r["mean_return"] for r in results])
             best = np.array([r["best_mean_return"] for r in results])
-            rows.append(dict(
-                env=env, model=model, seeds=len(results), of=len(mine),
-                final_mean=float(final.mean()) if results else None, final_std=float(final.std()) if results else None,
-                best_mean=float(best.mean()) if results else None,
-                env_steps=float(np.mean([r["env_steps"] for r in results])) if results else None,
-                wall_s=float(np.mean([r["wall_s"] for r in results])) if results else None,
-                paper=PAPER_TABLE.get(env, {}).get(model),
-            ))
+            rows.append(
+                dict(
+                    env=env,
+                    model=model,
+                    seeds=len(results),
+                    of=len(mine),
+                    final_mean=float(final.mean()) if results else None,
+                    final_std=float(final.std()) if results else None,
+                    best_mean=float(best.mean()) if results else None,
+                    env_steps=float(np.mean([r["env_steps"] for r in results])) if results else None,
+                    wall_s=float(np.mean([r["wall_s"] for r in results])) if results else None,
+                    paper=PAPER_TABLE.get(env, {}).get(model),
+                )
+            )
     return rows
 
 
@@ -149,14 +174,18 @@ def format_steps(x: float, _pos=None) -> str:
 
 def markdown(rows: list[dict]) -> str:
     f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"
-    lines = ["| env | model | final return (mean +- std over seeds) | best evaluation (mean over seeds) | env steps | wall per run | paper (Table 1) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| env | model | final return (mean +- std over seeds) | best evaluation (mean over seeds) | env steps | wall per run | paper (Table 1) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         final = "not run" if r["final_mean"] is None else f"{f(r['final_mean'])} +- {f(r['final_std'])}"
         seeds = f" ({r['seeds']} of {r['of']} seeds)" if r["seeds"] != r["of"] or r["seeds"] else ""
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
-        lines.append(f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {format_steps(r['env_steps']) if r['env_steps'] else '-'} "
-                     f"| {wall} | {f(r['paper'])} |")
+        lines.append(
+            f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {format_steps(r['env_steps']) if r['env_steps'] else '-'} "
+            f"| {wall} | {f(r['paper'])} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -227,11 +256,15 @@ def _parse(argv: list[str]) -> dict:
         seeds = [int(s) for s in str(options["seeds"]).split(",") if s]
         budget = float(options["budget"])
     except ValueError:
-        raise ValueError(f"seeds={options['seeds']!r} / budget={options['budget']!r}: seeds are integers, budget a number") from None
+        raise ValueError(
+            f"seeds={options['seeds']!r} / budget={options['budget']!r}: seeds are integers, budget a number"
+        ) from None
     C._check(budget > 0, "budget", budget, "> 0 (a fraction of each preset's env steps)")
     train_flag = str(options["train"]).lower()
     C._check(train_flag in ("true", "false"), "train", options["train"], "true or false")
-    return dict(envs=envs, models=models, seeds=seeds, budget=budget, out=Path(options["out"]), train=train_flag == "true")
+    return dict(
+        envs=envs, models=models, seeds=seeds, budget=budget, out=Path(options["out"]), train=train_flag == "true"
+    )
 
 
 def main(argv: list[str]) -> int:
@@ -247,8 +280,11 @@ def main(argv: list[str]) -> int:
     for cell in cells:
         state = status(cell)
         if state == "stale":
-            print(f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(differences(cell))}); "
-                  "left as it is and out of the table: move it away to rerun it", flush=True)
+            print(
+                f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(differences(cell))}); "
+                "left as it is and out of the table: move it away to rerun it",
+                flush=True,
+            )
         elif state != "done" and opts["train"] and train(cell, state) != 0:
             failed.append(cell)
     from ceril_jax.run_folder import atomic_write

@@ -24,12 +24,33 @@ import jax
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax.run_folder import Checkpoints, DiskFullError, RunFolderError, atomic_write, check_fresh, numbered_folder, remove_temporaries
+from ceril_jax.run_folder import (
+    Checkpoints,
+    DiskFullError,
+    RunFolderError,
+    atomic_write,
+    check_fresh,
+    numbered_folder,
+    remove_temporaries,
+)
 
 METRIC_KEYS = (
-    "update", "env_steps", "decisions", "wall_s", "episode_return", "episode_length", "episodes", "loss",
-    "policy_loss", "value_loss", "entropy", "projection_loss", "approx_kl", "events_per_frame",
-    "dropped_events", "steps_per_s",
+    "update",
+    "env_steps",
+    "decisions",
+    "wall_s",
+    "episode_return",
+    "episode_length",
+    "episodes",
+    "loss",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "projection_loss",
+    "approx_kl",
+    "events_per_frame",
+    "dropped_events",
+    "steps_per_s",
 )
 
 
@@ -96,13 +117,17 @@ def load_config(argv: list[str]) -> C.TrainConfig:
     try:
         saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(path)))
     except Exception as e:
-        raise RunFolderError(f"resume={folder!r} is invalid: {path} was written by an incompatible version of ceril_jax ({e})") from None
+        raise RunFolderError(
+            f"resume={folder!r} is invalid: {path} was written by an incompatible version of ceril_jax ({e})"
+        ) from None
     extra = [a for a in argv if not a.startswith("resume=")]
     for a in extra:
         key = a.split("=", 1)[0]
         if key not in RESUMABLE:
-            raise ValueError(f"{key}={a.split('=', 1)[-1]!r} cannot change on resume (it would change the run's program or numbers): "
-                             f"allowed keys on resume are {list(RESUMABLE)}; start a new run with a new out= instead")
+            raise ValueError(
+                f"{key}={a.split('=', 1)[-1]!r} cannot change on resume (it would change the run's program or numbers): "
+                f"allowed keys on resume are {list(RESUMABLE)}; start a new run with a new out= instead"
+            )
     cfg = C.parse(extra, base=saved)
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
@@ -124,7 +149,11 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     trainer = make_train(cfg)
     ckpt = Checkpoints(out)
     runner = trainer.init(jax.random.PRNGKey(cfg.seed))
-    devices = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()], "processes": jax.process_count()}
+    devices = {
+        "backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "processes": jax.process_count(),
+    }
     print(f"training on {devices['backend']}: {', '.join(devices['devices'])}", file=sys.stderr)
     rows, evals = [], []
     step, restored = ckpt.restore_latest_good(ckpt.latest, runner) if cfg.resume else (None, None)
@@ -133,7 +162,11 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         done_updates = int(runner.update)
         rows = [r for r in _read_rows(out / "metrics.csv") if r["update"] <= done_updates]
         evals_path = out / "evals.json"
-        evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done_updates] if evals_path.exists() else []
+        evals = (
+            [e for e in json.loads(evals_path.read_text()) if e["update"] <= done_updates]
+            if evals_path.exists()
+            else []
+        )
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
     writer = SummaryWriter(str(out / "tb"))
 
@@ -144,7 +177,13 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)  # evaluation envs get their own seeds
-    bar = tqdm(total=cfg.total_steps, initial=int(rows[-1]["env_steps"]) if rows else 0, unit="step", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.total_steps,
+        initial=int(rows[-1]["env_steps"]) if rows else 0,
+        unit="step",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     t0 = time.perf_counter()
     chunk = 0
     status = "finished"
@@ -160,7 +199,9 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 break
             if not np.all(np.isfinite(metrics["loss"])):
                 bad = int(runner.update) + int(np.argmin(np.isfinite(metrics["loss"]))) + 1
-                status = f"stopped: NaN loss at update {bad}; the last good checkpoint (update {int(runner.update)}) is kept"
+                status = (
+                    f"stopped: NaN loss at update {bad}; the last good checkpoint (update {int(runner.update)}) is kept"
+                )
                 print(f"error: {status}", file=sys.stderr)
                 break
             runner = new_runner
@@ -169,9 +210,12 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             for i in range(cfg.updates_per_chunk):
                 steps_done += float(metrics["env_steps"][i])
                 row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
-                row.update(update=int(runner.update) - cfg.updates_per_chunk + i + 1, env_steps=steps_done,
-                           wall_s=wall_offset + time.perf_counter() - t0,
-                           steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed)
+                row.update(
+                    update=int(runner.update) - cfg.updates_per_chunk + i + 1,
+                    env_steps=steps_done,
+                    wall_s=wall_offset + time.perf_counter() - t0,
+                    steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed,
+                )
                 rows.append(row)
                 for k, v in row.items():
                     if k != "update":
@@ -192,10 +236,13 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 plot_curve(evals, out / "curve.png", f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
             ckpt.save(ckpt.latest, int(runner.update), runner)
             saved = int(runner.update)
-            recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk:] if r["episodes"] > 0]
+            recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk :] if r["episodes"] > 0]
             bar.update(int(np.sum(metrics["env_steps"])))
-            bar.set_postfix(ret=f"{np.mean(recent):.1f}" if recent else "-", sps=f"{rows[-1]['steps_per_s']:.0f}",
-                            eval=f"{evals[-1]['mean_return']:.1f}" if evals else "-")
+            bar.set_postfix(
+                ret=f"{np.mean(recent):.1f}" if recent else "-",
+                sps=f"{rows[-1]['steps_per_s']:.0f}",
+                eval=f"{evals[-1]['mean_return']:.1f}" if evals else "-",
+            )
             if stop["signal"] is not None:
                 status = f"interrupted by signal {stop['signal']}: checkpoint saved at update {int(runner.update)}"
                 break
@@ -208,12 +255,21 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             signal.signal(s, h)
     summary = {"status": status, "updates": int(runner.update)}
     if status == "finished":
-        final = evals[-1] if evals and evals[-1]["update"] == int(runner.update) else _evaluate(trainer, runner, eval_key, rows[-1])
+        final = (
+            evals[-1]
+            if evals and evals[-1]["update"] == int(runner.update)
+            else _evaluate(trainer, runner, eval_key, rows[-1])
+        )
         best = max(evals, key=lambda e: e["mean_return"]) if evals else final
         summary.update(
-            mean_return=final["mean_return"], std_return=final["std_return"], episodes=cfg.eval_episodes,
-            env_steps=final["env_steps"], wall_s=rows[-1]["wall_s"],
-            best_mean_return=best["mean_return"], best_env_steps=best["env_steps"], **devices,
+            mean_return=final["mean_return"],
+            std_return=final["std_return"],
+            episodes=cfg.eval_episodes,
+            env_steps=final["env_steps"],
+            wall_s=rows[-1]["wall_s"],
+            best_mean_return=best["mean_return"],
+            best_env_steps=best["env_steps"],
+            **devices,
         )
         try:
             atomic_write(out / "eval.json", json.dumps(summary, indent=1))
@@ -224,7 +280,9 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
 
 
 def _disk_full(error: DiskFullError, saved) -> str:
-    kept = f"the last good checkpoint (update {saved}) is kept" if saved is not None else "no checkpoint had been written"
+    kept = (
+        f"the last good checkpoint (update {saved}) is kept" if saved is not None else "no checkpoint had been written"
+    )
     status = f"stopped: no space left on device writing {error.filename}; {kept}"
     print(f"error: {status}", file=sys.stderr)
     return status
@@ -245,8 +303,13 @@ def _stop_on_error(error: Exception, ckpt, runner) -> str:
 def _evaluate(trainer, runner, key, row) -> dict:
     update = int(runner.update)
     returns = np.asarray(trainer.evaluate(runner.params, jax.random.fold_in(key, update)))
-    return {"update": update, "env_steps": row["env_steps"], "mean_return": float(returns.mean()),
-            "std_return": float(returns.std()), "wall_s": row["wall_s"]}
+    return {
+        "update": update,
+        "env_steps": row["env_steps"],
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "wall_s": row["wall_s"],
+    }
 
 
 def main(argv: list[str]) -> int:

@@ -67,7 +67,7 @@ def test_cartpole_bridge_matches_pure_jax_cartpole():
     # A policy that lets the pole fall (push the way it leans... the wrong way).
     rng = np.random.default_rng(0)
     ended = np.zeros(3, bool)
-    for t in range(200):
+    for t in range(200):  # noqa: B007 (t is read after the loop)
         action = jnp.asarray(np.where(rng.random(3) < 0.8, 1, 0), jnp.int32)
         b_state, j_state = b_step(b_state, action), j_step(j_state, action)
         live = ~ended
@@ -154,7 +154,9 @@ def test_resize_equals_jax_image_resize():
 def test_irregular_intervals_step_each_env_its_own_frames():
     env = sim.make("gym:CerilTest/Toy-v0", substeps=4, resolution=16)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-    state = jax.jit(jax.vmap(lambda s, a, k: env.step(s, a, num_substeps=k)))(state, jnp.array([1, 1]), jnp.array([4, 2]))
+    state = jax.jit(jax.vmap(lambda s, a, k: env.step(s, a, num_substeps=k)))(
+        state, jnp.array([1, 1]), jnp.array([4, 2])
+    )
     np.testing.assert_array_equal(state.info["frame_valid"], [[1, 1, 1, 1], [1, 1, 0, 0]])
     np.testing.assert_array_equal(state.reward, [4.0, 2.0])
     np.testing.assert_array_equal(state.info["physics"][:, 0], [4.0, 2.0])
@@ -209,9 +211,21 @@ def test_host_error_names_env_and_step():
 
 
 TINY = [
-    "sim.height=16", "sim.width=16", "sim.substeps=2", "ppo.num_envs=2", "ppo.num_steps=4", "ppo.minibatch_size=8",
-    "ppo.epochs=1", "updates_per_chunk=1", "eval_every=1", "eval_episodes=2", "net.channels=[4,8,8]",
-    "net.kernels=[4,2,2]", "net.strides=[2,1,1]", "net.features=16", "net.hidden=[16,16]",
+    "sim.height=16",
+    "sim.width=16",
+    "sim.substeps=2",
+    "ppo.num_envs=2",
+    "ppo.num_steps=4",
+    "ppo.minibatch_size=8",
+    "ppo.epochs=1",
+    "updates_per_chunk=1",
+    "eval_every=1",
+    "eval_episodes=2",
+    "net.channels=[4,8,8]",
+    "net.kernels=[4,2,2]",
+    "net.strides=[2,1,1]",
+    "net.features=16",
+    "net.hidden=[16,16]",
 ]
 
 

@@ -72,7 +72,13 @@ _simulate = jax.jit(ev.simulate, static_argnames=("config", "capacity"))
 
 
 def run(frames, times, capacity=CAPACITY, **config):
-    return _simulate(jnp.asarray(frames), ev.Timestamp.from_seconds(times), config=ev.EventConfig(**config), key=jax.random.PRNGKey(0), capacity=capacity)
+    return _simulate(
+        jnp.asarray(frames),
+        ev.Timestamp.from_seconds(times),
+        config=ev.EventConfig(**config),
+        key=jax.random.PRNGKey(0),
+        capacity=capacity,
+    )
 
 
 def per_pixel(events_xytp, shape):
@@ -124,7 +130,12 @@ def test_reconstruction_stays_within_one_threshold():
     c = 0.2
     events = run(frames, times)
     valid = np.asarray(events.valid)
-    t, x, y, p = events.t.to_seconds()[valid], np.asarray(events.x)[valid], np.asarray(events.y)[valid], np.asarray(events.p)[valid]
+    t, x, y, p = (
+        events.t.to_seconds()[valid],
+        np.asarray(events.x)[valid],
+        np.asarray(events.y)[valid],
+        np.asarray(events.p)[valid],
+    )
     L = np.log(1e-3 + frames.astype(np.float64))
     for i in range(len(frames)):
         rebuilt = L[0].copy()
@@ -140,7 +151,10 @@ def test_static_scene_gives_no_events():
 
 
 def test_polarity_flips_when_sequence_is_reversed():
-    ramp = np.linspace(0.05, 0.95, 12, dtype=np.float32)[:, None, None] * np.linspace(0.5, 1.0, 8, dtype=np.float32)[None, None, :]
+    ramp = (
+        np.linspace(0.05, 0.95, 12, dtype=np.float32)[:, None, None]
+        * np.linspace(0.5, 1.0, 8, dtype=np.float32)[None, None, :]
+    )
     frames = np.broadcast_to(ramp, (12, 3, 8)).copy()
     times = np.arange(12) * 0.01
     fwd, bwd = run(frames, times), run(frames[::-1].copy(), times)
@@ -161,7 +175,14 @@ def test_refractory_period_matches_esim_and_reference_still_moves():
         assert_same_events(ours_as_rows(events), ref_events)
         free = run(frames, times)
         assert int(events.n_valid) < int(free.n_valid)  # some were dropped
-    state = jax.jit(lambda f: ev.scan_crossings(ev.init(f[0], ev.EventConfig(refractory=0.003), jax.random.PRNGKey(0)), f, ev.Timestamp.from_seconds(times), ev.EventConfig(refractory=0.003))[0])(jnp.asarray(frames))
+    state = jax.jit(
+        lambda f: ev.scan_crossings(
+            ev.init(f[0], ev.EventConfig(refractory=0.003), jax.random.PRNGKey(0)),
+            f,
+            ev.Timestamp.from_seconds(times),
+            ev.EventConfig(refractory=0.003),
+        )[0]
+    )(jnp.asarray(frames))
     np.testing.assert_allclose(ev.reference_level(state, frames[-1], ev.EventConfig()), ref_levels[-1], atol=1e-5)
 
 
@@ -197,7 +218,9 @@ def test_streaming_and_whole_sequence_agree():
         rows += ours_as_rows(e)
     streamed = np.array([(x, y, p) for x, y, t, p in rows]), np.array([t for *_, t, _ in rows])
     w = np.asarray(whole.valid)
-    np.testing.assert_array_equal(streamed[0], np.stack([np.asarray(whole.x)[w], np.asarray(whole.y)[w], np.asarray(whole.p)[w]], 1))
+    np.testing.assert_array_equal(
+        streamed[0], np.stack([np.asarray(whole.x)[w], np.asarray(whole.y)[w], np.asarray(whole.p)[w]], 1)
+    )
     np.testing.assert_allclose(streamed[1], whole.t.to_seconds()[w], atol=1e-9)
 
 
@@ -219,7 +242,9 @@ def test_dense_representations_equal_histograms_of_the_list():
     # Voxel grid: bilinear weights in normalised time over the whole window.
     bins = 5
     ts = ev.Timestamp.from_seconds(times)
-    grid = np.asarray(ev.voxel_grid(crossed, jax.tree.map(lambda a: a[:-1], ts), jax.tree.map(lambda a: a[1:], ts), bins))
+    grid = np.asarray(
+        ev.voxel_grid(crossed, jax.tree.map(lambda a: a[:-1], ts), jax.tree.map(lambda a: a[1:], ts), bins)
+    )
     tau = (bins - 1) * (t - times[0]) / (times[-1] - times[0])
     ref = np.zeros((bins, H, W))
     for b in range(bins):
@@ -231,13 +256,17 @@ def test_simulator_vmaps_over_environments():
     frames = np.stack([smooth_frames(9), smooth_frames(10)])
     times = np.arange(frames.shape[1]) * 0.01
     config = ev.EventConfig()
-    batched = jax.jit(jax.vmap(lambda f, k: ev.simulate(f, ev.Timestamp.from_count(jnp.arange(f.shape[0]), 0.01), config, k, CAPACITY)))(
-        jnp.asarray(frames), jax.random.split(jax.random.PRNGKey(0), 2)
-    )
+    batched = jax.jit(
+        jax.vmap(
+            lambda f, k: ev.simulate(f, ev.Timestamp.from_count(jnp.arange(f.shape[0]), 0.01), config, k, CAPACITY)
+        )
+    )(jnp.asarray(frames), jax.random.split(jax.random.PRNGKey(0), 2))
     for i in range(2):
         single = run(frames[i], times)
         np.testing.assert_array_equal(np.asarray(batched.x[i]), np.asarray(single.x))
-        np.testing.assert_allclose(ev.Timestamp(batched.t.sec[i], batched.t.frac[i]).to_seconds(), single.t.to_seconds(), atol=1e-7)
+        np.testing.assert_allclose(
+            ev.Timestamp(batched.t.sec[i], batched.t.frac[i]).to_seconds(), single.t.to_seconds(), atol=1e-7
+        )
 
 
 def test_timestamps_keep_microseconds_after_an_hour():
@@ -269,7 +298,14 @@ def test_noise_models():
 
 @pytest.mark.parametrize(
     "field,value",
-    [("threshold_pos", 0.0), ("threshold_neg", -0.1), ("refractory", -1e-3), ("mismatch_sigma", float("nan")), ("log_eps", 0.0), ("leak_rate", -1.0)],
+    [
+        ("threshold_pos", 0.0),
+        ("threshold_neg", -0.1),
+        ("refractory", -1e-3),
+        ("mismatch_sigma", float("nan")),
+        ("log_eps", 0.0),
+        ("leak_rate", -1.0),
+    ],
 )
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -284,7 +320,7 @@ def test_event_env_wrapper_matches_esim_over_an_episode():
     step = jax.jit(jax.vmap(env.step))
     frames = [np.asarray(state.pipeline_state.frame)]
     times, rows, volumes, physics = [np.zeros(3)], [], [], []
-    for k in range(8):
+    for _ in range(8):
         state = step(state, jnp.full((3,), 1))  # accelerate: the cart moves several pixels
         assert state.obs.shape == (3, 4, 16, 24, 2)
         frames.append(np.asarray(state.info["frames"]).swapaxes(0, 1))

@@ -88,7 +88,9 @@ def test_edec_is_causal_and_decay_in_range(edec):
     big = jax.tree.map(lambda a: a, params)
     big["params"]["decay"] = jnp.array([-1e6, -3.0, 3.0, 1e6])
     d = layer.apply(big, method=lambda m: m.decay())
-    assert np.all(np.abs(np.asarray(d)) < 1) and np.all(np.abs(np.asarray(layer.apply(params, method=lambda m: m.decay()))) < 1)
+    assert np.all(np.abs(np.asarray(d)) < 1) and np.all(
+        np.abs(np.asarray(layer.apply(params, method=lambda m: m.decay()))) < 1
+    )
 
 
 def test_edec_gradients_reach_decay_and_kernels(edec):
@@ -110,8 +112,15 @@ def test_partial_convolution_renormalises_valid_taps():
 @pytest.fixture(scope="module")
 def ceril_small():
     spec = nets.make_model(
-        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
-        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16,
+        "ceril",
+        obs_shape=(3, 20, 20, 2),
+        action_size=2,
+        discrete=True,
+        state_size=4,
+        channels=(4, 8),
+        kernels=(4, 3),
+        strides=(2, 1),
+        features=16,
     )
     return spec, spec.init(jax.random.PRNGKey(0), 3)
 
@@ -134,7 +143,11 @@ def test_detach_encoder_routes_gradients(ceril_small):
 
     def loss(p, which):
         out = spec.module.apply(p, obs, carry, reset)
-        return {"actor": out.policy.log_prob(jnp.array([0, 1, 0])).sum(), "critic": jnp.sum(out.value**2), "projection": jnp.abs(out.projection - 1.0).sum()}[which]
+        return {
+            "actor": out.policy.log_prob(jnp.array([0, 1, 0])).sum(),
+            "critic": jnp.sum(out.value**2),
+            "projection": jnp.abs(out.projection - 1.0).sum(),
+        }[which]
 
     norm = lambda g: float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(g["params"]["encoder"])))
     for which in ("actor", "critic"):
@@ -169,11 +182,19 @@ def test_distributions_against_closed_forms():
     np.testing.assert_allclose(cat.log_prob(jnp.array([1])), [np.log(0.75)], rtol=1e-6)
     np.testing.assert_allclose(cat.entropy(), [-(0.25 * np.log(0.25) + 0.75 * np.log(0.75))], rtol=1e-6)
     g = nets.Gaussian(mean=jnp.array([[1.0]]), log_std=jnp.array([np.log(2.0)]))
-    np.testing.assert_allclose(g.log_prob(jnp.array([[2.0]])), [-0.5 * 0.25 - np.log(2.0) - 0.5 * np.log(2 * np.pi)], rtol=1e-6)
+    np.testing.assert_allclose(
+        g.log_prob(jnp.array([[2.0]])), [-0.5 * 0.25 - np.log(2.0) - 0.5 * np.log(2 * np.pi)], rtol=1e-6
+    )
     np.testing.assert_allclose(g.entropy(), [0.5 * np.log(2 * np.pi * np.e * 4.0)], rtol=1e-6)
 
 
-SHAPES = {"ceril": (3, 36, 36, 2), "naturecnn": (36, 36, 3), "naturecnn_e": (36, 36, 2), "snn": (3, 36, 36, 2), "state": (3,)}
+SHAPES = {
+    "ceril": (3, 36, 36, 2),
+    "naturecnn": (36, 36, 3),
+    "naturecnn_e": (36, 36, 2),
+    "snn": (3, 36, 36, 2),
+    "state": (3,),
+}
 
 
 @pytest.mark.parametrize("name", sorted(SHAPES))
@@ -199,13 +220,17 @@ def test_make_model_rejects_bad_names_and_options():
 def test_invalid_bins_are_skipped(name):
     """Bins after an irregular decision interval ended hold no time: the features and the
     carry equal those of the valid bins alone (EDeC does not decay, LIF does not leak)."""
-    spec = nets.make_model(name, obs_shape=(5, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    spec = nets.make_model(
+        name, obs_shape=(5, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8)
+    )
     params = spec.init(jax.random.PRNGKey(0), 2)
     x = jax.random.poisson(jax.random.PRNGKey(1), 0.5, (2, 5, 36, 36, 2)).astype(jnp.float32)
     carry = jax.tree.map(lambda c: c + 0.3, spec.initial_carry(2))
     valid = jnp.array([[True, True, True, False, False]] * 2)
     masked = spec.module.apply(params, x.at[:, 3:].set(0.0), carry, jnp.zeros(2, bool), valid)
-    short = nets.make_model(name, obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    short = nets.make_model(
+        name, obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8)
+    )
     ref = short.module.apply(params, x[:, :3], carry, jnp.zeros(2, bool))
     np.testing.assert_allclose(masked.features, ref.features, atol=1e-5)
     for a, b in zip(masked.carry, ref.carry):
@@ -247,7 +272,8 @@ def test_decay_init_sets_each_layers_memory():
     assert np.all(d0 >= 0.9) and np.all(d0 < 0.99 + 1e-6)
     with pytest.raises(ValueError, match="decay_init"):
         nets.EDeNN(channels=(4, 4), kernels=(3, 3), strides=(1, 1), decay_init=(1.0, 2.0, 3.0)).init(
-            jax.random.PRNGKey(0), x, enc.initial_carry(1, 8, 8), jnp.zeros(1, bool))
+            jax.random.PRNGKey(0), x, enc.initial_carry(1, 8, 8), jnp.zeros(1, bool)
+        )
 
 
 @pytest.mark.parametrize("kernel,stride", [(8, 4), (4, 2), (3, 1), (5, 2)])
@@ -262,7 +288,9 @@ def test_sequence_projection_equals_streaming_decisions():
     """`every=N` over a sequence of K decisions (an episode starting inside it) gives the
     projections that K calls of one decision each give, carrying the state between them."""
     n, k = 3, 4
-    spec = nets.make_model("ceril", obs_shape=(n, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8))
+    spec = nets.make_model(
+        "ceril", obs_shape=(n, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8)
+    )
     params = spec.init(jax.random.PRNGKey(0), 2)
     x = jax.random.poisson(jax.random.PRNGKey(1), 0.5, (2, k, n, 36, 36, 2)).astype(jnp.float32)
     valid = jnp.ones((2, k, n), bool).at[1, 1, 2].set(False)
@@ -274,7 +302,9 @@ def test_sequence_projection_equals_streaming_decisions():
         stream.append(out.projection)
         c = out.carry
     starts = jnp.zeros((2, k, n), bool).at[:, :, 0].set(resets).reshape(2, k * n)
-    seq = spec.module.apply(params, x.reshape(2, k * n, 36, 36, 2), carry, jnp.zeros(2, bool), valid.reshape(2, k * n), starts, n)
+    seq = spec.module.apply(
+        params, x.reshape(2, k * n, 36, 36, 2), carry, jnp.zeros(2, bool), valid.reshape(2, k * n), starts, n
+    )
     np.testing.assert_allclose(seq.projection, jnp.stack(stream, 1), atol=1e-4)
 
 
@@ -296,7 +326,9 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events():
         h = lam * h + signed[:, t]
         integral[:, t] = h
     plain = nets.EDeNN(**opts)
-    want, want_carry = plain.apply(params, jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1), carry[1:], reset)
+    want, want_carry = plain.apply(
+        params, jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1), carry[1:], reset
+    )
     np.testing.assert_allclose(features, want, atol=1e-4)
     np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-4)
     for a, b in zip(new_carry[1:], want_carry):
@@ -320,8 +352,17 @@ def test_heads_can_read_the_projection(head_input):
     head's estimate of mu (or it after the features): checked against a NumPy forward
     pass of the heads from the features; still no gradient from them into the encoder."""
     spec = nets.make_model(
-        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
-        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16, hidden=(8, 8), head_input=head_input,
+        "ceril",
+        obs_shape=(3, 20, 20, 2),
+        action_size=2,
+        discrete=True,
+        state_size=4,
+        channels=(4, 8),
+        kernels=(4, 3),
+        strides=(2, 1),
+        features=16,
+        hidden=(8, 8),
+        head_input=head_input,
     )
     params = spec.init(jax.random.PRNGKey(0), 3)
     obs = jax.random.uniform(jax.random.PRNGKey(1), (3,) + spec.obs_shape)
@@ -336,7 +377,9 @@ def test_heads_can_read_the_projection(head_input):
     np.testing.assert_allclose(out.value, value, atol=1e-5)
     np.testing.assert_allclose(out.head_input, x, atol=1e-5)
     grad = jax.grad(lambda q: spec.module.apply(q, obs, carry, reset).value.sum())(params)["params"]
-    assert all(float(jnp.abs(g).sum()) == 0.0 for g in jax.tree.leaves(grad["encoder"]) + jax.tree.leaves(grad["projection"]))
+    assert all(
+        float(jnp.abs(g).sum()) == 0.0 for g in jax.tree.leaves(grad["encoder"]) + jax.tree.leaves(grad["projection"])
+    )
     with pytest.raises(ValueError, match="head_input"):
         nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_input="mu")
 
@@ -347,8 +390,18 @@ def test_heads_can_read_the_last_few_projections():
     the earlier places. Checked against projections collected one decision at a time
     and a NumPy forward pass of the heads."""
     spec = nets.make_model(
-        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4,
-        channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16, hidden=(8, 8), head_input="projection", head_stack=3,
+        "ceril",
+        obs_shape=(3, 20, 20, 2),
+        action_size=2,
+        discrete=True,
+        state_size=4,
+        channels=(4, 8),
+        kernels=(4, 3),
+        strides=(2, 1),
+        features=16,
+        hidden=(8, 8),
+        head_input="projection",
+        head_stack=3,
     )
     params = spec.init(jax.random.PRNGKey(0), 2)
     p = jax.tree.map(np.asarray, params["params"])
@@ -361,9 +414,9 @@ def test_heads_can_read_the_last_few_projections():
         carry = out.carry
         projections.append(np.asarray(out.projection))
         start = np.where(resets[t], t, start)
-        expected = np.stack([
-            np.concatenate([projections[max(t - lag, start[b])][b] for lag in (2, 1, 0)]) for b in range(2)
-        ])
+        expected = np.stack(
+            [np.concatenate([projections[max(t - lag, start[b])][b] for lag in (2, 1, 0)]) for b in range(2)]
+        )
         np.testing.assert_allclose(out.head_input, expected, atol=1e-6)
         logits, value = numpy_heads(p["heads"], expected)
         np.testing.assert_allclose(out.policy.logits, logits, atol=1e-5)
@@ -390,16 +443,24 @@ def sparse_events(key, shape, blocks_per_image, block=4):
 
 def lax_conv(x, w, stride, padding):
     lead = x.shape[:-3]
-    out = jax.lax.conv_general_dilated(x.reshape((-1,) + x.shape[-3:]), w, (stride, stride), padding.upper(),
-                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    out = jax.lax.conv_general_dilated(
+        x.reshape((-1,) + x.shape[-3:]),
+        w,
+        (stride, stride),
+        padding.upper(),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
     return out.reshape(lead + out.shape[1:])
 
 
-@pytest.mark.parametrize("kernel,stride,padding,shape", [
-    (8, 4, "valid", (2, 3, 41, 83, 2)),  # sizes that leave rows and columns unread
-    (4, 2, "valid", (4, 12, 18, 3)),
-    (8, 4, "same", (2, 40, 80, 2)),
-])
+@pytest.mark.parametrize(
+    "kernel,stride,padding,shape",
+    [
+        (8, 4, "valid", (2, 3, 41, 83, 2)),  # sizes that leave rows and columns unread
+        (4, 2, "valid", (4, 12, 18, 3)),
+        (8, 4, "same", (2, 40, 80, 2)),
+    ],
+)
 def test_block_sparse_conv2d_matches_lax_conv(monkeypatch, kernel, stride, padding, shape):
     """Within capacity the gathered blocks alone give lax.conv's output and weight
     gradient; above it the dense fallback runs. The dense conv2d is replaced by NaNs to
@@ -425,8 +486,16 @@ def test_event_models_sparse_first_layer_equals_dense(name):
     """The models that read events take the block-sparse first layer by default: outputs
     and gradients equal those of the same parameters with sparse_blocks=0 (dense)."""
     shape = (3, 24, 48, 2) if name != "naturecnn_e" else (24, 48, 2)
-    opts = dict(obs_shape=shape, action_size=2, discrete=True, state_size=4, channels=(4, 8), kernels=(8, 4), strides=(4, 2),
-                detach_encoder=False)
+    opts = dict(
+        obs_shape=shape,
+        action_size=2,
+        discrete=True,
+        state_size=4,
+        channels=(4, 8),
+        kernels=(8, 4),
+        strides=(4, 2),
+        detach_encoder=False,
+    )
     sparse, dense = nets.make_model(name, **opts), nets.make_model(name, **opts, sparse_blocks=0)
     assert sparse.module.encoder.sparse_blocks == layers.SPARSE_BLOCKS and dense.module.encoder.sparse_blocks == 0
     params = sparse.init(jax.random.PRNGKey(0), 3)
@@ -436,7 +505,8 @@ def test_event_models_sparse_first_layer_equals_dense(name):
     def run(spec):
         def loss(p):
             out = spec.module.apply(p, x, carry, jnp.zeros(3, bool))
-            return jnp.sum(out.value) + jnp.sum(out.projection ** 2), out
+            return jnp.sum(out.value) + jnp.sum(out.projection**2), out
+
         return jax.jit(jax.grad(loss, has_aux=True))(params)
 
     (g_sparse, out_sparse), (g_dense, out_dense) = run(sparse), run(dense)

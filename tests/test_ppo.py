@@ -47,7 +47,9 @@ def test_continuous_gae_matches_numpy_on_irregular_intervals():
     truncated = ~terminated & (rng.uniform(size=(T, E)) < 0.06)
     done = terminated | truncated
     assert terminated.any() and truncated.any()
-    ours = continuous_gae(*(jnp.asarray(a, jnp.float32) for a in (rewards, values, next_values, deltas, terminated, done)), 0.97, 0.9)
+    ours = continuous_gae(
+        *(jnp.asarray(a, jnp.float32) for a in (rewards, values, next_values, deltas, terminated, done)), 0.97, 0.9
+    )
     ref = numpy_continuous_gae(rewards, values, next_values, deltas, terminated, done, 0.97, 0.9)
     np.testing.assert_allclose(ours[0], ref[0], atol=1e-4)
     np.testing.assert_allclose(ours[1], ref[1], atol=1e-4)
@@ -61,10 +63,18 @@ def test_continuous_gae_reduces_to_standard_gae_with_unit_intervals():
     last_value = 0.7
     next_values = np.append(values[1:], last_value)  # terminations never bootstrap
     ours, _ = continuous_gae(
-        jnp.asarray(rewards)[:, None], jnp.asarray(values)[:, None], jnp.asarray(next_values)[:, None],
-        jnp.ones((T, 1)), jnp.asarray(dones)[:, None], jnp.asarray(dones)[:, None], 0.99, 0.95,
+        jnp.asarray(rewards)[:, None],
+        jnp.asarray(values)[:, None],
+        jnp.asarray(next_values)[:, None],
+        jnp.ones((T, 1)),
+        jnp.asarray(dones)[:, None],
+        jnp.asarray(dones)[:, None],
+        0.99,
+        0.95,
     )
-    np.testing.assert_allclose(np.asarray(ours)[:, 0], cleanrl_gae(rewards, values, last_value, dones, 0.99, 0.95), atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(ours)[:, 0], cleanrl_gae(rewards, values, last_value, dones, 0.99, 0.95), atol=1e-4
+    )
 
 
 def test_interval_reward_integrates_with_continuous_discount():
@@ -77,9 +87,22 @@ def test_interval_reward_integrates_with_continuous_discount():
 
 
 def tiny(**overrides):
-    args = ["env=cartpole", "sim.height=36", "sim.width=36", "sim.substeps=2", "ppo.num_envs=4", "ppo.num_steps=8",
-            "ppo.minibatch_size=16", "ppo.epochs=1", "updates_per_chunk=2", "total_steps=64", "eval_episodes=2",
-            "net.channels=[4,8,8]", "net.features=16", "net.hidden=[16,16]"]
+    args = [
+        "env=cartpole",
+        "sim.height=36",
+        "sim.width=36",
+        "sim.substeps=2",
+        "ppo.num_envs=4",
+        "ppo.num_steps=8",
+        "ppo.minibatch_size=16",
+        "ppo.epochs=1",
+        "updates_per_chunk=2",
+        "total_steps=64",
+        "eval_episodes=2",
+        "net.channels=[4,8,8]",
+        "net.features=16",
+        "net.hidden=[16,16]",
+    ]
     args += [f"{k}={v}" for k, v in overrides.items()]
     return C.parse(args)
 
@@ -100,7 +123,9 @@ def test_event_triggered_intervals_end_once_enough_events_arrived():
     from ceril_jax.ppo.trainer import make_train
 
     K = 8
-    cfg = tiny(model="ceril", **{"sim.substeps": 4, "control.mode": "events", "control.min_events": K, "ppo.num_steps": 12})
+    cfg = tiny(
+        model="ceril", **{"sim.substeps": 4, "control.mode": "events", "control.min_events": K, "ppo.num_steps": 12}
+    )
     trainer = make_train(cfg)
     _, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
     held = np.round(np.asarray(traj.delta) * 4).astype(int)  # sub-steps each decision held
@@ -207,13 +232,17 @@ def test_heads_train_on_the_cached_projection(stack):
     one update moves the heads."""
     from ceril_jax.ppo.trainer import make_train, split_params
 
-    trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection", "net.head_stack": stack}))
+    trainer = make_train(
+        tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection", "net.head_stack": stack})
+    )
     runner = trainer.init(jax.random.PRNGKey(0))
     rollout, flat = jax.jit(trainer.rollout), lambda x: x.reshape((-1,) + x.shape[2:])
     cached, projection, reset, later = [], [], [], runner
     for _ in range(6):  # consecutive rollouts: the history carries across them, and episodes restart
         later, traj = rollout(later)
-        out = trainer.model.module.apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
+        out = trainer.model.module.apply(
+            runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
+        )
         cached.append(traj.head_input)
         projection.append(np.asarray(out.projection).reshape(traj.head_input.shape[:2] + (4,)))  # CartPole's mu
         reset.append(np.asarray(traj.reset)[..., None])
@@ -265,9 +294,13 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     assert np.abs(np.asarray(traj.obs)[-1] - np.asarray(traj.physics)[-1]).max() > 0.1  # stored normalised
     n = 8
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
-    _, out, _ = jax.jit(trainer.eval_step)(after.params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
+    _, out, _ = jax.jit(trainer.eval_step)(
+        after.params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
+    )
     x = np.clip((np.asarray(state.obs) - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
-    want = trainer.model.module.apply({"params": after.params["params"]}, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool))
+    want = trainer.model.module.apply(
+        {"params": after.params["params"]}, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool)
+    )
     np.testing.assert_allclose(out.value, want.value, rtol=1e-5, atol=1e-6)
 
 
@@ -277,7 +310,11 @@ def test_annealed_rate_follows_env_steps_not_decisions():
     above 0 after the decision count of `total_steps` and the run is not left at lr 0."""
     from ceril_jax.ppo.trainer import make_train
 
-    cfg = tiny(model="state", updates_per_chunk=1, **{"ppo.anneal_lr": True, "control.max_substeps": 1, "total_steps": 64, "ppo.lr": 1e-3})
+    cfg = tiny(
+        model="state",
+        updates_per_chunk=1,
+        **{"ppo.anneal_lr": True, "control.max_substeps": 1, "total_steps": 64, "ppo.lr": 1e-3},
+    )
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
     rates, steps = [], []
@@ -303,11 +340,18 @@ def test_projection_targets_in_units_of_their_running_statistics():
     mu = np.asarray(traj.physics).reshape(-1, 4)
     np.testing.assert_allclose(stats["mean"], mu.mean(0), atol=1e-5)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    out = trainer.model.module.apply({"params": after.params["params"]}, flat(traj.obs), jax.tree.map(flat, traj.carry),
-                                     flat(traj.reset), flat(traj.valid))
+    out = trainer.model.module.apply(
+        {"params": after.params["params"]},
+        flat(traj.obs),
+        jax.tree.map(flat, traj.carry),
+        flat(traj.reset),
+        flat(traj.valid),
+    )
     scaled = np.clip((mu - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
     projection = np.asarray(out.projection)
-    np.testing.assert_allclose(trainer.projection_loss(after.params, traj), np.abs(projection - scaled).mean(), rtol=1e-5)
+    np.testing.assert_allclose(
+        trainer.projection_loss(after.params, traj), np.abs(projection - scaled).mean(), rtol=1e-5
+    )
     plain = make_train(tiny(**overrides))
     plain_params = {"params": after.params["params"]}
     np.testing.assert_allclose(plain.projection_loss(plain_params, traj), np.abs(projection - mu).mean(), rtol=1e-5)

@@ -17,12 +17,27 @@ from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
 # A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
-TINY = ["env=cartpole", "model=state", "ppo.num_envs=4", "ppo.num_steps=8", "ppo.minibatch_size=16", "ppo.epochs=1",
-        "updates_per_chunk=1", "eval_every=2", "eval_episodes=2", "net.hidden=[16,16]", "total_steps=128"]
+TINY = [
+    "env=cartpole",
+    "model=state",
+    "ppo.num_envs=4",
+    "ppo.num_steps=8",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=1",
+    "updates_per_chunk=1",
+    "eval_every=2",
+    "eval_episodes=2",
+    "net.hidden=[16,16]",
+    "total_steps=128",
+]
 
 
 def tree_digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def latest_params(folder: Path):
@@ -160,4 +175,7 @@ def test_full_disk_stops_the_run_and_keeps_the_last_checkpoint(finished_run, tmp
     step, _ = latest_params(out)
     assert step == 2
     assert main([f"resume={out}"]) == 0  # the kept checkpoint continues the run
-    assert json.loads((out / "eval.json").read_text())["updates"] == json.loads((finished_run / "eval.json").read_text())["updates"]
+    assert (
+        json.loads((out / "eval.json").read_text())["updates"]
+        == json.loads((finished_run / "eval.json").read_text())["updates"]
+    )

@@ -1,6 +1,5 @@
 """The pure-JAX envs against gymnasium itself, plus sub-stepping, rendering and brax."""
 
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -85,7 +84,9 @@ def test_parity_free_running(env_and_rollouts):
     for r in rollouts:
         steps = min(len(r["t"]), 200)
         pad = np.zeros((200 - steps,) + r["action"].shape[1:], r["action"].dtype)
-        obs, reward, term, trunc = run(jnp.asarray(r["q"][0], jnp.float32), jnp.asarray(np.concatenate([r["action"][:steps], pad])))
+        obs, reward, term, trunc = run(
+            jnp.asarray(r["q"][0], jnp.float32), jnp.asarray(np.concatenate([r["action"][:steps], pad]))
+        )
         np.testing.assert_allclose(obs[:steps], r["obs"][:steps], atol=1e-3)
         np.testing.assert_allclose(reward[:steps], r["reward"][:steps], atol=1e-3)
         np.testing.assert_array_equal(term[:steps], r["terminated"][:steps])

@@ -40,7 +40,14 @@ def test_best_preset_differs_by_model_and_the_command_line_wins():
 
 
 def test_format_steps():
-    assert [table.format_steps(x) for x in (0, 500, 200_000, 1_200_000, 2_000_000, 41_500)] == ["0", "500", "200k", "1.2M", "2M", "41.5k"]
+    assert [table.format_steps(x) for x in (0, 500, 200_000, 1_200_000, 2_000_000, 41_500)] == [
+        "0",
+        "500",
+        "200k",
+        "1.2M",
+        "2M",
+        "41.5k",
+    ]
 
 
 def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
@@ -53,7 +60,9 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
         for name in ("config.yaml", "evals.json", "eval.json"):
             assert (folder / name).exists(), name
     summaries = [json.loads((tmp_path / "runs/cartpole/state" / f"seed{s}" / "eval.json").read_text()) for s in (0, 1)]
-    row = next(line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("| cartpole | state |"))
+    row = next(
+        line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("| cartpole | state |")
+    )
     mean = sum(s["mean_return"] for s in summaries) / 2
     assert f"{mean:,.1f} +-" in row
     assert (tmp_path / "table.csv").read_text().startswith("env,model,seeds")

@@ -15,9 +15,21 @@ from ceril_jax import config as C
 from ceril_jax.train import main
 
 TINY = [
-    "env=cartpole", "sim.height=36", "sim.width=36", "sim.substeps=2", "ppo.num_envs=4", "ppo.num_steps=8",
-    "ppo.minibatch_size=16", "ppo.epochs=1", "updates_per_chunk=1", "eval_every=1", "total_steps=64",
-    "eval_episodes=2", "net.channels=[4,8,8]", "net.features=16", "net.hidden=[16,16]",
+    "env=cartpole",
+    "sim.height=36",
+    "sim.width=36",
+    "sim.substeps=2",
+    "ppo.num_envs=4",
+    "ppo.num_steps=8",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=1",
+    "updates_per_chunk=1",
+    "eval_every=1",
+    "total_steps=64",
+    "eval_episodes=2",
+    "net.channels=[4,8,8]",
+    "net.features=16",
+    "net.hidden=[16,16]",
 ]
 
 
@@ -69,7 +81,15 @@ def test_smoke_run_writes_every_output(model, tmp_path):
     for key in ("mean_return", "std_return", "episodes", "env_steps", "wall_s", "best_mean_return", "best_env_steps"):
         assert key in summary
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
-    for key in ("env_steps", "decisions", "wall_s", "episode_return", "projection_loss", "events_per_frame", "steps_per_s"):
+    for key in (
+        "env_steps",
+        "decisions",
+        "wall_s",
+        "episode_return",
+        "projection_loss",
+        "events_per_frame",
+        "steps_per_s",
+    ):
         assert key in header
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert len(rows) >= 2 and float(rows[-1].split(",")[1]) >= 64  # 64 env steps, 32 decisions an update
@@ -95,17 +115,25 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     args = TINY + ["model=state", "total_steps=320", "eval_every=100"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     straight = tmp_path / "straight"
-    subprocess.run([sys.executable, "-m", "ceril_jax.train", *args, f"out={straight}"], check=True, env=env, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "ceril_jax.train", *args, f"out={straight}"], check=True, env=env, capture_output=True
+    )
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not any((killed / "checkpoints").glob("2")):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert any((killed / "checkpoints").glob("*")), "no checkpoint before the kill"
-    resumed = subprocess.run([sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True)
+    resumed = subprocess.run(
+        [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True
+    )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     step_a, params_a = _final_params(straight)
     step_b, params_b = _final_params(killed)
@@ -121,8 +149,22 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     out = tmp_path / "term"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-m", "ceril_jax.train", *TINY, "model=state", "total_steps=100000", "eval_every=1000", f"out={out}"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ceril_jax.train",
+            *TINY,
+            "model=state",
+            "total_steps=100000",
+            "eval_every=1000",
+            f"out={out}",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "metrics.csv").exists():
         time.sleep(0.05)
@@ -137,7 +179,13 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
 @pytest.mark.parametrize("mode", ["random", "events"])
 def test_irregular_decision_intervals(mode, tmp_path):
     out = tmp_path / mode
-    args = TINY + ["model=ceril", f"control.mode={mode}", "control.min_substeps=1", "control.min_events=5", f"out={out}"]
+    args = TINY + [
+        "model=ceril",
+        f"control.mode={mode}",
+        "control.min_substeps=1",
+        "control.min_events=5",
+        f"out={out}",
+    ]
     assert main(args) == 0
     import csv
 
@@ -152,5 +200,7 @@ def test_same_seed_same_metrics(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
         assert main(TINY + ["model=state", f"out={out}"]) == 0
-    strip = lambda p: [",".join(r.split(",")[:3] + r.split(",")[4:-1]) for r in (p / "metrics.csv").read_text().splitlines()]
+    strip = lambda p: [
+        ",".join(r.split(",")[:3] + r.split(",")[4:-1]) for r in (p / "metrics.csv").read_text().splitlines()
+    ]
     assert strip(a) == strip(b)  # everything but wall time and steps/s

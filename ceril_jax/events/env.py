@@ -30,7 +30,13 @@ class EventEnv(Wrapper):
     grey frames too (`info["frames"]`). Timestamps are episode time.
     """
 
-    def __init__(self, env: SubsteppedEnv, config: esim.EventConfig = esim.EventConfig(), capacity: int = 0, keep_frames: bool = False):
+    def __init__(
+        self,
+        env: SubsteppedEnv,
+        config: esim.EventConfig = esim.EventConfig(),
+        capacity: int = 0,
+        keep_frames: bool = False,
+    ):
         base = env.unwrapped
         if getattr(base, "obs_kind", "pixels") != "pixels" or base.viewport.rgb:
             raise ValueError("EventEnv needs an env with grey pixel observations (obs='pixels', rgb=False)")
@@ -63,7 +69,9 @@ class EventEnv(Wrapper):
         """A fresh simulator on the first frame of an episode that starts in `state`."""
         frame = state.obs[-1]
         ps = EventPipelineState(
-            env=state.pipeline_state, sim=esim.init(frame, self.config, k_sim), frame=frame,
+            env=state.pipeline_state,
+            sim=esim.init(frame, self.config, k_sim),
+            frame=frame,
             substep=state.info["substep"],
         )
         empty = rep.Crossings(*(jnp.zeros((state.obs.shape[0], self.config.groups) + frame.shape),) * 4)
@@ -80,7 +88,9 @@ class EventEnv(Wrapper):
         sim, crossed = esim.scan_crossings(ps.sim, frames, times, self.config)
         t0 = jax.tree.map(lambda x: x[:-1], times)
         t1 = jax.tree.map(lambda x: x[1:], times)
-        new_ps = EventPipelineState(env=inner.pipeline_state, sim=sim, frame=inner.obs[-1], substep=inner.info["substep"])
+        new_ps = EventPipelineState(
+            env=inner.pipeline_state, sim=sim, frame=inner.obs[-1], substep=inner.info["substep"]
+        )
         return inner.replace(
             pipeline_state=new_ps,
             obs=rep.count_volume(crossed),
@@ -98,5 +108,7 @@ class EventEnv(Wrapper):
         return info
 
 
-def wrap(env: SubsteppedEnv, config: esim.EventConfig | None = None, capacity: int = 0, keep_frames: bool = False) -> EventEnv:
+def wrap(
+    env: SubsteppedEnv, config: esim.EventConfig | None = None, capacity: int = 0, keep_frames: bool = False
+) -> EventEnv:
     return EventEnv(env, config if config is not None else esim.EventConfig(), capacity, keep_frames)

@@ -84,7 +84,11 @@ def event_list(crossed: Crossings, t0: Timestamp, t1: Timestamp, capacity: int) 
         is_stable=True,
     )
     return Events(
-        x=x, y=y, t=Timestamp(sec=sec, frac=tfrac), p=jnp.where(valid, p, 0), valid=valid,
+        x=x,
+        y=y,
+        t=Timestamp(sec=sec, frac=tfrac),
+        p=jnp.where(valid, p, 0),
+        valid=valid,
         n_dropped=jnp.maximum(total - capacity, 0).astype(jnp.int32),
     )
 

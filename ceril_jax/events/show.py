@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import sys
 
-
 import imageio.v3 as iio
 import jax
 import numpy as np
@@ -22,8 +21,14 @@ from ceril_jax import events as ev
 from ceril_jax import sim
 
 DEFAULTS = {
-    "env": "cartpole", "steps": 60, "substeps": 5, "resolution": 96, "seed": 0, "fps": 30,
-    "threshold": 0.2, "out": "outputs/events.gif",
+    "env": "cartpole",
+    "steps": 60,
+    "substeps": 5,
+    "resolution": 96,
+    "seed": 0,
+    "fps": 30,
+    "threshold": 0.2,
+    "out": "outputs/events.gif",
 }
 
 ON, OFF = np.array([30, 80, 220], np.float32), np.array([220, 40, 40], np.float32)

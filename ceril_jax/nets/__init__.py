@@ -29,7 +29,18 @@ MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_fra
 HEAD_INPUTS = ("features", "projection", "both")
 # Encoder options a user may set per model (the rest of the agent: heads, detach).
 ENCODER_OPTIONS = {
-    "ceril": ("channels", "kernels", "strides", "features", "partial", "recurrence", "decay_init", "padding", "integrate", "sparse_blocks"),
+    "ceril": (
+        "channels",
+        "kernels",
+        "strides",
+        "features",
+        "partial",
+        "recurrence",
+        "decay_init",
+        "padding",
+        "integrate",
+        "sparse_blocks",
+    ),
     "naturecnn": ("channels", "kernels", "strides", "features"),
     "naturecnn_e": ("channels", "kernels", "strides", "features", "sparse_blocks"),
     "snn": ("channels", "kernels", "strides", "leak", "threshold", "sparse_blocks"),
@@ -89,7 +100,9 @@ class Agent(nn.Module):
         projection = Projection(self.state_size, name="projection")(features)
         if every:
             carry = carry if history is None else (carry, history)
-            return AgentOutput(policy=None, value=None, projection=projection, features=features, head_input=None, carry=carry)
+            return AgentOutput(
+                policy=None, value=None, projection=projection, features=features, head_input=None, carry=carry
+            )
         if self.head_input == "features":
             head_input = features
         elif self.head_input == "projection":
@@ -106,7 +119,9 @@ class Agent(nn.Module):
         # The paper trains the encoder by the projection loss alone: policy and value
         # read inputs that carry no gradient back into it.
         policy, value = self.heads(jax.lax.stop_gradient(head_input) if self.detach_encoder else head_input)
-        return AgentOutput(policy=policy, value=value, projection=projection, features=features, head_input=head_input, carry=carry)
+        return AgentOutput(
+            policy=policy, value=value, projection=projection, features=features, head_input=head_input, carry=carry
+        )
 
     def heads_only(self, head_input):
         """Policy and value from a given head input (the trainer's cached-input PPO epochs)."""
@@ -156,11 +171,17 @@ def make_model(
         raise ValueError(f"head_stack={head_stack!r} is invalid: 1, or more with head_input='projection'")
     unknown = sorted(set(encoder_options) - set(ENCODER_OPTIONS[name]))
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}")
+        raise ValueError(
+            f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}"
+        )
     encoders = {"ceril": EDeNN, "naturecnn": NatureCNN, "naturecnn_e": NatureCNN, "snn": SNN}
     if "sparse_blocks" in ENCODER_OPTIONS[name]:  # the models that read events (NatureCNN's default is dense, for RGB)
         encoder_options.setdefault("sparse_blocks", SPARSE_BLOCKS)
-    encoder = encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()}) if name in encoders else None
+    encoder = (
+        encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()})
+        if name in encoders
+        else None
+    )
     detach = (name == "ceril") if detach_encoder is None else detach_encoder
     agent = Agent(
         encoder=encoder,
@@ -175,6 +196,22 @@ def make_model(
 
 
 __all__ = [
-    "make_model", "ModelSpec", "Agent", "AgentOutput", "MODEL_INPUTS", "HEAD_INPUTS", "EDeC", "EDeNN", "NatureCNN", "SNN",
-    "ActorCritic", "Projection", "Categorical", "Gaussian", "decay_recurrence", "reset_carry", "lif", "spike",
+    "make_model",
+    "ModelSpec",
+    "Agent",
+    "AgentOutput",
+    "MODEL_INPUTS",
+    "HEAD_INPUTS",
+    "EDeC",
+    "EDeNN",
+    "NatureCNN",
+    "SNN",
+    "ActorCritic",
+    "Projection",
+    "Categorical",
+    "Gaussian",
+    "decay_recurrence",
+    "reset_carry",
+    "lif",
+    "spike",
 ]

@@ -3,7 +3,7 @@ leaky integrate-and-fire conv layers, and the physics-state reference."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax

@@ -14,7 +14,7 @@ the carry h kept between decisions.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -61,6 +61,7 @@ def decay_recurrence(z, h0, d, method: str = "auto", valid=None, starts=None):
     if starts is not None:
         a = jnp.where(time_major_mask(starts, z.ndim), 0.0, a)
     if method == "scan":
+
         def body(h, x):
             z_t, a_t = x
             h = z_t + a_t * h
@@ -187,13 +188,17 @@ class EDeNN(nn.Module):
         carry = reset_carry(carry, reset)
         h, new_carry = x, []
         if self.integrate:
-            integral = decay_recurrence(x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts)
+            integral = decay_recurrence(
+                x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts
+            )
             h = jnp.concatenate([x, integral], axis=-1)
             new_carry.append(integral[:, -1])
             carry = carry[1:]
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
             sparse = self.sparse_blocks if i == 0 else 0  # later layers' inputs are dense
-            y, c_new = EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}")(h, carry[i], valid, starts)
+            y, c_new = EDeC(
+                c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}"
+            )(h, carry[i], valid, starts)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -124,7 +124,11 @@ def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: 
         rows = jnp.arange(n)[:, None]
         # Block ids in slots 0..capacity-1; a free slot holds the id bh * bw, a zero block.
         slot = jnp.where(occupied, jnp.cumsum(occupied, axis=1) - 1, capacity)
-        ids = jnp.full((n, capacity + 1), bh * bw, jnp.int32).at[rows, slot].set(jnp.arange(bh * bw, dtype=jnp.int32)[None])
+        ids = (
+            jnp.full((n, capacity + 1), bh * bw, jnp.int32)
+            .at[rows, slot]
+            .set(jnp.arange(bh * bw, dtype=jnp.int32)[None])
+        )
         by, bx = ids[:, :capacity] // bw, ids[:, :capacity] % bw
         padded = jnp.pad(blocks, ((0, 0), (0, 1), (0, 0), (0, 0), (0, 0)))  # block row bh: zeros
         gathered = padded[rows, by, :, bx, :].reshape(n, capacity, s * s * cin)  # (y, x, c) in block
@@ -139,7 +143,9 @@ def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: 
         out = jnp.zeros((n, ho, wo, cout), products.dtype)
         return out.at[rows[:, :, None, None], oy[:, :, :, None], ox[:, :, None, :]].add(products, mode="drop")
 
-    out = jax.lax.cond(jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: conv2d(images, kernel_weights, s))
+    out = jax.lax.cond(
+        jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: conv2d(images, kernel_weights, s)
+    )
     return out.reshape(lead + out.shape[1:])
 
 

@@ -161,9 +161,16 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         if cfg.model == "ceril":
             options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
     return nets.make_model(
-        cfg.model, obs_shape=obs.shape, action_size=base.action_size, discrete=base.discrete,
-        state_size=state_size, detach_encoder=m.detach_encoder, hidden=m.hidden, head_input=m.head_input,
-        head_stack=m.head_stack, **options,
+        cfg.model,
+        obs_shape=obs.shape,
+        action_size=base.action_size,
+        discrete=base.discrete,
+        state_size=state_size,
+        detach_encoder=m.detach_encoder,
+        hidden=m.hidden,
+        head_input=m.head_input,
+        head_stack=m.head_stack,
+        **options,
     )
 
 
@@ -182,7 +189,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
         # Annealed: the rate is a hyperparameter of the optimiser state, set before each
         # update from the env steps done (SB3's progress_remaining), so irregular
         # decision intervals still reach 0 exactly at `total_steps`.
-        make = lambda learning_rate: optax.chain(optax.clip_by_global_norm(p.max_grad_norm), optax.adam(learning_rate, eps=1e-5))
+        make = lambda learning_rate: optax.chain(
+            optax.clip_by_global_norm(p.max_grad_norm), optax.adam(learning_rate, eps=1e-5)
+        )
         return optax.inject_hyperparams(make)(learning_rate=lr) if p.anneal_lr else make(lr)
 
     # Two parameter groups with their own optimisers: the heads (actor, critic) and the
@@ -204,9 +213,15 @@ def make_train(cfg: TrainConfig) -> Trainer:
         heads, body = split_params(params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
-            params=params, opt_state=(heads_opt.init(heads), body_opt.init(body)), env_state=env_state,
-            carry=model.initial_carry(E), reset=jnp.ones(E, bool),
-            stats=Stats(jnp.zeros(E), jnp.zeros(E)), key=key, update=jnp.int32(0), env_steps=jnp.float32(0),
+            params=params,
+            opt_state=(heads_opt.init(heads), body_opt.init(body)),
+            env_state=env_state,
+            carry=model.initial_carry(E),
+            reset=jnp.ones(E, bool),
+            stats=Stats(jnp.zeros(E), jnp.zeros(E)),
+            key=key,
+            update=jnp.int32(0),
+            env_steps=jnp.float32(0),
         )
 
     c = cfg.control
@@ -242,9 +257,15 @@ def make_train(cfg: TrainConfig) -> Trainer:
         state = runner.env_state
         params = runner.params
         if p.normalize_obs:  # the statistics take each batch before normalising it (as VecNormalize)
-            params = {**params, obs_norm.COLLECTION: obs_norm.update_stats(params[obs_norm.COLLECTION], vview(state.obs))}
+            params = {
+                **params,
+                obs_norm.COLLECTION: obs_norm.update_stats(params[obs_norm.COLLECTION], vview(state.obs)),
+            }
         if p.normalize_targets:
-            params = {**params, obs_norm.TARGETS: obs_norm.update_stats(params[obs_norm.TARGETS], state.info["physics"])}
+            params = {
+                **params,
+                obs_norm.TARGETS: obs_norm.update_stats(params[obs_norm.TARGETS], state.info["physics"]),
+            }
         obs, valid = observe(params, state.obs), state.info["frame_valid"]
         out, action = act(params, obs, runner.carry, runner.reset, k_act, valid=valid)
         merged, after = vstep(state, action, jax.random.split(k_reset, E), interval(state, action, k_interval))
@@ -266,10 +287,23 @@ def make_train(cfg: TrainConfig) -> Trainer:
         ep_return = runner.stats.episode_return + after.reward
         ep_length = runner.stats.episode_length + delta
         transition = Transition(
-            obs=obs, valid=valid, carry=runner.carry, reset=runner.reset, action=action, log_prob=out.policy.log_prob(action),
-            value=out.value, next_value=final_value, reward=reward, delta=delta, terminated=terminated,
-            done=done, physics=state.info["physics"], episode_return=ep_return * done, episode_length=ep_length * done,
-            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32), head_input=out.head_input,
+            obs=obs,
+            valid=valid,
+            carry=runner.carry,
+            reset=runner.reset,
+            action=action,
+            log_prob=out.policy.log_prob(action),
+            value=out.value,
+            next_value=final_value,
+            reward=reward,
+            delta=delta,
+            terminated=terminated,
+            done=done,
+            physics=state.info["physics"],
+            episode_return=ep_return * done,
+            episode_length=ep_length * done,
+            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32),
+            head_input=out.head_input,
             dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
         )
         stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
@@ -326,7 +360,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
             S = mb.reset.shape[0]
             starts = jnp.zeros(mb.valid.shape, bool).at[:, :, 0].set(mb.reset)
             bins = lambda x: x.reshape((S, K * N) + x.shape[3:])
-            projection = agent.apply(params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N).projection
+            projection = agent.apply(
+                params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N
+            ).projection
         proj = projection_error(projection, mb.physics, target_stats)
         return p.proj_coef * proj, dict(projection_loss=proj)
 
@@ -340,7 +376,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
             return x.reshape((steps // K * envs, K) + x.shape[3:])
 
         carry = jax.tree.map(lambda c: split(c)[:, 0], traj.carry)
-        return ProjectionBatch(obs=split(traj.obs), valid=split(traj.valid), reset=split(traj.reset), physics=split(traj.physics), carry=carry)
+        return ProjectionBatch(
+            obs=split(traj.obs),
+            valid=split(traj.valid),
+            reset=split(traj.reset),
+            physics=split(traj.physics),
+            carry=carry,
+        )
 
     def apply_grads(grads, state, tree, optimizer):
         updates, state = optimizer.update(grads, state, tree)
@@ -373,7 +415,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
         runner, traj = rollout(runner)
         # V(s_(k+1)): the next decision's value, except where the episode ended there.
         last_state = runner.env_state
-        last_value = agent.apply(runner.params, observe(runner.params, last_state.obs), runner.carry, runner.reset, last_state.info["frame_valid"]).value
+        last_value = agent.apply(
+            runner.params,
+            observe(runner.params, last_state.obs),
+            runner.carry,
+            runner.reset,
+            last_state.info["frame_valid"],
+        ).value
         following = jnp.concatenate([traj.value[1:], last_value[None]])
         next_values = jnp.where(traj.done > 0, traj.next_value, following)
         advantages, returns = continuous_gae(
@@ -411,13 +459,18 @@ def make_train(cfg: TrainConfig) -> Trainer:
             # heads do not chase features that are still forming.
             warm = runner.update < p.warmup_updates
             heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
-            (body, body_state), body_metrics = epochs(p.proj_epochs, body_step, (body, body_state), decision_sequences(traj), k_body)
+            (body, body_state), body_metrics = epochs(
+                p.proj_epochs, body_step, (body, body_state), decision_sequences(traj), k_body
+            )
             metrics.update(body_metrics)
         else:
+
             def joint_step(carry, mb):
                 heads, body, hs, bs = carry
                 tr, adv, ret = mb
-                grads, metrics = jax.grad(joint_loss, has_aux=True)(join_params(heads, body), tr, adv, ret, target_stats)
+                grads, metrics = jax.grad(joint_loss, has_aux=True)(
+                    join_params(heads, body), tr, adv, ret, target_stats
+                )
                 g_heads, g_body = split_params(grads)
                 heads, hs = apply_grads(g_heads, hs, heads, heads_opt)
                 body, bs = apply_grads(g_body, bs, body, body_opt)
@@ -427,7 +480,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 p.epochs, joint_step, (heads, body, heads_state, body_state), flat, k_heads
             )
         params, opt_state = {**runner.params, **join_params(heads, body)}, (heads_state, body_state)
-        metrics["loss"] = metrics["policy_loss"] + p.vf_coef * metrics["value_loss"] - p.ent_coef * metrics["entropy"] + p.proj_coef * metrics["projection_loss"]
+        metrics["loss"] = (
+            metrics["policy_loss"]
+            + p.vf_coef * metrics["value_loss"]
+            - p.ent_coef * metrics["entropy"]
+            + p.proj_coef * metrics["projection_loss"]
+        )
         ended = jnp.sum(traj.done)
         # Projection error on the rollout's own observations, before this update.
         metrics.update(
@@ -439,8 +497,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
             env_steps=jnp.sum(traj.delta),
             decisions=jnp.float32(batch),
         )
-        runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1,
-                                env_steps=runner.env_steps + metrics["env_steps"])
+        runner = runner.replace(
+            params=params,
+            opt_state=opt_state,
+            key=key,
+            update=runner.update + 1,
+            env_steps=runner.env_steps + metrics["env_steps"],
+        )
         return runner, metrics
 
     @jax.jit
@@ -458,8 +521,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
         agent output, action)."""
         k_act, k_interval = jax.random.split(key)
         obs = observe(params, state.obs, jax.vmap(eval_env.view))
-        out, action = act(params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"])
-        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(state, action, interval(state, action, k_interval))
+        out, action = act(
+            params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"]
+        )
+        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(
+            state, action, interval(state, action, k_interval)
+        )
         return state, out, action
 
     @jax.jit
@@ -476,13 +543,23 @@ def make_train(cfg: TrainConfig) -> Trainer:
             k_step, key = jax.random.split(c.key)
             state, out, _ = eval_step(params, c.state, c.carry, c.reset, k_step)
             return EvalCarry(
-                state=state, carry=out.carry, reset=jnp.zeros(n, bool), episode_return=c.episode_return + c.alive * state.reward,
-                alive=c.alive * (1.0 - state.done), decisions=c.decisions + 1, key=key,
+                state=state,
+                carry=out.carry,
+                reset=jnp.zeros(n, bool),
+                episode_return=c.episode_return + c.alive * state.reward,
+                alive=c.alive * (1.0 - state.done),
+                decisions=c.decisions + 1,
+                key=key,
             )
 
         init = EvalCarry(
-            state=jax.vmap(eval_env.reset)(jax.random.split(k_reset, n)), carry=model.initial_carry(n), reset=jnp.ones(n, bool),
-            episode_return=jnp.zeros(n), alive=jnp.ones(n), decisions=jnp.int32(0), key=k_run,
+            state=jax.vmap(eval_env.reset)(jax.random.split(k_reset, n)),
+            carry=model.initial_carry(n),
+            reset=jnp.ones(n, bool),
+            episode_return=jnp.zeros(n),
+            alive=jnp.ones(n),
+            decisions=jnp.int32(0),
+            key=k_run,
         )
         return jax.lax.while_loop(running, body, init).episode_return
 
@@ -491,8 +568,17 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return body_loss(body, heads, decision_sequences(traj), params.get(obs_norm.TARGETS))[1]["projection_loss"]
 
     return Trainer(
-        config=cfg, model=model, env=env, eval_env=eval_env, max_decisions=max_decisions, init=jax.jit(init), rollout=rollout,
-        train_chunk=train_chunk, eval_step=eval_step, projection_loss=projection_loss, evaluate=evaluate,
+        config=cfg,
+        model=model,
+        env=env,
+        eval_env=eval_env,
+        max_decisions=max_decisions,
+        init=jax.jit(init),
+        rollout=rollout,
+        train_chunk=train_chunk,
+        eval_step=eval_step,
+        projection_loss=projection_loss,
+        evaluate=evaluate,
     )
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from ceril_jax.sim.base import OBS_KINDS, PhysicsState, SubsteppedEnv
 from ceril_jax.sim import gym_bridge
+from ceril_jax.sim.base import OBS_KINDS, PhysicsState, SubsteppedEnv
 from ceril_jax.sim.cartpole import CartPole, CartPoleParams
 from ceril_jax.sim.gym_bridge import GymBridge
 from ceril_jax.sim.mountaincar import MountainCar, MountainCarParams
@@ -54,7 +54,9 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
         res = out["resolution"]
         res = (res, res) if isinstance(res, int) and not isinstance(res, bool) else tuple(res)
         if len(res) != 2:
-            raise ValueError(f"resolution={options['resolution']!r} is invalid: allowed values are an int or (height, width) of ints >= 1")
+            raise ValueError(
+                f"resolution={options['resolution']!r} is invalid: allowed values are an int or (height, width) of ints >= 1"
+            )
         out["resolution"] = tuple(_check_int("resolution", r, 1) for r in res)
     if "obs" in out and out["obs"] not in OBS_KINDS:
         raise ValueError(f"obs={out['obs']!r} is invalid: allowed values are {list(OBS_KINDS)}")
@@ -71,7 +73,9 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
         out["crop"] = crop
     if bridged:
         if not isinstance(out.get("gym_kwargs", {}) or {}, dict):
-            raise ValueError(f"gym_kwargs={out['gym_kwargs']!r} is invalid: allowed values are a dict of gymnasium.make options")
+            raise ValueError(
+                f"gym_kwargs={out['gym_kwargs']!r} is invalid: allowed values are a dict of gymnasium.make options"
+            )
         out["physics_index"] = tuple(out.get("physics_index", ()) or ())
         gym_bridge.probe(name, out.get("gym_kwargs"), out["physics_index"])  # the id exists and renders rgb_array
         return out
@@ -94,6 +98,16 @@ def make(name: str, **options) -> SubsteppedEnv | GymBridge:
 
 
 __all__ = [
-    "make", "REGISTRY", "GymBridge", "is_bridged", "SubsteppedEnv", "PhysicsState",
-    "CartPole", "CartPoleParams", "Pendulum", "PendulumParams", "MountainCar", "MountainCarParams",
+    "make",
+    "REGISTRY",
+    "GymBridge",
+    "is_bridged",
+    "SubsteppedEnv",
+    "PhysicsState",
+    "CartPole",
+    "CartPoleParams",
+    "Pendulum",
+    "PendulumParams",
+    "MountainCar",
+    "MountainCarParams",
 ]

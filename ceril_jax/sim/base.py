@@ -109,9 +109,7 @@ class SubsteppedEnv(Env, abc.ABC):
         sx, sy, px = self._grid
         white = np.broadcast_to(R.colour(R.WHITE, vp), (vp.height, vp.width, vp.channels))
         background = R.Overlay.build(vp, self.background_layers(sx, sy, px)).apply(white)
-        return np.asarray(background, np.float32), R.Overlay.build(
-            vp, self.foreground_layers(sx, sy, px)
-        )
+        return np.asarray(background, np.float32), R.Overlay.build(vp, self.foreground_layers(sx, sy, px))
 
     def render(self, q: jax.Array, params=None) -> jax.Array:
         """One frame of internal state q: [H, W] grey (or [H, W, 3] RGB) in [0, 1]."""
@@ -225,7 +223,9 @@ class SubsteppedEnv(Env, abc.ABC):
 
     def _info(self, ps: PhysicsState, qs, rewards, valid, counts, truncated) -> dict:
         frame_physics = jax.vmap(self.physics_vector)(qs)
-        return step_info(ps, truncated, self.physics_vector(ps.q), counts, valid, rewards, frame_physics, self.substep_dt)
+        return step_info(
+            ps, truncated, self.physics_vector(ps.q), counts, valid, rewards, frame_physics, self.substep_dt
+        )
 
 
 def step_info(ps, truncated, physics, counts, valid, rewards, frame_physics, substep_dt: float) -> dict:

@@ -77,8 +77,13 @@ class CartPole(SubsteppedEnv):
         # The pole spans [-w/2, len - w/2] along its axis from the axle, turned by -theta.
         along = (pole_len - self.POLE_W) / 2.0
         pole = R.sdf_box(
-            sx, sy, cart_x + jnp.sin(theta) * along, axle_y + jnp.cos(theta) * along,
-            self.POLE_W / 2, pole_len / 2, -theta,
+            sx,
+            sy,
+            cart_x + jnp.sin(theta) * along,
+            axle_y + jnp.cos(theta) * along,
+            self.POLE_W / 2,
+            pole_len / 2,
+            -theta,
         )
         cart = R.sdf_box(sx, sy, cart_x, self.CART_Y, self.CART_W / 2, self.CART_H / 2)
         axle = R.sdf_circle(sx, sy, cart_x, axle_y, float(int(self.POLE_W / 2)))

@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import functools
 
-import numpy as np
-
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 
@@ -74,7 +73,7 @@ def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
         return PRESETS[name]
     if not name.startswith(PREFIX) or len(name) == len(PREFIX):
         raise ValueError(f"unknown env name {name!r}: allowed values are 'gym:<gymnasium id>' or {sorted(PRESETS)}")
-    return name[len(PREFIX):], {}, (64, 64)
+    return name[len(PREFIX) :], {}, (64, 64)
 
 
 def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> dict:
@@ -90,7 +89,7 @@ def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, .
     return _probe(name, items, index)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
     env_id, kwargs, resolution = resolve(name)
     kwargs = {**kwargs, **dict(gym_items)}
@@ -102,7 +101,9 @@ def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
         raise ValueError(f"env={name!r}: bad gymnasium option for {env_id!r}: {e}") from None
     try:
         if "rgb_array" not in env.metadata.get("render_modes", []):
-            raise ValueError(f"env={name!r}: {env_id!r} has no 'rgb_array' render mode (render modes: {env.metadata.get('render_modes', [])})")
+            raise ValueError(
+                f"env={name!r}: {env_id!r} has no 'rgb_array' render mode (render modes: {env.metadata.get('render_modes', [])})"
+            )
         space = env.action_space
         if not isinstance(space, (gym.spaces.Discrete, gym.spaces.Box)):
             raise ValueError(f"env={name!r}: action space {space} is not supported (Discrete or Box)")
@@ -111,17 +112,26 @@ def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
         physics = _physics(env)
         index = tuple(int(i) for i in physics_index)
         if any(not 0 <= i < physics.shape[0] for i in index):
-            raise ValueError(f"physics_index={physics_index!r} is invalid for env={name!r}: allowed values are indices in [0, {physics.shape[0]})")
+            raise ValueError(
+                f"physics_index={physics_index!r} is invalid for env={name!r}: allowed values are indices in [0, {physics.shape[0]})"
+            )
         fps = env.metadata.get("render_fps") or 50
         spec = env.spec
         return dict(
-            env_id=env_id, kwargs=kwargs, default_resolution=resolution, screen=frame.shape[:2],
-            state_size=len(index) or int(physics.shape[0]), physics_index=index, discrete=isinstance(space, gym.spaces.Discrete),
+            env_id=env_id,
+            kwargs=kwargs,
+            default_resolution=resolution,
+            screen=frame.shape[:2],
+            state_size=len(index) or int(physics.shape[0]),
+            physics_index=index,
+            discrete=isinstance(space, gym.spaces.Discrete),
             num_actions=int(space.n) if isinstance(space, gym.spaces.Discrete) else 0,
             action_shape=() if isinstance(space, gym.spaces.Discrete) else tuple(space.shape),
             action_low=None if isinstance(space, gym.spaces.Discrete) else np.asarray(space.low, np.float32),
             action_high=None if isinstance(space, gym.spaces.Discrete) else np.asarray(space.high, np.float32),
-            max_episode_steps=(spec.max_episode_steps if spec is not None else None) or kwargs.get("max_num_frames_per_episode") or 108_000,
+            max_episode_steps=(spec.max_episode_steps if spec is not None else None)
+            or kwargs.get("max_num_frames_per_episode")
+            or 108_000,
             frame_dt=1.0 / float(fps),
         )
     finally:
@@ -187,7 +197,9 @@ class HostVector:
         batched = counts.ndim == 1
         actions, counts = (actions, counts) if batched else (actions[None], counts[None])
         if len(counts) != len(self.envs):
-            raise RuntimeError(f"env={self.name!r}: step with a batch of {len(counts)} envs after a reset of {len(self.envs)}")
+            raise RuntimeError(
+                f"env={self.name!r}: step with a batch of {len(counts)} envs after a reset of {len(self.envs)}"
+            )
         if np.any(tokens != self.calls):
             raise RuntimeError(
                 f"env={self.name!r}: a state from host call {int(np.min(tokens))} was stepped after call {self.calls}: "
@@ -388,26 +400,47 @@ class GymBridge(Env):
         frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
         ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token)
         info = self._info(
-            ps, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), jnp.bool_(False),
-            jnp.broadcast_to(physics, (n,) + physics.shape), physics, rgb, physics,
+            ps,
+            jnp.zeros(n),
+            jnp.ones(n, bool),
+            jnp.zeros(n, jnp.int32),
+            jnp.bool_(False),
+            jnp.broadcast_to(physics, (n,) + physics.shape),
+            physics,
+            rgb,
+            physics,
         )
-        return State(pipeline_state=ps, obs=self._observe(frames, physics), reward=jnp.float32(0.0), done=jnp.float32(0.0), metrics={}, info=info)
+        return State(
+            pipeline_state=ps,
+            obs=self._observe(frames, physics),
+            reward=jnp.float32(0.0),
+            done=jnp.float32(0.0),
+            metrics={},
+            info=info,
+        )
 
     def step(self, state: State, action: jax.Array, params=None, num_substeps=None) -> State:
         n = self.substeps
         counts = jnp.asarray(n if num_substeps is None else num_substeps, jnp.int32)
         action = jnp.asarray(action, jnp.int32 if self.discrete else jnp.float32)
         if not self.discrete:
-            action = jnp.clip(action.reshape(self.info["action_shape"]), self.info["action_low"], self.info["action_high"])
+            action = jnp.clip(
+                action.reshape(self.info["action_shape"]), self.info["action_low"], self.info["action_high"]
+            )
         result = self._host_step(action, counts, state.pipeline_state.token)
         rgb, rewards, valid, clock, terminated, truncated, physics, next_rgb, next_physics, token = result
-        ps = HostState(substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated, token=token)
+        ps = HostState(
+            substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated, token=token
+        )
         return state.replace(
             pipeline_state=ps,
             obs=self._observe(rgb, physics[-1]),
             reward=jnp.sum(rewards),
             done=(terminated | truncated).astype(jnp.float32),
-            info={**state.info, **self._info(ps, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics)},
+            info={
+                **state.info,
+                **self._info(ps, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics),
+            },
         )
 
     def _observe(self, rgb, physics):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -17,7 +16,7 @@ class PendulumParams:
     max_torque: float = 2.0
     g: float = 10.0
     m: float = 1.0
-    l: float = 1.0
+    l: float = 1.0  # noqa: E741 (gymnasium's name for the length)
 
 
 def angle_normalize(x):

@@ -10,8 +10,8 @@ the shape parameters (the gradient lives on the edges). Layers are composited wi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -143,7 +143,7 @@ class Overlay:
     premultiplied: np.ndarray  # [H, W, C]
 
     @staticmethod
-    def build(viewport: Viewport, layers) -> "Overlay":
+    def build(viewport: Viewport, layers) -> Overlay:
         c = viewport.channels
         alpha = jnp.zeros((viewport.height, viewport.width, 1), jnp.float32)
         pre = jnp.zeros((viewport.height, viewport.width, c), jnp.float32)
