@@ -180,7 +180,13 @@ def markdown(rows: list[dict]) -> str:
     ]
     for r in rows:
         final = "not run" if r["final_mean"] is None else f"{f(r['final_mean'])} +- {f(r['final_std'])}"
-        seeds = f" ({r['seeds']} of {r['of']} seeds)" if r["seeds"] != r["of"] or r["seeds"] else ""
+        seeds = (
+            ""
+            if not r["seeds"]
+            else f" ({r['seeds']} seeds)"
+            if r["seeds"] == r["of"]
+            else f" ({r['seeds']} of {r['of']} seeds)"
+        )
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         lines.append(
             f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {format_steps(r['env_steps']) if r['env_steps'] else '-'} "

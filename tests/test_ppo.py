@@ -258,9 +258,17 @@ def test_heads_train_on_the_cached_projection(stack):
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(heads_before), jax.tree.leaves(heads_after)))
 
 
+def numpy_stats(stream, prior=1e-4):
+    """Mean and variance of a stream [n, D] with a prior sample (mean 0, variance 1) of weight `prior`."""
+    mean = stream.sum(0) / (len(stream) + prior)
+    var = (prior * (1.0 + mean**2) + ((stream - mean) ** 2).sum(0)) / (len(stream) + prior)
+    return mean, var
+
+
 def test_running_stats_match_numpy_over_the_stream():
-    """Batches merged one by one give NumPy's mean and variance of the whole stream (the
-    prior's pseudo-count of 1e-4 aside), and normalising uses them with SB3's clip."""
+    """Batches merged one by one give NumPy's mean and variance of the whole stream with
+    the prior (mean 0, variance 1) weighted as 1e-4 of a sample, and normalising uses
+    them with SB3's clip."""
     from ceril_jax.ppo import normalize as N
 
     rng = np.random.default_rng(0)
@@ -268,12 +276,13 @@ def test_running_stats_match_numpy_over_the_stream():
     stats = N.init_stats(2)
     for b in batches:
         stats = N.update_stats(stats, jnp.asarray(b, jnp.float32))
-    stream = np.concatenate(batches)
-    np.testing.assert_allclose(stats["mean"], stream.mean(0), rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(stats["var"], stream.var(0), rtol=1e-3)
-    np.testing.assert_allclose(float(stats["count"]), len(stream) + 1e-4, rtol=1e-6)
+    stream, prior = np.concatenate(batches), 1e-4
+    mean, var = numpy_stats(stream)
+    np.testing.assert_allclose(stats["mean"], mean, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(stats["var"], var, rtol=1e-4)
+    np.testing.assert_allclose(float(stats["count"]), len(stream) + prior, rtol=1e-6)
     x = np.array([[3.0, 1.0]], np.float32)  # the second component 100 std away: clipped at 10
-    expected = np.clip((x - stream.mean(0)) / np.sqrt(stream.var(0) + 1e-8), -10, 10)
+    expected = np.clip((x - mean) / np.sqrt(var + 1e-8), -10, 10)
     np.testing.assert_allclose(N.normalize(stats, jnp.asarray(x)), expected, rtol=1e-3)
 
 
@@ -283,14 +292,15 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     normalised by the saved statistics, unchanged."""
     from ceril_jax.ppo.trainer import make_train
 
-    trainer = make_train(tiny(model="state", **{"ppo.normalize_obs": True, "ppo.num_steps": 30}))
+    trainer = make_train(tiny(model="state", **{"ppo.normalize_obs": True, "ppo.num_steps": 32}))
     runner = trainer.init(jax.random.PRNGKey(0))
     after, traj = jax.jit(trainer.rollout)(runner)
     stats = jax.tree.map(np.asarray, after.params["obs_stats"])
-    mu = np.asarray(traj.physics).reshape(-1, 4)  # the rollout's raw observations, 30 x 4 of them
-    np.testing.assert_allclose(float(stats["count"]), 120 + 1e-4, rtol=1e-6)
-    np.testing.assert_allclose(stats["mean"], mu.mean(0), atol=1e-5)
-    np.testing.assert_allclose(stats["var"], mu.var(0), rtol=1e-3)
+    mu = np.asarray(traj.physics).reshape(-1, 4)  # the rollout's raw observations, 32 x 4 of them
+    np.testing.assert_allclose(float(stats["count"]), 128 + 1e-4, rtol=1e-6)
+    mean, var = numpy_stats(mu)
+    np.testing.assert_allclose(stats["mean"], mean, atol=1e-6)
+    np.testing.assert_allclose(stats["var"], var, rtol=1e-4)
     assert np.abs(np.asarray(traj.obs)[-1] - np.asarray(traj.physics)[-1]).max() > 0.1  # stored normalised
     n = 8
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
@@ -333,12 +343,12 @@ def test_projection_targets_in_units_of_their_running_statistics():
     own targets); without it, with mu in plain units."""
     from ceril_jax.ppo.trainer import make_train
 
-    overrides = {"model": "ceril", "ppo.proj_normalize": False, "ppo.num_steps": 30}
+    overrides = {"model": "ceril", "ppo.proj_normalize": False, "ppo.num_steps": 32}
     trainer = make_train(tiny(**overrides, **{"ppo.normalize_targets": True}))
     after, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
     stats = jax.tree.map(np.asarray, after.params["target_stats"])
     mu = np.asarray(traj.physics).reshape(-1, 4)
-    np.testing.assert_allclose(stats["mean"], mu.mean(0), atol=1e-5)
+    np.testing.assert_allclose(stats["mean"], numpy_stats(mu)[0], atol=1e-6)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
     out = trainer.model.module.apply(
         {"params": after.params["params"]},

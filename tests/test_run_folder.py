@@ -16,6 +16,8 @@ from ceril_jax import run_folder
 from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
+pytestmark = pytest.mark.slow  # every test here trains through the CLI
+
 # A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
 TINY = [
     "env=cartpole",

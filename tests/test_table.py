@@ -50,9 +50,10 @@ def test_format_steps():
     ]
 
 
+@pytest.mark.slow
 def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
-    args = ["envs=cartpole", "models=state", "seeds=0,1", "budget=0.004", f"out={tmp_path}"]  # 2,880 env steps a run
-    assert table.main(args) == 0
+    grid = ["envs=cartpole", "seeds=0,1", "budget=0.004", f"out={tmp_path}"]  # 2,880 env steps a run
+    assert table.main(grid + ["models=state"]) == 0
     printed = capsys.readouterr().out
     assert printed.count(": new: python -m ceril_jax.train") == 2
     for seed in (0, 1):
@@ -71,11 +72,15 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     config = tmp_path / "runs/cartpole/state/seed1/config.yaml"
     config.write_text(config.read_text().replace("gae_lambda: 0.95", "gae_lambda: 0.5"))
     before = config.read_text()
-    assert table.main(args) == 0
+    assert table.main(grid + ["models=state"]) == 0
     printed = capsys.readouterr().out
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
     assert "(1 of 2 seeds)" in (tmp_path / "table.md").read_text()
+    # train=false: the table only; naturecnn has no run and trains none.
+    assert table.main(grid + ["models=state,naturecnn", "train=false"]) == 0
+    assert "| cartpole | naturecnn | not run |" in (tmp_path / "table.md").read_text()
+    assert not (tmp_path / "runs" / "cartpole" / "naturecnn").exists()
 
 
 def test_table_names_a_bad_option(capsys, tmp_path):

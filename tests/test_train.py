@@ -14,6 +14,8 @@ import pytest
 from ceril_jax import config as C
 from ceril_jax.train import main
 
+pytestmark = pytest.mark.slow  # every test here trains through the CLI
+
 TINY = [
     "env=cartpole",
     "sim.height=36",
