@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ceril_jax import config as C
+from ceril_jax import plots
 
 # The paper's Table 1 (best average reward), per env and model.
 PAPER_TABLE = {
@@ -33,8 +34,6 @@ PAPER_TABLE = {
     "pong": {"naturecnn": 17.9, "naturecnn_e": 15.04, "snn": -17.2, "ceril": 1.0},
     "mountaincar": {"naturecnn": -200.0, "naturecnn_e": -200.0, "snn": -200.0, "ceril": -97.6},
 }
-# Solved thresholds (gymnasium's reward_threshold; MountainCar-v0: -110).
-SOLVED = {"cartpole": 475.0, "mountaincar": -110.0}
 LABELS = {
     "ceril": "CERiL (EDeNN, events)",
     "naturecnn": "NatureCNN (RGB)",
@@ -164,14 +163,6 @@ def collect(cells: list[Cell]) -> list[dict]:
     return rows
 
 
-def format_steps(x: float, _pos=None) -> str:
-    """Env steps as a person reads them: 0, 500, 200k, 1.2M."""
-    for scale, suffix in ((1e6, "M"), (1e3, "k")):
-        if abs(x) >= scale:
-            return f"{x / scale:.1f}".rstrip("0").rstrip(".") + suffix
-    return f"{x:.0f}"
-
-
 def markdown(rows: list[dict]) -> str:
     f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"
     lines = [
@@ -189,7 +180,7 @@ def markdown(rows: list[dict]) -> str:
         )
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         lines.append(
-            f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {format_steps(r['env_steps']) if r['env_steps'] else '-'} "
+            f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {plots.format_steps(r['env_steps']) if r['env_steps'] else '-'} "
             f"| {wall} | {f(r['paper'])} |"
         )
     return "\n".join(lines) + "\n"
@@ -204,45 +195,23 @@ def csv_text(rows: list[dict]) -> str:
 
 
 def plot(env: str, cells: list[Cell], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
-
-    from ceril_jax.run_folder import atomic_write
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    for i, model in enumerate(dict.fromkeys(c.model for c in cells if c.env == env)):
-        colour = f"C{i}"
-        curves = []
+    """Evaluation return against env steps, a colour per model: the mean over its current
+    seeds with their min-max band, and the paper's value dashed."""
+    curves = []
+    for model in dict.fromkeys(c.model for c in cells if c.env == env):
+        runs = []
         for c in cells:
             if c.env == env and c.model == model and (c.folder / "evals.json").exists() and not differences(c):
                 evals = json.loads((c.folder / "evals.json").read_text())
-                curves.append((np.array([e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals])))
-        if curves:
-            n = min(len(x) for x, _ in curves)
-            x = np.mean([x[:n] for x, _ in curves], axis=0)
-            y = np.stack([y[:n] for _, y in curves])
-            ax.plot(x, y.mean(axis=0), color=colour, label=f"{LABELS[model]} ({len(curves)} seeds)")
-            ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=colour, alpha=0.15, linewidth=0)
-        paper = PAPER_TABLE.get(env, {}).get(model)
-        if paper is not None:
-            ax.axhline(paper, color=colour, linestyle="--", linewidth=1)
-    if env in SOLVED:
-        ax.axhline(SOLVED[env], color="black", linestyle=":", linewidth=1, label=f"solved ({SOLVED[env]:g})")
-    ax.plot([], [], color="grey", linestyle="--", linewidth=1, label="paper, Table 1 (best)")
-    ax.xaxis.set_major_formatter(FuncFormatter(format_steps))
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("evaluation return (mean over seeds; band: min-max)")
-    ax.set_title(env)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write(path, buf.getvalue())
+                runs.append((np.array([e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals])))
+        n = min((len(x) for x, _ in runs), default=0)
+        curves.append({
+            "x": np.mean([x[:n] for x, _ in runs], axis=0) if runs else None,
+            "y": np.stack([y[:n] for _, y in runs]) if runs else None,
+            "label": f"{LABELS[model]} ({len(runs)} seed{'' if len(runs) == 1 else 's'})",
+            "reference": PAPER_TABLE.get(env, {}).get(model),
+        })  # fmt: skip
+    plots.curves_figure(path, env, curves, env=env)
 
 
 def _parse(argv: list[str]) -> dict:

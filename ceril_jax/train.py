@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 from ceril_jax import config as C
+from ceril_jax import plots
 from ceril_jax.run_folder import (
     Checkpoints,
     DiskFullError,
@@ -68,30 +69,6 @@ def _csv_text(rows: list[dict]) -> str:
     for row in rows:
         writer.writerow({k: row[k] for k in METRIC_KEYS})
     return buf.getvalue()
-
-
-def plot_curve(evals: list[dict], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=120)
-    if evals:
-        x = [e["env_steps"] for e in evals]
-        m = np.array([e["mean_return"] for e in evals])
-        s = np.array([e["std_return"] for e in evals])
-        ax.plot(x, m, color="C0")
-        ax.fill_between(x, m - s, m + s, color="C0", alpha=0.2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("evaluation return")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write(path, buf.getvalue())
 
 
 # Options a resumed run may change: when it ends, how often it logs and evaluates. The
@@ -233,7 +210,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
                     ckpt.save(ckpt.best, int(runner.update), runner)
                 atomic_write(out / "evals.json", json.dumps(evals, indent=1))
-                plot_curve(evals, out / "curve.png", f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
+                plots.run_curve(evals, out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
             ckpt.save(ckpt.latest, int(runner.update), runner)
             saved = int(runner.update)
             recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk :] if r["episodes"] > 0]

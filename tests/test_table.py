@@ -5,7 +5,7 @@ import json
 import pytest
 
 from ceril_jax import config as C
-from ceril_jax import table
+from ceril_jax import plots, table
 
 # The CERiL authors' PPO settings (their stable-baselines3 configuration), written out:
 # n_envs, n_steps, lr, gamma, gae_lambda, n_epochs, clip, ent_coef, batch size.
@@ -40,7 +40,7 @@ def test_best_preset_differs_by_model_and_the_command_line_wins():
 
 
 def test_format_steps():
-    assert [table.format_steps(x) for x in (0, 500, 200_000, 1_200_000, 2_000_000, 41_500)] == [
+    assert [plots.format_steps(x) for x in (0, 500, 200_000, 1_200_000, 2_000_000, 41_500)] == [
         "0",
         "500",
         "200k",

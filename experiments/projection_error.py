@@ -1,6 +1,6 @@
 """Per-component projection error of a trained run's encoder on its own policy's rollouts.
 
-    python benchmarks/projection_error.py runs/NAME [--checkpoint best|latest] [--rollouts 3]
+    python experiments/projection_error.py runs/NAME [--checkpoint best|latest] [--rollouts 3]
 
 Restores the checkpoint, runs `--rollouts` training rollouts (num_envs x num_steps
 decisions each) with that policy, and compares the projection head's estimate with the

@@ -1,7 +1,7 @@
 """How accurate must an encoder be? PPO on CartPole's true state with Gaussian noise of
 a given size added to what the policy sees, in training and evaluation.
 
-    python benchmarks/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000] [key=value ...]
+    python experiments/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000] [key=value ...]
 
 `--scale` multiplies, per component (x, x_dot, theta, theta_dot), the mean absolute
 projection error a `model=ceril` run's encoder reached (`--error`, by default the
@@ -27,6 +27,12 @@ from ceril_jax import train
 from ceril_jax.ppo import trainer
 
 ENCODER_ERROR = "0.074,0.135,0.029,0.220"  # `proj_epochs=3` seed 0, best checkpoint
+# The PPO settings the study's figures in docs/RESULTS.md were measured with (overrides
+# given on the command line come after these).
+STUDY_PPO = [
+    "ppo.num_envs=64", "ppo.num_steps=32", "ppo.lr=1e-3", "ppo.gamma=0.98", "ppo.gae_lambda=0.8",
+    "ppo.epochs=4", "ppo.minibatch_size=512", "ppo.anneal_lr=false",
+]  # fmt: skip
 
 
 def noisy_view(std):
@@ -58,6 +64,7 @@ def main():
         argv = [
             "env=cartpole",
             "model=state",
+            *STUDY_PPO,
             f"seed={args.seed}",
             f"total_steps={args.steps}",
             f"out={out}/run",

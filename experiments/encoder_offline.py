@@ -1,7 +1,7 @@
 """The encoder's projection learning on its own, without RL: how fast and how far the
 per-component error falls for a given encoder / projection-loss setting.
 
-    python benchmarks/encoder_offline.py runs/NAME [--rollouts 10] [--steps 300] [--lr 1e-3] [key=value ...]
+    python experiments/encoder_offline.py runs/NAME [--rollouts 10] [--steps 300] [--lr 1e-3] [key=value ...]
 
 Collects `--rollouts` training rollouts with the policy of a run's `best` checkpoint
 (a fixed dataset), then trains a freshly initialised encoder and projection head of the
