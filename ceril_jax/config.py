@@ -205,9 +205,10 @@ BEST: dict[Any, dict[str, Any]] = {
             "minibatch_size": 256,
         }
     },
-    # The heads read the encoder's estimate of mu in units of mu's running statistics.
+    # The heads read the encoder's estimate of mu in units of mu's running statistics;
+    # both learning rates annealed to 0 (the policy at the end of the budget is the best).
     ("pendulum", "ceril"): {
-        "ppo": {"normalize_targets": True, "encoder_lr": 3e-3},
+        "ppo": {"normalize_targets": True, "encoder_lr": 3e-3, "anneal_lr": True},
         "model_cfg": {"head_input": "projection", "head_stack": 2},
     },
     # rl-baselines3-zoo's MountainCar-v0 PPO: observations normalised, lambda 0.98.

@@ -63,7 +63,7 @@ ppo:
   num_steps: 256
   lr: 0.001
   encoder_lr: 0.003
-  anneal_lr: false
+  anneal_lr: true
   gamma: 0.9
   gae_lambda: 0.95
   epochs: 10
