@@ -104,6 +104,7 @@ class PPOConfig:
     proj_normalize: bool = False  # projection L1 per component in units of its batch std
     normalize_obs: bool = False  # model=state: running mean / variance normalisation of mu (SB3's VecNormalize)
     normalize_targets: bool = False  # the projection head predicts mu normalised by its running mean / variance
+    normalize_reward: bool = False  # rewards divided by the running std of the discounted return (SB3's norm_reward)
     max_grad_norm: float = 0.5
     value_loss: str = "mse"  # "mse" or "l1" (paper eq. 6)
     normalize_advantages: bool = True

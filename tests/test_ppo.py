@@ -365,3 +365,29 @@ def test_projection_targets_in_units_of_their_running_statistics():
     plain = make_train(tiny(**overrides))
     plain_params = {"params": after.params["params"]}
     np.testing.assert_allclose(plain.projection_loss(plain_params, traj), np.abs(projection - mu).mean(), rtol=1e-5)
+
+
+def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
+    """ppo.normalize_reward (SB3's norm_reward): each decision's reward over the std of
+    the discounted returns seen so far (gamma^Delta per decision, reset where an episode
+    ended), from a NumPy loop over the same rollout without scaling (the rewards do not
+    change the actions)."""
+    from ceril_jax.ppo.trainer import make_train
+
+    overrides = {"model": "state", "ppo.num_steps": 32, "ppo.gamma": 0.9}
+    rollouts = []
+    for extra in ({}, {"ppo.normalize_reward": True}):
+        trainer = make_train(tiny(**overrides, **extra))
+        rollouts.append(jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))[1])
+    plain, scaled = rollouts
+    raw, delta, done = (np.asarray(x, np.float64) for x in (plain.reward, plain.delta, plain.done))
+    returns, seen, want = np.zeros(raw.shape[1]), [], np.zeros_like(raw)
+    for t in range(raw.shape[0]):
+        returns = returns * 0.9 ** delta[t] + raw[t]
+        seen.extend(returns)
+        mean, var = numpy_stats(np.array(seen)[:, None])
+        want[t] = np.clip(raw[t] / np.sqrt(var[0] + 1e-8), -10, 10)
+        returns = returns * (1 - done[t])
+    assert done.any() and np.abs(want - raw).max() > 0.1
+    np.testing.assert_allclose(scaled.reward, want, rtol=1e-4)
+    np.testing.assert_array_equal(scaled.action, plain.action)

@@ -5,8 +5,9 @@ statistics start at mean 0, variance 1 and a pseudo-count of 1e-4, take every ba
 observations the rollout sees (Chan et al.'s parallel update), and normalise as
 `clip((x - mean) / sqrt(var + 1e-8), -10, 10)`. Evaluation reads them unchanged.
 
-The statistics are flax variable collections (`variables["obs_stats"]` and
-`variables["target_stats"]`, dicts of arrays, as `batch_stats` is), so they travel with the parameters into checkpoints,
+The statistics are flax variable collections (`variables["obs_stats"]`,
+`variables["target_stats"]`, `variables["return_stats"]`: dicts of arrays, as
+`batch_stats` is), so they travel with the parameters into checkpoints,
 evaluation and `ceril_jax.evaluate`.
 """
 
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 
 COLLECTION = "obs_stats"  # the model's input (model=state: mu)
 TARGETS = "target_stats"  # the projection head's targets (mu): the head predicts mu in these units
+RETURNS = "return_stats"  # the discounted return, whose std scales the rewards (ppo.normalize_reward)
 EPSILON = 1e-8
 CLIP = 10.0
 
@@ -39,3 +41,8 @@ def update_stats(stats: dict, batch: jax.Array) -> dict:
 
 def normalize(stats: dict, x: jax.Array) -> jax.Array:
     return jnp.clip((x - stats["mean"]) / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)
+
+
+def scale(stats: dict, x: jax.Array) -> jax.Array:
+    """`x` in units of the statistics' std, not centred (SB3's reward normalisation)."""
+    return jnp.clip(x / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)

@@ -75,6 +75,7 @@ class TrainEnv:
 class Stats:
     episode_return: jax.Array  # [E] running return of the current episode
     episode_length: jax.Array  # [E] env steps
+    discounted_return: jax.Array  # [E] discounted return so far (ppo.normalize_reward's statistic)
 
 
 @struct.dataclass
@@ -210,6 +211,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
             params = {**params, obs_norm.COLLECTION: obs_norm.init_stats(env.base.state_size)}
         if p.normalize_targets:
             params = {**params, obs_norm.TARGETS: obs_norm.init_stats(env.base.state_size)}
+        if p.normalize_reward:
+            params = {**params, obs_norm.RETURNS: obs_norm.init_stats(1)}
         heads, body = split_params(params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
@@ -218,7 +221,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             env_state=env_state,
             carry=model.initial_carry(E),
             reset=jnp.ones(E, bool),
-            stats=Stats(jnp.zeros(E), jnp.zeros(E)),
+            stats=Stats(jnp.zeros(E), jnp.zeros(E), jnp.zeros(E)),
             key=key,
             update=jnp.int32(0),
             env_steps=jnp.float32(0),
@@ -285,6 +288,13 @@ def make_train(cfg: TrainConfig) -> Trainer:
             lambda: jnp.zeros(E),
         )
         ep_return = runner.stats.episode_return + after.reward
+        discounted = runner.stats.discounted_return * p.gamma**delta + reward
+        if p.normalize_reward:
+            # SB3's VecNormalize reward scaling: divided by the running std of the
+            # discounted return (continuous time: gamma^Delta per decision), not centred.
+            returns_stats = obs_norm.update_stats(params[obs_norm.RETURNS], discounted[:, None])
+            params = {**params, obs_norm.RETURNS: returns_stats}
+            reward = obs_norm.scale(returns_stats, reward)
         ep_length = runner.stats.episode_length + delta
         transition = Transition(
             obs=obs,
@@ -306,7 +316,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             head_input=out.head_input,
             dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
         )
-        stats = Stats(ep_return * (1 - done), ep_length * (1 - done))
+        stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
         runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
         return runner, transition
 
