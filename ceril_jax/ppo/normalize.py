@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-COLLECTION = "obs_stats"  # the model's input (model=state: mu)
+OBSERVATIONS = "obs_stats"  # the model's input (model=state: mu)
 TARGETS = "target_stats"  # the projection head's targets (mu): the head predicts mu in these units
 RETURNS = "return_stats"  # the discounted return, whose std scales the rewards (ppo.normalize_reward)
 EPSILON = 1e-8

@@ -18,7 +18,7 @@ from flax import struct
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
-from ceril_jax.ppo import normalize as obs_norm
+from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.gae import continuous_gae, interval_reward
 
 
@@ -208,11 +208,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
         k_params, k_env, key = jax.random.split(key, 3)
         params = model.init(k_params, 1)
         if p.normalize_obs:
-            params = {**params, obs_norm.COLLECTION: obs_norm.init_stats(env.base.state_size)}
+            params = {**params, running.OBSERVATIONS: running.init_stats(env.base.state_size)}
         if p.normalize_targets:
-            params = {**params, obs_norm.TARGETS: obs_norm.init_stats(env.base.state_size)}
+            params = {**params, running.TARGETS: running.init_stats(env.base.state_size)}
         if p.normalize_reward:
-            params = {**params, obs_norm.RETURNS: obs_norm.init_stats(1)}
+            params = {**params, running.RETURNS: running.init_stats(1)}
         heads, body = split_params(params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
@@ -248,7 +248,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         """The model's input for a batch of env observations, normalised by the running
         statistics where the variables hold them."""
         obs = view(obs)
-        return obs_norm.normalize(params[obs_norm.COLLECTION], obs) if obs_norm.COLLECTION in params else obs
+        return running.normalize(params[running.OBSERVATIONS], obs) if running.OBSERVATIONS in params else obs
 
     def act(params, obs, carry, reset, key, greedy=False, valid=None):
         out = agent.apply(params, obs, carry, reset, valid)
@@ -262,12 +262,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
         if p.normalize_obs:  # the statistics take each batch before normalising it (as VecNormalize)
             params = {
                 **params,
-                obs_norm.COLLECTION: obs_norm.update_stats(params[obs_norm.COLLECTION], vview(state.obs)),
+                running.OBSERVATIONS: running.update_stats(params[running.OBSERVATIONS], vview(state.obs)),
             }
         if p.normalize_targets:
             params = {
                 **params,
-                obs_norm.TARGETS: obs_norm.update_stats(params[obs_norm.TARGETS], state.info["physics"]),
+                running.TARGETS: running.update_stats(params[running.TARGETS], state.info["physics"]),
             }
         obs, valid = observe(params, state.obs), state.info["frame_valid"]
         out, action = act(params, obs, runner.carry, runner.reset, k_act, valid=valid)
@@ -292,9 +292,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
         if p.normalize_reward:
             # SB3's VecNormalize reward scaling: divided by the running std of the
             # discounted return (continuous time: gamma^Delta per decision), not centred.
-            returns_stats = obs_norm.update_stats(params[obs_norm.RETURNS], discounted[:, None])
-            params = {**params, obs_norm.RETURNS: returns_stats}
-            reward = obs_norm.scale(returns_stats, reward)
+            returns_stats = running.update_stats(params[running.RETURNS], discounted[:, None])
+            params = {**params, running.RETURNS: returns_stats}
+            reward = running.scale(returns_stats, reward)
         ep_length = runner.stats.episode_length + delta
         transition = Transition(
             obs=obs,
@@ -341,7 +341,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         # in units of its spread in the minibatch, so that a small-range component
         # (CartPole's angle, +-0.21 rad) weighs as much as a large one.
         if target_stats is not None:
-            physics = obs_norm.normalize(target_stats, physics)
+            physics = running.normalize(target_stats, physics)
         err = jnp.abs(projection - physics)
         if p.proj_normalize:
             spread = jnp.std(physics.reshape(-1, physics.shape[-1]), axis=0)
@@ -441,7 +441,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         key, k_heads, k_body = jax.random.split(runner.key, 3)
         heads, body = split_params(runner.params)
         heads_state, body_state = runner.opt_state
-        target_stats = runner.params.get(obs_norm.TARGETS)
+        target_stats = runner.params.get(running.TARGETS)
         if p.anneal_lr:
             remaining = jnp.clip(1.0 - runner.env_steps / cfg.total_steps, 0.0, 1.0)
             heads_state, body_state = (
@@ -575,7 +575,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     def projection_loss(params, traj: Transition):
         heads, body = split_params(params)
-        return body_loss(body, heads, decision_sequences(traj), params.get(obs_norm.TARGETS))[1]["projection_loss"]
+        return body_loss(body, heads, decision_sequences(traj), params.get(running.TARGETS))[1]["projection_loss"]
 
     return Trainer(
         config=cfg,
