@@ -84,9 +84,13 @@ def test_without_out_runs_are_numbered(tmp_path, monkeypatch):
 def test_resume_applies_allowed_overrides_and_cleans_temporaries(finished_run, tmp_path, capsys):
     out = copy_of(finished_run, tmp_path)
     (out / "metrics.csv.tmp").write_text("half a file")
+    orbax_tmp = out / "checkpoints" / "99.orbax-checkpoint-tmp-1765000000000000"  # a save killed midway
+    orbax_tmp.mkdir()
+    (orbax_tmp / "_CHECKPOINT_METADATA").write_text("{")
     assert main([f"resume={out}", "total_steps=192", "eval_every=1"]) == 0
     err = capsys.readouterr().err
     assert "metrics.csv.tmp" in err and not list(out.glob("*.tmp"))
+    assert not orbax_tmp.exists() and 99 not in [int(p.name) for p in (out / "checkpoints").iterdir()]
     config = (out / "config.yaml").read_text()
     assert "total_steps: 192" in config and "eval_every: 1" in config
     updates = [int(float(row.split(",")[0])) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
