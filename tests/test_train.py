@@ -114,7 +114,8 @@ def _final_params(out: Path):
 
 
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
-    args = TINY + ["model=state", "total_steps=320", "eval_every=100"]
+    # With the observation statistics, which must resume with the parameters.
+    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_every=100"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     straight = tmp_path / "straight"
     subprocess.run(
@@ -140,6 +141,7 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     step_a, params_a = _final_params(straight)
     step_b, params_b = _final_params(killed)
     assert step_a == step_b >= 10
+    assert float(params_b["obs_stats"]["count"]) > 300  # one per env and decision, restored with the run
     import jax
 
     for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
