@@ -45,7 +45,9 @@ def curves_figure(path: Path, title: str, curves: list[dict], env: str | None = 
             low, high = curve["band"] if "band" in curve else (y.min(axis=0), y.max(axis=0))
             ax.fill_between(curve["x"], low, high, color=colour, alpha=0.15, linewidth=0)
         if curve.get("reference") is not None:
-            ax.axhline(curve["reference"], color=colour, linestyle="--", linewidth=1)
+            has_data = y is not None and y.size
+            label = None if has_data else f"{curve['label']}: the paper's value only"
+            ax.axhline(curve["reference"], color=colour, linestyle="--", linewidth=1, label=label)
             references = True
     if env in SOLVED:
         ax.axhline(SOLVED[env], color="black", linestyle=":", linewidth=1, label=f"solved ({SOLVED[env]:g})")

@@ -208,7 +208,7 @@ def plot(env: str, cells: list[Cell], path: Path) -> None:
         curves.append({
             "x": np.mean([x[:n] for x, _ in runs], axis=0) if runs else None,
             "y": np.stack([y[:n] for _, y in runs]) if runs else None,
-            "label": f"{LABELS[model]} ({len(runs)} seed{'' if len(runs) == 1 else 's'})",
+            "label": f"{LABELS[model]} ({len(runs)} seed{'' if len(runs) == 1 else 's'})" if runs else LABELS[model],
             "reference": PAPER_TABLE.get(env, {}).get(model),
         })  # fmt: skip
     plots.curves_figure(path, env, curves, env=env)
