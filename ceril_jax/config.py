@@ -2,8 +2,9 @@
 
 `python -m ceril_jax.train env=pendulum model=ceril ppo.lr=3e-4 events.threshold_pos=0.3`
 The preset of the env and model (`preset=best`, the best recipe measured, or
-`preset=paper`, the authors' PPO table) is applied first, then the command line. omegaconf checks keys and types; `validate` checks ranges,
-all before anything is compiled.
+`preset=paper`, the authors' PPO table) is applied first, then the command line.
+omegaconf checks keys and types; `validate` checks ranges, all before anything is
+compiled.
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ class SimConfig:
     height: int = 64
     width: int = 64
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
-    physics_index: tuple[
-        int, ...
-    ] = ()  # host-bridged envs: components of mu kept as the projection target (empty: all)
+    # host-bridged envs: components of mu kept as the projection target (empty: all)
+    physics_index: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -62,21 +62,17 @@ class ModelConfig:
     strides: tuple[int, ...] = (4, 2, 1)
     features: int = 128
     hidden: tuple[int, ...] = (64, 64)
-    decay_init: tuple[float, ...] = (
-        -1.0,
-        1.0,
-    )  # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
+    # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
+    decay_init: tuple[float, ...] = (-1.0, 1.0)
     padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
-    integrate: float = (
-        0.0  # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
-    )
+    # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
+    integrate: float = 0.0
     # ceril, naturecnn_e, snn: the first convolution gathers at most this many occupied
     # stride x stride blocks of each bin (events are sparse), dense when a batch holds more; 0: always dense
     sparse_blocks: int = 32
     detach_encoder: bool | None = None  # None: True for ceril, False for the baselines
-    head_input: str = (
-        "features"  # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
-    )
+    # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
+    head_input: str = "features"
     head_stack: int = 1  # with head_input=projection: the heads read the last this many decisions' projections
 
 
