@@ -82,12 +82,13 @@ def _saved_config(folder: Path) -> dict | None:
     return OmegaConf.to_container(OmegaConf.load(path)) if path.exists() else None
 
 
-def differences(cell: Cell) -> list[str]:
-    """Settings in which the run folder's config differs from the cell's preset."""
+def differences(cell: Cell, want: dict) -> list[str]:
+    """Settings in which the run folder's config differs from `want`, the cell's
+    resolved preset (`C.to_dict` of it)."""
     saved = _saved_config(cell.folder)
     if saved is None:
         return []
-    want, have = C.to_dict(C.parse(list(cell.argv))), C.to_dict(C.from_dict(saved))
+    have = C.to_dict(C.from_dict(saved))
 
     def flat(d, prefix=""):
         for k, v in d.items():
@@ -100,12 +101,13 @@ def differences(cell: Cell) -> list[str]:
     return sorted(k for k, v in flat(want) if have.get(k) != v)
 
 
-def status(cell: Cell) -> str:
-    """'done', 'stale', 'extend', 'resume' or 'new'."""
+def status(cell: Cell, stale: dict) -> str:
+    """'done', 'stale', 'extend', 'resume' or 'new' (`stale`: the cells whose folder holds
+    a run at other settings)."""
     saved = _saved_config(cell.folder)
     if saved is None:
         return "new"
-    if differences(cell):
+    if cell in stale:
         return "stale"
     summary = cell.folder / "eval.json"
     if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
@@ -132,8 +134,8 @@ def train(cell: Cell, state: str) -> int:
         ).returncode
 
 
-def collect(cells: list[Cell]) -> list[dict]:
-    """One row per (env, model): the finished seeds' results."""
+def collect(cells: list[Cell], stale: dict) -> list[dict]:
+    """One row per (env, model): the finished seeds' results at the current preset."""
     rows = []
     for env in dict.fromkeys(c.env for c in cells):
         for model in dict.fromkeys(c.model for c in cells if c.env == env):
@@ -142,7 +144,7 @@ def collect(cells: list[Cell]) -> list[dict]:
             for c in mine:
                 path = c.folder / "eval.json"
                 summary = json.loads(path.read_text()) if path.exists() else {}
-                if summary.get("status") == "finished" and not differences(c):
+                if summary.get("status") == "finished" and c not in stale:
                     results.append(summary)
             final = np.array([r["mean_return"] for r in results])
             best = np.array([r["best_mean_return"] for r in results])
@@ -194,14 +196,14 @@ def csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def plot(env: str, cells: list[Cell], path: Path) -> None:
+def plot(env: str, cells: list[Cell], stale: dict, path: Path) -> None:
     """Evaluation return against env steps, a colour per model: the mean over its current
     seeds with their min-max band, and the paper's value dashed."""
     curves = []
     for model in dict.fromkeys(c.model for c in cells if c.env == env):
         runs = []
         for c in cells:
-            if c.env == env and c.model == model and (c.folder / "evals.json").exists() and not differences(c):
+            if c.env == env and c.model == model and (c.folder / "evals.json").exists() and c not in stale:
                 evals = json.loads((c.folder / "evals.json").read_text())
                 runs.append((np.array([e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals])))
         n = min((len(x) for x, _ in runs), default=0)
@@ -246,17 +248,18 @@ def main(argv: list[str]) -> int:
     try:
         opts = _parse(argv)
         cells = grid(opts["envs"], opts["models"], opts["seeds"], opts["budget"], opts["out"])
-        for cell in cells:  # every preset resolves before anything runs
-            C.parse(list(cell.argv))
+        # Every preset resolves before anything runs; the folders are compared with it once.
+        wanted = {cell: C.to_dict(C.parse(list(cell.argv))) for cell in cells}
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    stale = {cell: keys for cell in cells if (keys := differences(cell, wanted[cell]))}
     failed = []
     for cell in cells:
-        state = status(cell)
+        state = status(cell, stale)
         if state == "stale":
             print(
-                f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(differences(cell))}); "
+                f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(stale[cell])}); "
                 "left as it is and out of the table: move it away to rerun it",
                 flush=True,
             )
@@ -266,11 +269,11 @@ def main(argv: list[str]) -> int:
 
     out = opts["out"]
     out.mkdir(parents=True, exist_ok=True)
-    rows = collect(cells)
+    rows = collect(cells, stale)
     atomic_write(out / "table.md", markdown(rows))
     atomic_write(out / "table.csv", csv_text(rows))
     for env in opts["envs"]:
-        plot(env, cells, out / f"{env.replace(':', '_')}.png")
+        plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
     print(markdown(rows))
     for cell in failed:
         print(f"[table] failed: {cell.folder} (log: {cell.folder.parent / f'seed{cell.seed}.log'})", file=sys.stderr)

@@ -1,7 +1,8 @@
 """EDeC (event decay convolution) layers and the EDeNN encoder.
 
 EDeC: a spatial convolution shared over time bins, then a first-order recurrence over the
-bins with one learned decay per output channel (REFERENCE.md, "EDeC layer"):
+bins with one learned decay per output channel (the CERiL paper, Walters & Hadfield, section
+"Continuous time feature encoding": K(x, y) alpha^(z - t)):
 
     y_0 = conv(x_0) + d * h_prev,   y_t = conv(x_t) + d * y_(t-1),   out_t = y_t + bias
 

@@ -1,7 +1,8 @@
 """Shared building blocks: a convolution written as patches + matmul, and initialisers.
 
 XLA's CPU backend runs gradients of `lax.conv` inside `lax.scan` / while loops 9-30x
-slower than outside one (measured here, see REFERENCE.md), and a PPO update is exactly
+slower than outside one (measured on the development machine: a 16-channel k8 s4 conv on
+5 x 256 frames of 32 x 64, 619 ms against 69 ms per gradient), and a PPO update is exactly
 such a loop. The same convolution as matmuls over strided views of the input has no such
 trap, matches `lax.conv` to float32 round-off, and its gradient is matmuls plus pads.
 All convolutions of the package go through `conv2d`.
