@@ -122,6 +122,10 @@ class TrainConfig:
     # rl-baselines3-zoo does for Atari, where a near-uniform policy's mode can be one
     # fixed action.
     eval_deterministic: bool = True
+    # At each evaluation, the first decisions of one evaluation episode are filmed and
+    # four of its frames logged to TensorBoard as an image (0: none; host-bridged envs
+    # are not filmed during training).
+    tb_video_decisions: int = 50
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
@@ -340,6 +344,7 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
     _check(cfg.eval_every >= 1, "eval_every", cfg.eval_every, ">= 1")
     _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
+    _check(cfg.tb_video_decisions >= 0, "tb_video_decisions", cfg.tb_video_decisions, ">= 0")
     s = cfg.sim
     _check(s.substeps >= 1, "sim.substeps", s.substeps, "integers >= 1")
     _check(s.height >= 8 and s.width >= 8, "sim.height/sim.width", (s.height, s.width), "integers >= 8")

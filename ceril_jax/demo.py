@@ -1,36 +1,77 @@
-"""Render a short random-action rollout of each env and save the frames as one PNG.
+"""The paper's step figure for every env: what one decision looks like to each model.
 
-python -m ceril_jax.demo [out=outputs/demo.png] [steps=6] [substeps=5] [resolution=64]
+    python -m ceril_jax.demo [out=outputs/demo.png] [decision=10] [accumulate=6] [seed=0] [scale=0]
+
+One row per env, at its preset's frame geometry, sub-steps and event thresholds, after
+`decision` random-action decisions: the RGB frame (what NatureCNN reads), the events of
+that one decision (what the EDeNN integrates, and NatureCNN-e's event frame), and the
+events of the last `accumulate` decisions together, where the motion shows. `scale=0`
+upscales every frame to 320 pixels on the short side.
 """
 
 from __future__ import annotations
 
-import os
 import sys
+from pathlib import Path
 
-import imageio.v3 as iio
 import jax
 import numpy as np
 from omegaconf import OmegaConf
 
-from ceril_jax import sim
+from ceril_jax import config as C
+from ceril_jax import events as ev
+from ceril_jax import sim, viz
+from ceril_jax.run_folder import atomic_write
 
-DEFAULTS = {"out": "outputs/demo.png", "steps": 6, "substeps": 5, "resolution": 64, "seed": 0}
+DEFAULTS = {"out": "outputs/demo.png", "decision": 10, "accumulate": 6, "seed": 0, "scale": 0}
 
 
-def rollout_frames(name: str, steps: int, substeps: int, resolution: int, seed: int) -> np.ndarray:
-    env = sim.make(name, substeps=substeps, resolution=resolution)
+def decisions(name: str, count: int, seed: int):
+    """`count` random-action decisions of env `name` at its preset: the RGB frames
+    [count, N, H, W, 3], the event volumes [count, N, H, W, 2] and the decision times."""
+    cfg = C.from_dict({**C.preset(name, "ceril"), "env": name})
+    options = dict(substeps=cfg.sim.substeps, resolution=(cfg.sim.height, cfg.sim.width), crop=cfg.sim.crop)
+    rgb_env = sim.make(name, rgb=True, **options)
+    thresholds = dict(threshold_pos=cfg.events.threshold_pos, threshold_neg=cfg.events.threshold_neg)
+    event_env = ev.wrap(sim.make(name, **options), ev.EventConfig(**thresholds))
 
     @jax.jit
     def run(key):
-        k0, k1 = jax.random.split(key)
-        if env.discrete:
-            actions = jax.random.randint(k1, (steps,), 0, env.num_actions)
+        k_reset, k_actions = jax.random.split(key)
+        if rgb_env.discrete:
+            actions = jax.random.randint(k_actions, (count,), 0, rgb_env.num_actions)
         else:
-            actions = jax.random.uniform(k1, (steps, 1), minval=-2.0, maxval=2.0)
-        return jax.lax.scan(lambda s, a: (env.step(s, a),) * 2, env.reset(k0), actions)[1].obs
+            actions = jax.random.uniform(k_actions, (count, 1), minval=-2.0, maxval=2.0)
 
-    return np.asarray(run(jax.random.PRNGKey(seed))).reshape(steps * substeps, resolution, resolution)
+        def body(states, a):
+            rgb, events = rgb_env.step(states[0], a), event_env.step(states[1], a)
+            return (rgb, events), (rgb.obs, events.obs, events.info["time"], events.done)
+
+        return jax.lax.scan(body, (rgb_env.reset(k_reset), event_env.reset(k_reset)), actions)[1]
+
+    return jax.device_get(run(jax.random.PRNGKey(seed)))
+
+
+def env_row(name: str, decision: int, accumulate: int, seed: int, scale: int) -> np.ndarray:
+    rgb, volumes, times, done = decisions(name, decision, seed)
+    last = int(np.argmax(done > 0)) if np.any(done > 0) else decision - 1  # the episode's last decision
+    first = max(0, last - accumulate + 1)
+    frame = rgb[last, -1]
+    scale = scale or viz.scale_for(frame.shape)
+    panels = [
+        viz.titled(viz.upscale(viz.frame_rgb(frame), scale), f"RGB frame, t = {float(times[last]):.2f} s"),
+        viz.titled(viz.outlined(viz.upscale(viz.events_rgb(volumes[last].sum(0)), scale)), "events of this decision"),
+        viz.titled(
+            viz.outlined(viz.upscale(viz.events_rgb(volumes[first : last + 1].sum((0, 1))), scale)),
+            f"events of the last {last - first + 1} decisions",
+        ),
+    ]
+    row = viz.hstack(panels)
+    n = volumes.shape[1]
+    header = viz.text_strip(
+        row.shape[1], [f"{name}: decision {last + 1} (random actions), {n} sub-steps a decision"], 18
+    )
+    return viz.vstack([header, row, viz.legend(row.shape[1])])
 
 
 def main(argv: list[str]) -> None:
@@ -38,14 +79,14 @@ def main(argv: list[str]) -> None:
     unknown = set(cfg) - set(DEFAULTS)
     if unknown:
         raise SystemExit(f"unknown key(s) {sorted(unknown)}: allowed keys are {sorted(DEFAULTS)}")
-    rows = [
-        np.concatenate(list(rollout_frames(n, cfg.steps, cfg.substeps, cfg.resolution, cfg.seed)), axis=1)
-        for n in sim.REGISTRY
-    ]
-    image = (np.concatenate(rows, axis=0) * 255).astype(np.uint8)
-    os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-    iio.imwrite(cfg.out, image)
-    print(f"wrote {cfg.out}: {', '.join(sim.REGISTRY)} x {cfg.steps * cfg.substeps} sub-step frames")
+    for key, low in (("decision", 1), ("accumulate", 1), ("scale", 0)):
+        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < low:
+            raise SystemExit(f"{key}={cfg[key]!r} is invalid: allowed values are integers >= {low}")
+    rows = [env_row(n, cfg.decision, cfg.accumulate, cfg.seed, cfg.scale) for n in sim.REGISTRY]
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out, viz.png_bytes(viz.vstack(rows, gap=3 * viz.GAP)))
+    print(f"wrote {out}: {', '.join(sim.REGISTRY)}, decision {cfg.decision}, {cfg.accumulate} decisions accumulated")
 
 
 if __name__ == "__main__":

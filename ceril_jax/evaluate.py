@@ -1,12 +1,18 @@
 """Evaluate a trained run and film one episode.
 
-    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123] [video_decisions=1000] [deterministic=true|false]
+    python -m ceril_jax.evaluate out=runs/NAME [checkpoint=best|latest] [episodes=20] [seed=123]
+                                 [deterministic=true|false] [video=true] [video_decisions=100]
+                                 [video_format=auto|gif|mp4] [scale=0] [fps=30]
 
 Reloads the run's config and checkpoint, runs the policy (greedy, or sampled with
 `deterministic=false`; default: the run's `eval_deterministic`) on `episodes` fresh envs
-(their own seeds), writes `evaluate.json` and `episode.gif`: per sub-step, the grey
-frame, the events (ON blue, OFF red) for event-based models, and the action stream as a
-bar underneath (its position shows the action; Pendulum: the torque).
+(their own seeds) and writes `evaluate.json`. With `video=true` it films the first
+`video_decisions` decisions of one episode, one video frame per simulated sub-step, to
+`episode.mp4` (with imageio-ffmpeg installed; `episode.gif` otherwise, or as
+`video_format` says): the frame and, for event models, its events (ON blue, OFF red),
+the simulated time, the action held, the decision ticks, and the projection head's
+estimate of mu beside the true mu. Frames are upscaled `scale` times (0: to 320 pixels
+on the short side), and `episode.png` holds four frames of it side by side.
 """
 
 from __future__ import annotations
@@ -16,14 +22,14 @@ import json
 import sys
 from pathlib import Path
 
-import imageio.v3 as iio
 import jax
 import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
 from ceril_jax import config as C
-from ceril_jax.events.show import event_image
+from ceril_jax import viz
+from ceril_jax.ppo import normalize as running
 from ceril_jax.run_folder import Checkpoints, RunFolderError, atomic_write
 
 DEFAULTS = {
@@ -33,7 +39,9 @@ DEFAULTS = {
     "seed": 123,
     "video": True,
     "fps": 30,
-    "video_decisions": 1000,
+    "video_decisions": 100,
+    "video_format": "auto",
+    "scale": 0,
     "deterministic": None,
 }
 
@@ -63,32 +71,51 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
     return trainer, runner
 
 
-def film_episode(trainer, params, key, max_decisions=None):
-    """One evaluation episode (its first `max_decisions` decisions at most), stepped as the
-    trainer's evaluation steps it: grey frames, event volumes and actions per decision."""
+def make_film(trainer, max_decisions=None):
+    """A jitted `film(params, key) -> dict` of one evaluation episode (its first
+    `max_decisions` decisions at most), stepped as the trainer's evaluation steps it. Per
+    decision k: `frames` [K, N, ...] and, for event models, `events` [K, N, H, W, 2] per
+    sub-step; `valid`, `frame_time` [K, N]; `action`, `done`; `physics` (mu when the
+    decision was taken) and `estimate` (the projection head's estimate of it, in mu's
+    units; dropped by `film_episode` for model=state, which reads mu itself)."""
     env = trainer.eval_env
     steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
 
-    @jax.jit
-    def run(key):
+    def film(params, key):
         k_reset, key = jax.random.split(key)
+        target_stats = params.get(running.TARGETS)
 
         def body(carry, k):
             state, enc, reset = carry
             nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
-            frames = jax.vmap(lambda s: _frames(env, s))(nxt)
-            return (nxt, out.carry, jnp.zeros(1, bool)), (
-                nxt.obs[0],
-                frames[0],
-                action[0],
-                nxt.info["frame_valid"][0],
-                nxt.done[0],
-            )
+            estimate = out.projection[0]
+            if target_stats is not None:
+                estimate = running.denormalize(target_stats, estimate)
+            frames = {
+                "frames": jax.vmap(lambda s: _frames(env, s))(nxt)[0],
+                "valid": nxt.info["frame_valid"][0],
+                "frame_time": nxt.info["frame_time"][0],
+                "action": action[0],
+                "done": nxt.done[0],
+                "physics": state.info["physics"][0],
+                "estimate": estimate,
+            }
+            if env.input in ("volume", "event_frame"):
+                frames["events"] = nxt.obs[0]
+            return (nxt, out.carry, jnp.zeros(1, bool)), frames
 
         init = (jax.vmap(env.reset)(k_reset[None]), trainer.model.initial_carry(1), jnp.ones(1, bool))
         return jax.lax.scan(body, init, jax.random.split(key, steps))[1]
 
-    return jax.device_get(run(key))
+    return jax.jit(film)
+
+
+def film_episode(trainer, params, key, max_decisions=None, film=None) -> dict:
+    """One evaluation episode as numpy arrays (see `make_film`; `film`: one made before)."""
+    out = jax.device_get((film or make_film(trainer, max_decisions))(params, key))
+    if trainer.eval_env.input == "state":
+        out.pop("estimate")
+    return out
 
 
 def _frames(env, state):
@@ -112,32 +139,19 @@ def _q_of(base, mu):
     return mu
 
 
-def make_video(trainer, film) -> np.ndarray:
-    obs, frames, actions, valid, done = film
-    end = int(np.argmax(done > 0)) + 1 if np.any(done > 0) else len(done)
+def video_frames(trainer, film: dict, scale=None, only=None):
+    """The episode video's frames, a generator (see `viz.episode_frames`)."""
     base = trainer.env.base
-    rows = []
-    for k in range(end):
-        for j in range(frames.shape[1]):
-            if not valid[k, j]:
-                continue
-            frame = np.clip(frames[k, j], 0, 1)
-            picture = (
-                (frame * 255).astype(np.uint8)
-                if frame.ndim == 3
-                else np.repeat((frame[..., None] * 255).astype(np.uint8), 3, axis=-1)
-            )
-            parts = [picture]
-            if trainer.env.input in ("volume", "event_frame"):
-                parts.append(event_image(obs[k, j]))
-            image = np.concatenate(parts, axis=1)
-            bar = np.full((6, image.shape[1], 3), 255, np.uint8)
-            a = np.asarray(actions[k]).reshape(-1)[0]
-            frac = (a / max(base.num_actions - 1, 1)) if base.discrete else (np.clip(a, -2, 2) + 2) / 4
-            x = int(frac * (image.shape[1] - 6))
-            bar[:, x : x + 6] = (20, 20, 20)
-            rows.append(np.concatenate([image, bar], axis=0))
-    return np.stack(rows)
+    limit = float(getattr(getattr(base, "params", None), "max_torque", 1.0))
+    actions = base.num_actions if base.discrete else 0
+    return viz.episode_frames(film, scale=scale, num_actions=actions, action_limit=limit, only=only)
+
+
+def still(trainer, film: dict, scale=None) -> np.ndarray:
+    """Four frames evenly spaced through a filmed episode, two by two (`episode.png`, and
+    TensorBoard's image of an evaluation)."""
+    frames = list(video_frames(trainer, film, scale, only=set(viz.spread(viz.film_length(film), 4))))
+    return viz.vstack([viz.hstack(frames[i : i + 2]) for i in range(0, len(frames), 2)])
 
 
 def main(argv: list[str]) -> int:
@@ -152,6 +166,23 @@ def main(argv: list[str]) -> int:
     if cfg_cli.deterministic not in (None, True, False):
         print("error: deterministic must be true or false", file=sys.stderr)
         return 2
+    if cfg_cli.video_format not in ("auto", "gif", "mp4"):
+        print(
+            f"error: video_format={cfg_cli.video_format!r} is invalid: allowed values are auto, gif, mp4",
+            file=sys.stderr,
+        )
+        return 2
+    if cfg_cli.video_format == "mp4" and not viz.has_ffmpeg():
+        print("error: video_format=mp4 needs imageio's ffmpeg plugin: pip install imageio-ffmpeg", file=sys.stderr)
+        return 2
+    for key in ("scale", "video_decisions", "episodes", "fps"):
+        value = cfg_cli[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "scale" else 1):
+            print(
+                f"error: {key}={value!r} is invalid: allowed values are integers >= {int(key != 'scale')}",
+                file=sys.stderr,
+            )
+            return 2
     out = Path(cfg_cli.out)
     overrides = {"eval_episodes": int(cfg_cli.episodes)}
     if cfg_cli.deterministic is not None:
@@ -174,9 +205,10 @@ def main(argv: list[str]) -> int:
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if cfg_cli.video:
         film = film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed), int(cfg_cli.video_decisions))
-        video = make_video(trainer, film)
-        iio.imwrite(out / "episode.gif", video, duration=1000 / cfg_cli.fps, loop=0)
-        result["video"] = str(out / "episode.gif")
+        frames = video_frames(trainer, film, int(cfg_cli.scale) or None)
+        suffix = "" if cfg_cli.video_format == "auto" else f".{cfg_cli.video_format}"
+        result["video"] = str(viz.write_video(out / f"episode{suffix}", frames, cfg_cli.fps))
+        atomic_write(out / "episode.png", viz.png_bytes(still(trainer, film, int(cfg_cli.scale) or None)))
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
     return 0
 

@@ -50,7 +50,15 @@ DEFAULTS = {
     "train": True,
 }
 # Keys that do not change what a run computes: a run that differs only in these is current.
-NOT_COMPARED = ("out", "resume", "total_steps", "eval_every", "eval_episodes", "updates_per_chunk")
+NOT_COMPARED = (
+    "out",
+    "resume",
+    "total_steps",
+    "eval_every",
+    "eval_episodes",
+    "updates_per_chunk",
+    "tb_video_decisions",
+)
 
 
 @dataclass(frozen=True)

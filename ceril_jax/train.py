@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax import plots
+from ceril_jax import plots, viz
 from ceril_jax.run_folder import (
     Checkpoints,
     DiskFullError,
@@ -73,7 +73,14 @@ def _csv_text(rows: list[dict]) -> str:
 
 # Options a resumed run may change: when it ends, how often it logs and evaluates. The
 # rest would change the program or its numbers.
-RESUMABLE = ("total_steps", "eval_every", "eval_episodes", "eval_deterministic", "updates_per_chunk")
+RESUMABLE = (
+    "total_steps",
+    "eval_every",
+    "eval_episodes",
+    "eval_deterministic",
+    "updates_per_chunk",
+    "tb_video_decisions",
+)
 
 
 def load_config(argv: list[str]) -> C.TrainConfig:
@@ -114,6 +121,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
+    from ceril_jax.evaluate import film_episode, make_film, still
     from ceril_jax.ppo.trainer import make_train
 
     out = Path(cfg.out)
@@ -146,6 +154,8 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         )
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
     writer = SummaryWriter(str(out / "tb"))
+    host_env = getattr(trainer.env.base, "host_backed", False)
+    film = make_film(trainer, cfg.tb_video_decisions) if cfg.tb_video_decisions and not host_env else None
 
     stop = {"signal": None}
 
@@ -207,6 +217,11 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                     status = _stop_on_error(e, ckpt, runner)
                     break
                 writer.add_scalar("eval_return", evals[-1]["mean_return"], int(rows[-1]["env_steps"]))
+                if film is not None:
+                    key = jax.random.fold_in(eval_key, int(runner.update))
+                    filmed = film_episode(trainer, runner.params, key, film=film)
+                    picture = still(trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
+                    writer.add_image("eval_video", picture, int(rows[-1]["env_steps"]), dataformats="HWC")
                 if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
                     ckpt.save(ckpt.best, int(runner.update), runner)
                 atomic_write(out / "evals.json", json.dumps(evals, indent=1))

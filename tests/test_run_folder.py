@@ -31,6 +31,7 @@ TINY = [
     "eval_episodes=2",
     "net.hidden=[16,16]",
     "total_steps=128",
+    "tb_video_decisions=0",
 ]
 
 

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -32,6 +33,7 @@ TINY = [
     "net.channels=[4,8,8]",
     "net.features=16",
     "net.hidden=[16,16]",
+    "tb_video_decisions=0",
 ]
 
 
@@ -76,7 +78,8 @@ OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "evals.json", "curve.png",
 @pytest.mark.parametrize("model", ["ceril", "naturecnn", "naturecnn_e", "snn", "state"])
 def test_smoke_run_writes_every_output(model, tmp_path):
     out = tmp_path / model
-    assert main(TINY + [f"model={model}", f"out={out}"]) == 0
+    filmed = model == "ceril"  # TensorBoard's evaluation image
+    assert main(TINY + [f"model={model}", f"out={out}"] + (["tb_video_decisions=2"] if filmed else [])) == 0
     for name in OUTPUTS:
         assert (out / name).exists(), name
     summary = json.loads((out / "eval.json").read_text())
@@ -99,10 +102,35 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         from ceril_jax.evaluate import main as evaluate
 
         sampled = model == "naturecnn"  # the run's greedy default, and sampling asked for on the CLI
-        assert evaluate([f"out={out}", "episodes=3"] + (["deterministic=false"] if sampled else [])) == 0
+        video = ["video_format=gif", "scale=2", "video_decisions=3"]
+        assert evaluate([f"out={out}", "episodes=3", *video] + (["deterministic=false"] if sampled else [])) == 0
         result = json.loads((out / "evaluate.json").read_text())
         assert result["episodes"] == 3 and result["deterministic"] is not sampled
-        assert (out / "episode.gif").stat().st_size > 0
+        frames = iio.imread(out / "episode.gif")
+        # 36 x 36 frames at scale 2, one video frame per sub-step (2 a decision, 3 decisions at most)
+        width = 72 + 6 + 72 + 2 if model == "ceril" else 72  # frame | gap | events in a border
+        assert frames.shape[2] == width and frames.shape[1] > 72 and 1 <= frames.shape[0] <= 6
+        assert (out / "episode.png").stat().st_size > 0
+    if filmed:
+        assert tensorboard_images(out / "tb") == ["eval_video"] * len(json.loads((out / "evals.json").read_text()))
+
+
+def tensorboard_images(folder: Path) -> list[str]:
+    """The tags of the image summaries in TensorBoard event files (TFRecord framing:
+    length, its CRC, the Event proto, its CRC)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    tags = []
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, i = path.read_bytes(), 0
+        while i < len(data):
+            (length,) = struct.unpack("<Q", data[i : i + 8])
+            event = event_pb2.Event.FromString(data[i + 12 : i + 12 + length])
+            tags += [v.tag for v in event.summary.value if v.HasField("image")]
+            i += 16 + length
+    return tags
 
 
 def _final_params(out: Path):

@@ -1,24 +1,27 @@
-"""Visualise the event stream of an episode: a red/blue event-frame PNG and a GIF/MP4.
+"""Film the event stream of a random-action episode.
 
-    python -m ceril_jax.events.show env=cartpole steps=60 out=outputs/events_cartpole.gif
+    python -m ceril_jax.events.show env=cartpole steps=60 [out=outputs/events] [scale=0]
 
-Each video frame shows one sub-step: the grey frame on the left, its events on the right
-(ON events blue, OFF events red, on white). The PNG is the event frame of the whole
-episode (paper eq. 10). Actions are random; MP4 needs imageio's ffmpeg plugin.
+One video frame per sub-step: the grey frame, its events (ON blue, OFF red, on dark),
+the simulated time and the action held. `out` without a suffix is written as MP4 when
+imageio-ffmpeg is installed and as GIF otherwise (or give `.gif` / `.mp4`);
+`<out>_frame.png` is the event frame of the whole episode (paper eq. 10) beside its last
+frame. `scale=0` upscales to 320 pixels on the short side.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
-import imageio.v3 as iio
 import jax
 import numpy as np
 from omegaconf import OmegaConf
 
 from ceril_jax import events as ev
-from ceril_jax import sim
+from ceril_jax import sim, viz
+from ceril_jax.run_folder import atomic_write
 
 DEFAULTS = {
     "env": "cartpole",
@@ -28,23 +31,13 @@ DEFAULTS = {
     "seed": 0,
     "fps": 30,
     "threshold": 0.2,
-    "out": "outputs/events.gif",
+    "scale": 0,
+    "out": "outputs/events",
 }
-
-ON, OFF = np.array([30, 80, 220], np.float32), np.array([220, 40, 40], np.float32)
-
-
-def event_image(frame) -> np.ndarray:
-    """[H, W, 2] ON/OFF counts -> [H, W, 3] uint8: blue where ON dominates, red for OFF."""
-    frame = np.asarray(frame, np.float32)
-    on, off = np.minimum(frame[..., 0], 3) / 3, np.minimum(frame[..., 1], 3) / 3
-    img = 255 * np.ones(frame.shape[:2] + (3,), np.float32)
-    img = img * (1 - on[..., None]) + ON * on[..., None]
-    img = img * (1 - off[..., None]) + OFF * off[..., None]
-    return img.astype(np.uint8)
 
 
 def rollout(cfg):
+    """Per valid sub-step: event volumes [T, H, W, 2], frames [T, H, W], times [T], actions [T, ...]."""
     env = ev.wrap(
         sim.make(cfg.env, substeps=cfg.substeps, resolution=cfg.resolution),
         ev.EventConfig(threshold_pos=cfg.threshold, threshold_neg=cfg.threshold),
@@ -62,13 +55,28 @@ def rollout(cfg):
 
         def body(state, a):
             state = env.step(state, a)
-            return state, (state.obs, state.info["frames"], state.info["frame_valid"])
+            return state, (state.obs, state.info["frames"], state.info["frame_time"], state.info["frame_valid"])
 
-        return jax.lax.scan(body, env.reset(k0), actions)[1]
+        return jax.lax.scan(body, env.reset(k0), actions)[1], actions
 
-    volumes, frames, valid = (np.asarray(x) for x in run(jax.random.PRNGKey(cfg.seed)))
+    (volumes, frames, times, valid), actions = jax.device_get(run(jax.random.PRNGKey(cfg.seed)))
     keep = valid.reshape(-1)
-    return volumes.reshape((-1,) + volumes.shape[2:])[keep], frames.reshape((-1,) + frames.shape[2:])[keep]
+    per_substep = np.repeat(actions, cfg.substeps, axis=0)
+
+    def flat(x):
+        return x.reshape((-1,) + x.shape[2:])[keep]
+
+    return flat(volumes), flat(frames), flat(times), per_substep[keep], base
+
+
+def video(volumes, frames, times, actions, base, scale):
+    limit = 2.0  # the random torques' range
+    for volume, frame, t, a in zip(volumes, frames, times, actions):
+        panel = viz.event_panel(frame, volume, scale)
+        held = f"{int(a)} (of 0..{base.num_actions - 1})" if base.discrete else f"{float(np.ravel(a)[0]):+.2f}"
+        text = viz.text_strip(panel.shape[1], [f"t = {t:6.3f} s    random action {held}"])
+        bar = viz.action_bar(panel.shape[1], a, base.num_actions if base.discrete else 0, limit)
+        yield viz.vstack([panel, text, bar])
 
 
 def main(argv: list[str]) -> None:
@@ -78,17 +86,20 @@ def main(argv: list[str]) -> None:
         raise SystemExit(f"unknown key(s) {sorted(unknown)}: allowed keys are {sorted(DEFAULTS)}")
     if cfg.env not in sim.REGISTRY:
         raise SystemExit(f"env={cfg.env!r} is invalid: allowed values are {sorted(sim.REGISTRY)}")
-    volumes, frames = rollout(cfg)
-    grey = np.repeat((frames[..., None] * 255).astype(np.uint8), 3, axis=-1)
-    video = np.stack([np.concatenate([g, event_image(v)], axis=1) for g, v in zip(grey, volumes)])
-    os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-    if cfg.out.endswith(".gif"):
-        iio.imwrite(cfg.out, video, duration=1000 / cfg.fps, loop=0)
-    else:
-        iio.imwrite(cfg.out, video, fps=cfg.fps)
-    png = os.path.splitext(cfg.out)[0] + "_frame.png"
-    iio.imwrite(png, event_image(volumes.sum(0)))
-    print(f"wrote {cfg.out} ({len(video)} sub-step frames, {int(volumes.sum())} events) and {png}")
+    if not isinstance(cfg.scale, int) or cfg.scale < 0:
+        raise SystemExit(f"scale={cfg.scale!r} is invalid: allowed values are integers >= 0")
+    stem, suffix = os.path.splitext(cfg.out)
+    if suffix not in ("", ".gif", ".mp4"):
+        raise SystemExit(
+            f"out={cfg.out!r} is invalid: allowed suffixes are .gif, .mp4 or none (MP4 if imageio-ffmpeg is installed)"
+        )
+    volumes, frames, times, actions, base = rollout(cfg)
+    scale = cfg.scale or viz.scale_for(frames.shape[1:])
+    path = viz.write_video(cfg.out, video(volumes, frames, times, actions, base, scale), cfg.fps)
+    png = Path(f"{stem}_frame.png")
+    titles = ("last frame", "events of the whole episode")
+    atomic_write(png, viz.png_bytes(viz.event_panel(frames[-1], volumes.sum(0), scale, titles)))
+    print(f"wrote {path} ({len(volumes)} sub-step frames, {int(volumes.sum())} events) and {png}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,11 @@ def normalize(stats: dict, x: jax.Array) -> jax.Array:
     return jnp.clip((x - stats["mean"]) / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)
 
 
+def denormalize(stats: dict, z: jax.Array) -> jax.Array:
+    """Back from running units to the original ones (the projection head's estimate of mu)."""
+    return z * jnp.sqrt(stats["var"] + EPSILON) + stats["mean"]
+
+
 def scale(stats: dict, x: jax.Array) -> jax.Array:
     """`x` in units of the statistics' std, not centred (SB3's reward normalisation)."""
     return jnp.clip(x / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)
