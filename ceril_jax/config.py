@@ -126,6 +126,9 @@ class TrainConfig:
     # four of its frames logged to TensorBoard as an image (0: none; host-bridged envs
     # are not filmed during training).
     tb_video_decisions: int = 50
+    # Local devices the env batch is split over (0: all of this process's devices);
+    # ppo.num_envs is the global count and must divide by the devices of all processes.
+    devices: int = 0
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)

@@ -58,6 +58,7 @@ NOT_COMPARED = (
     "eval_episodes",
     "updates_per_chunk",
     "tb_video_decisions",
+    "devices",
 )
 
 

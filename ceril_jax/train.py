@@ -24,7 +24,8 @@ import jax
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax import plots, viz
+from ceril_jax import plots, sim, viz
+from ceril_jax.ppo.devices import check, mesh_devices
 from ceril_jax.run_folder import (
     Checkpoints,
     DiskFullError,
@@ -80,6 +81,7 @@ RESUMABLE = (
     "eval_deterministic",
     "updates_per_chunk",
     "tb_video_decisions",
+    "devices",
 )
 
 
@@ -136,7 +138,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     runner = trainer.init(jax.random.PRNGKey(cfg.seed))
     devices = {
         "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
+        "devices": [str(d) for d in mesh_devices(cfg.devices)],
         "processes": jax.process_count(),
     }
     print(f"training on {devices['backend']}: {', '.join(devices['devices'])}", file=sys.stderr)
@@ -304,9 +306,19 @@ def _evaluate(trainer, runner, key, row) -> dict:
     }
 
 
+def check_devices(cfg: C.TrainConfig) -> None:
+    """The device count against this machine and the env batch, before anything compiles."""
+    check(cfg.devices, cfg.ppo.num_envs)
+    if len(mesh_devices(cfg.devices)) > 1 and sim.is_bridged(cfg.env):
+        raise ValueError(
+            f"env={cfg.env!r} runs on the host through the gymnasium bridge, on one device: give devices=1"
+        )
+
+
 def main(argv: list[str]) -> int:
     try:
         cfg = load_config(argv)
+        check_devices(cfg)
         print(f"run folder: {cfg.out}", file=sys.stderr)
         summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
     except ValueError as e:  # bad options, or a run folder that cannot be used as asked

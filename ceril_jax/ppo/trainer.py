@@ -8,6 +8,7 @@ Python only starts it, logs and checkpoints between chunks.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -19,6 +20,7 @@ from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import normalize as running
+from ceril_jax.ppo.devices import data_mesh, replicated, runner_shardings
 from ceril_jax.ppo.gae import continuous_gae, interval_reward
 
 
@@ -516,7 +518,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
         )
         return runner, metrics
 
-    @jax.jit
+    # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
+    # replicated, in and out of every jitted program that carries the runner.
+    mesh = data_mesh(cfg.devices)
+    shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
+
+    @partial(jax.jit, in_shardings=(shardings,), out_shardings=(shardings, replicated(mesh)))
     def train_chunk(runner: Runner):
         return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
 
@@ -583,7 +590,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         env=env,
         eval_env=eval_env,
         max_decisions=max_decisions,
-        init=jax.jit(init),
+        init=jax.jit(init, out_shardings=shardings),
         rollout=rollout,
         train_chunk=train_chunk,
         eval_step=eval_step,

@@ -1,0 +1,89 @@
+"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow  # trains in a subprocess with 4 forced CPU devices
+
+TINY = [
+    "env=cartpole",
+    "sim.height=36",
+    "sim.width=36",
+    "sim.substeps=2",
+    "ppo.num_envs=8",
+    "ppo.num_steps=8",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=2",
+    "updates_per_chunk=2",
+    "net.channels=[4,8,8]",
+    "net.features=16",
+    "net.hidden=[16,16]",
+    "tb_video_decisions=0",
+]
+
+# Trains each model for one chunk on 1, 2 and 4 devices (the trainer's own programs, as
+# the CLI runs them) and saves the parameters, and on how many devices the env batch lay.
+SCRIPT = """
+import json, sys
+from pathlib import Path
+import jax, numpy as np
+from ceril_jax import config as C
+from ceril_jax.ppo.trainer import make_train
+from ceril_jax.train import main
+
+out, tiny = Path(sys.argv[1]), json.loads(sys.argv[2])
+assert jax.device_count() == 4
+bad = main(tiny + ["model=state", "devices=4", "ppo.num_envs=6", f"out={out / 'bad'}"])
+report = {"bad": bad, "bad_folder": (out / "bad").exists()}
+for model in ("state", "ceril"):
+    for n in (1, 2, 4):
+        trainer = make_train(C.parse(tiny + [f"model={model}", f"devices={n}"]))
+        runner, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
+        leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(runner.params))}
+        np.savez(out / f"{model}{n}.npz", **leaves)
+        report[f"{model}{n}"] = {
+            "env_devices": len(runner.env_state.reward.sharding.device_set),
+            "param_devices": len(jax.tree.leaves(runner.params)[0].sharding.device_set),
+            "return": float(np.asarray(metrics["episode_return"]).sum()),
+        }
+print("REPORT " + json.dumps(report))
+"""
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("devices")
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(out), json.dumps(TINY)], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(done.stdout.split("REPORT ", 1)[1])
+    return out, report, done.stderr
+
+
+def test_env_batch_that_does_not_divide_is_a_named_error(trained):
+    _, report, stderr = trained
+    assert report["bad"] == 2 and not report["bad_folder"]
+    assert "ppo.num_envs=6" in stderr and "divide by 4" in stderr
+
+
+@pytest.mark.parametrize("model", ["state", "ceril"])
+def test_same_parameters_on_1_2_and_4_devices(trained, model):
+    out, report, _ = trained
+    # the env batch split over the devices, the parameters on every one of them
+    assert [report[f"{model}{n}"]["env_devices"] for n in (1, 2, 4)] == [1, 2, 4]
+    assert [report[f"{model}{n}"]["param_devices"] for n in (1, 2, 4)] == [1, 2, 4]
+    one = np.load(out / f"{model}1.npz")
+    for n in (2, 4):
+        many = np.load(out / f"{model}{n}.npz")
+        assert sorted(many.files) == sorted(one.files)
+        for name in one.files:
+            # the same global batch and random streams; only float32 sums are reassociated
+            np.testing.assert_allclose(many[name], one[name], rtol=1e-4, atol=1e-5, err_msg=f"{model} {n} devices")
+        assert report[f"{model}{n}"]["return"] == pytest.approx(report[f"{model}1"]["return"], rel=1e-5)
