@@ -107,6 +107,18 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
+class DistributedConfig:
+    """Several processes (hosts) training one run, through `jax.distributed.initialize`.
+    `coordinator` "": one process (unless JAX_COORDINATOR_ADDRESS is set); "auto": the
+    cluster's own variables (SLURM, Open MPI, ...); else host:port of process 0, with
+    `num_processes` and `process_id`."""
+
+    coordinator: str = ""
+    num_processes: int = 0
+    process_id: int = -1
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     env: str = "cartpole"
     model: str = "ceril"
@@ -133,6 +145,7 @@ class TrainConfig:
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     model_cfg: ModelConfig = field(default_factory=ModelConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
@@ -348,6 +361,13 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.eval_every >= 1, "eval_every", cfg.eval_every, ">= 1")
     _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
     _check(cfg.tb_video_decisions >= 0, "tb_video_decisions", cfg.tb_video_decisions, ">= 0")
+    _check(cfg.devices >= 0, "devices", cfg.devices, "0 (all local devices) or a count >= 1")
+    d = cfg.distributed
+    if d.coordinator not in ("", "auto"):
+        _check(":" in d.coordinator, "distributed.coordinator", d.coordinator, "'', 'auto' or host:port")
+        _check(d.num_processes >= 1, "distributed.num_processes", d.num_processes, ">= 1 with a coordinator")
+        allowed = f"0 to {d.num_processes - 1} with {d.num_processes} processes"
+        _check(0 <= d.process_id < d.num_processes, "distributed.process_id", d.process_id, allowed)
     s = cfg.sim
     _check(s.substeps >= 1, "sim.substeps", s.substeps, "integers >= 1")
     _check(s.height >= 8 and s.width >= 8, "sim.height/sim.width", (s.height, s.width), "integers >= 8")

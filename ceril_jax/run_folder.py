@@ -87,7 +87,15 @@ def remove_temporaries(out: Path) -> list[Path]:
 
 
 def _abstract(tree):
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x, tree)
+    """Shapes, dtypes and shardings: restored arrays land where the template's live (the
+    env batch split over the devices of every process, the rest replicated)."""
+
+    def spec(x):
+        return (
+            jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)) if hasattr(x, "shape") else x
+        )
+
+    return jax.tree.map(spec, tree)
 
 
 class Checkpoints:

@@ -59,6 +59,9 @@ NOT_COMPARED = (
     "updates_per_chunk",
     "tb_video_decisions",
     "devices",
+    "coordinator",
+    "num_processes",
+    "process_id",
 )
 
 

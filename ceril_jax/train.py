@@ -82,16 +82,25 @@ RESUMABLE = (
     "updates_per_chunk",
     "tb_video_decisions",
     "devices",
+    "distributed.coordinator",
+    "distributed.num_processes",
+    "distributed.process_id",
 )
 
 
-def load_config(argv: list[str]) -> C.TrainConfig:
+def _coordinated(argv: list[str]) -> bool:
+    """Whether this process is one of several (then the run folder is never numbered)."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith("distributed.coordinator=")]
+    return bool((given and given[-1]) or os.environ.get("JAX_COORDINATOR_ADDRESS"))
+
+
+def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
     """The CLI config, or for `resume=DIR` the saved one with the `RESUMABLE` overrides;
-    without `out=`, a new numbered folder `runs/<env>_<model>_<n>`."""
+    without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (when `numbered`)."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
     if not resume or not resume[0]:
         cfg = C.parse(argv)
-        if not cfg.out:
+        if not cfg.out and numbered:
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
     from omegaconf import OmegaConf
@@ -129,10 +138,18 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     out = Path(cfg.out)
     if not cfg.resume:
         check_fresh(out)  # before anything is written or compiled
+    # Several processes: each checks the folder, then process 0 alone writes the files
+    # (orbax coordinates the checkpoints itself).
+    primary = jax.process_index() == 0
+    write = atomic_write if primary else lambda path, data: None
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"ceril_jax: {out} checked")
     out.mkdir(parents=True, exist_ok=True)
-    for leftover in remove_temporaries(out):
+    for leftover in remove_temporaries(out) if primary else ():
         print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
-    atomic_write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
+    write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
     trainer = make_train(cfg)
     ckpt = Checkpoints(out)
     runner = trainer.init(jax.random.PRNGKey(cfg.seed))
@@ -155,7 +172,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             else []
         )
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
-    writer = SummaryWriter(str(out / "tb"))
+    writer = SummaryWriter(str(out / "tb")) if primary else _Quiet()
     host_env = getattr(trainer.env.base, "host_backed", False)
     film = make_film(trainer, cfg.tb_video_decisions) if cfg.tb_video_decisions and not host_env else None
 
@@ -170,7 +187,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         total=cfg.total_steps,
         initial=int(rows[-1]["env_steps"]) if rows else 0,
         unit="step",
-        disable=not progress,
+        disable=not (progress and primary),
         dynamic_ncols=True,
     )
     t0 = time.perf_counter()
@@ -209,7 +226,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                 for k, v in row.items():
                     if k != "update":
                         writer.add_scalar(k, v, int(row["env_steps"]))
-            atomic_write(out / "metrics.csv", _csv_text(rows))
+            write(out / "metrics.csv", _csv_text(rows))
             chunk += 1
             last = steps_done >= cfg.total_steps
             if chunk % cfg.eval_every == 0 or last:
@@ -226,8 +243,9 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
                     writer.add_image("eval_video", picture, int(rows[-1]["env_steps"]), dataformats="HWC")
                 if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
                     ckpt.save(ckpt.best, int(runner.update), runner)
-                atomic_write(out / "evals.json", json.dumps(evals, indent=1))
-                plots.run_curve(evals, out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
+                write(out / "evals.json", json.dumps(evals, indent=1))
+                if primary:
+                    plots.run_curve(evals, out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
             ckpt.save(ckpt.latest, int(runner.update), runner)
             saved = int(runner.update)
             recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk :] if r["episodes"] > 0]
@@ -266,11 +284,18 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
             **devices,
         )
         try:
-            atomic_write(out / "eval.json", json.dumps(summary, indent=1))
+            write(out / "eval.json", json.dumps(summary, indent=1))
         except DiskFullError as e:
             summary["status"] = _disk_full(e, saved)
     print(json.dumps(summary))
     return summary
+
+
+class _Quiet:
+    """TensorBoard's writer on processes other than 0: logs nothing."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: None
 
 
 def _disk_full(error: DiskFullError, saved) -> str:
@@ -306,6 +331,22 @@ def _evaluate(trainer, runner, key, row) -> dict:
     }
 
 
+def start_processes(cfg: C.TrainConfig) -> None:
+    """Join the other processes of a multi-process run (`distributed.*`, or the cluster's
+    variables with coordinator=auto, or JAX_COORDINATOR_ADDRESS), before JAX starts."""
+    d = cfg.distributed
+    address = d.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "")
+    if not address:
+        return
+    if not cfg.out:
+        raise ValueError("out= is required with several processes: every process must write to the same run folder")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU processes talk through gloo
+    if address == "auto":
+        jax.distributed.initialize()
+    else:
+        jax.distributed.initialize(address, d.num_processes or None, d.process_id if d.process_id >= 0 else None)
+
+
 def check_devices(cfg: C.TrainConfig) -> None:
     """The device count against this machine and the env batch, before anything compiles."""
     check(cfg.devices, cfg.ppo.num_envs)
@@ -317,7 +358,8 @@ def check_devices(cfg: C.TrainConfig) -> None:
 
 def main(argv: list[str]) -> int:
     try:
-        cfg = load_config(argv)
+        cfg = load_config(argv, numbered=not _coordinated(argv))
+        start_processes(cfg)
         check_devices(cfg)
         print(f"run folder: {cfg.out}", file=sys.stderr)
         summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
