@@ -113,6 +113,13 @@ def differences(cell: Cell, want: dict) -> list[str]:
     return sorted(k for k, v in flat(want) if have.get(k) != v)
 
 
+def stale_cells(cells: list[Cell]) -> dict:
+    """The cells whose folder holds a run at other settings than the current preset, with
+    the settings that differ (every preset is resolved once, before anything runs)."""
+    wanted = {cell: C.to_dict(C.parse(list(cell.argv))) for cell in cells}
+    return {cell: keys for cell in cells if (keys := differences(cell, wanted[cell]))}
+
+
 def status(cell: Cell, stale: dict) -> str:
     """'done', 'stale', 'extend', 'resume' or 'new' (`stale`: the cells whose folder holds
     a run at other settings)."""
@@ -260,12 +267,10 @@ def main(argv: list[str]) -> int:
     try:
         opts = _parse(argv)
         cells = grid(opts["envs"], opts["models"], opts["seeds"], opts["budget"], opts["out"])
-        # Every preset resolves before anything runs; the folders are compared with it once.
-        wanted = {cell: C.to_dict(C.parse(list(cell.argv))) for cell in cells}
+        stale = stale_cells(cells)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    stale = {cell: keys for cell in cells if (keys := differences(cell, wanted[cell]))}
     failed = []
     for cell in cells:
         state = status(cell, stale)

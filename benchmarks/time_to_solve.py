@@ -1,0 +1,120 @@
+"""Time to a solved agent: wall time and env steps until CartPole's greedy evaluation first reaches 475.
+
+    python benchmarks/time_to_solve.py [--seeds 0 1 2] [--out results] [--train true|false] [--sb3 auto|off]
+
+Trains `model=ceril` and `model=state` on CartPole at the preset for each seed, through
+the table's run folders (`python -m ceril_jax.table`: a finished run at the current
+preset is reused, not retrained), and prints for each run the wall time and env steps
+of the first evaluation at or above 475, beside its final and best evaluation. When
+stable-baselines3 is installed (`pip install ".[bench]"`), SB3's PPO with NatureCNN on
+gymnasium-rendered event frames (`train_throughput.GymEventFrames`) trains for the same
+wall time as the median ceril run took to solve, and its best evaluation by then is
+printed beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from common import machine
+
+from ceril_jax import table
+
+SOLVED = 475.0
+
+
+def first_solved(evals: list[dict]) -> dict | None:
+    return next((e for e in evals if e["mean_return"] >= SOLVED), None)
+
+
+def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[float, float]:
+    """SB3 PPO + NatureCNN on event frames at the CartPole preset's PPO settings, trained
+    for `seconds` of wall time with a greedy evaluation every 10 updates: (best
+    evaluation, env steps trained)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from train_throughput import GymEventFrames
+
+    from ceril_jax import config as C
+
+    cfg = C.parse(["env=cartpole", "model=naturecnn_e", f"seed={seed}"])
+    p = cfg.ppo
+    venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=seed, env_kwargs=dict(cfg=cfg))
+    eval_env = make_vec_env(GymEventFrames, n_envs=1, seed=seed + 1000, env_kwargs=dict(cfg=cfg))
+    model = PPO(
+        "CnnPolicy",
+        venv,
+        learning_rate=p.lr,
+        n_steps=p.num_steps,
+        batch_size=p.minibatch_size,
+        n_epochs=p.epochs,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        seed=seed,
+        device="cpu",
+        policy_kwargs=dict(normalize_images=False),
+    )
+    best, start = -np.inf, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        model.learn(10 * p.num_envs * p.num_steps, reset_num_timesteps=False)
+        mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=episodes, deterministic=True)
+        best = max(best, float(mean))
+    return best, float(model.num_timesteps)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    default = Path(__file__).resolve().parent.parent / "results"  # the repository's, wherever this runs from
+    parser.add_argument("--out", default=str(default), help="the table's folder (run folders under out/runs/)")
+    parser.add_argument("--sb3", choices=["auto", "off"], default="auto")
+    parser.add_argument(
+        "--train", choices=["true", "false"], default="true", help="false: report the finished runs only"
+    )
+    args = parser.parse_args()
+    print(machine())
+    cells = table.grid(["cartpole"], ["ceril", "state"], args.seeds, 1.0, Path(args.out))
+    stale = table.stale_cells(cells)
+    for cell in cells:
+        state = table.status(cell, stale)
+        if args.train == "true" and state in ("new", "resume", "extend"):
+            table.train(cell, state)
+    print(
+        f"{'model':<7} {'seed':>4} {'first >= 475: wall':>19} {'env steps':>10} {'final':>7} {'best':>7} {'run wall':>9}"
+    )
+    solve_times = {}
+    for cell in cells:
+        if cell in stale or not (cell.folder / "eval.json").exists():
+            print(
+                f"{cell.model:<7} {cell.seed:>4}   {'(settings differ from the preset: skipped)' if cell in stale else '(not finished)'}"
+            )
+            continue
+        evals = json.loads((cell.folder / "evals.json").read_text())
+        summary = json.loads((cell.folder / "eval.json").read_text())
+        hit = first_solved(evals)
+        if hit is not None:
+            solve_times.setdefault(cell.model, []).append(hit["wall_s"])
+        when = f"{hit['wall_s']:>17.0f} s {hit['env_steps'] / 1e3:>9.0f}k" if hit else f"{'never':>19} {'-':>10}"
+        print(
+            f"{cell.model:<7} {cell.seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
+            f"{summary['wall_s']:>7.0f} s"
+        )
+    if args.sb3 == "off" or importlib.util.find_spec("stable_baselines3") is None:
+        print("stable-baselines3: not installed (pip install '.[bench]'), skipped")
+        return
+    budget = float(np.median(solve_times.get("ceril", [0.0]))) or 600.0
+    for seed in args.seeds:
+        best, steps = sb3_best_within(budget, seed)
+        print(
+            f"sb3 PPO + NatureCNN (event frames), seed {seed}: best evaluation {best:.1f} within {budget:.0f} s ({steps / 1e3:.0f}k env steps)"
+        )
+
+
+if __name__ == "__main__":
+    main()
