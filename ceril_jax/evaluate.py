@@ -125,26 +125,18 @@ def _frames(env, state):
         return state.info["frames"]
     if env.input == "rgb":
         return state.obs
-    if getattr(env.base, "host_backed", False):
+    if env.base.host_backed:
         raise ValueError(
             f"no frames to film for model input {env.input!r} on host env {env.base.name!r}: use video=false"
         )
-    return jax.vmap(env.base.render)(_q_of(env.base, state.info["frame_physics"]))
-
-
-def _q_of(base, mu):
-    """Internal state from mu, for rendering (Pendulum's mu is [cos, sin, theta_dot])."""
-    if base.name == "pendulum":
-        return jnp.stack([jnp.arctan2(mu[..., 1], mu[..., 0]), mu[..., 2]], axis=-1)
-    return mu
+    return jax.vmap(env.base.render)(env.base.q_from_physics(state.info["frame_physics"]))
 
 
 def video_frames(trainer, film: dict, scale=None, only=None):
     """The episode video's frames, a generator (see `viz.episode_frames`)."""
     base = trainer.env.base
-    limit = float(getattr(getattr(base, "params", None), "max_torque", 1.0))
     actions = base.num_actions if base.discrete else 0
-    return viz.episode_frames(film, scale=scale, num_actions=actions, action_limit=limit, only=only)
+    return viz.episode_frames(film, scale=scale, num_actions=actions, action_limit=base.action_limit(), only=only)
 
 
 def still(trainer, film: dict, scale=None) -> np.ndarray:

@@ -173,7 +173,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
         )
     wall_offset = rows[-1]["wall_s"] if rows else 0.0
     writer = SummaryWriter(str(out / "tb")) if primary else _Quiet()
-    host_env = getattr(trainer.env.base, "host_backed", False)
+    host_env = trainer.env.base.host_backed
     film = make_film(trainer, cfg.tb_video_decisions) if cfg.tb_video_decisions and not host_env else None
 
     stop = {"signal": None}

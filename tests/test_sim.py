@@ -281,3 +281,15 @@ def test_invalid_options_raise_before_compiling(args, options, match, monkeypatc
     with pytest.raises(ValueError, match=match) as err:
         sim.make(*args, **options)
     assert "allowed" in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["cartpole", "pendulum", "mountaincar"])
+def test_q_from_physics_inverts_physics_vector(name):
+    """Frames re-rendered from mu (evaluation videos) show the state mu came from."""
+    env = sim.make(name)
+    qs = jax.vmap(lambda k: env.sample_initial(k, env.params))(jax.random.split(jax.random.PRNGKey(3), 16))
+    if name == "pendulum":  # any angle in (-pi, pi], any speed
+        qs = jnp.stack([jnp.linspace(-3.1, 3.1, 16), jnp.linspace(-8.0, 8.0, 16)], axis=-1)
+    back = env.q_from_physics(jax.vmap(env.physics_vector)(qs))
+    np.testing.assert_allclose(np.asarray(back), np.asarray(qs), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.vmap(env.render)(back)), np.asarray(jax.vmap(env.render)(qs)), atol=1e-5)

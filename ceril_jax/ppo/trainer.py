@@ -47,7 +47,7 @@ class TrainEnv:
         else:
             base = sim.make(cfg.env, **options)
             # A host env's frames cannot be re-rendered from mu later: keep them (videos).
-            keep = getattr(base, "host_backed", False)
+            keep = base.host_backed
             self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)), keep_frames=keep)
         self.base = base
         self.input = model_input
@@ -529,7 +529,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
-    eval_env = TrainEnv(cfg, model.input) if getattr(env.base, "host_backed", False) else env
+    eval_env = TrainEnv(cfg, model.input) if env.base.host_backed else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
 
     def eval_step(params, state, carry, reset, key):

@@ -41,6 +41,10 @@ class SubsteppedEnv(Env, abc.ABC):
     `default_resolution`.
     """
 
+    # The pure-JAX envs step on the device; the gymnasium bridge steps on the host (its
+    # frames cannot be re-rendered from mu, and its evaluation needs envs of its own).
+    host_backed: ClassVar[bool] = False
+
     name: ClassVar[str]
     dt: ClassVar[float]
     max_steps: ClassVar[int]
@@ -66,6 +70,14 @@ class SubsteppedEnv(Env, abc.ABC):
         self.params = params if params is not None else self.params_cls()
         self._grid = self.viewport.grid()
         self._background, self._foreground = self._static_layers()
+
+    def action_limit(self) -> float:
+        """Continuous actions are clipped to [-limit, limit] (pictures scale the bar to it)."""
+        return 1.0
+
+    def q_from_physics(self, mu: jax.Array) -> jax.Array:
+        """The internal state q that `physics_vector` maps to `mu` (to re-render frames)."""
+        return mu
 
     # ------------------------------------------------------------------ subclass API
     @abc.abstractmethod

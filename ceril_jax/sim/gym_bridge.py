@@ -313,6 +313,11 @@ class GymBridge(Env):
     def backend(self) -> str:
         return "host"
 
+    def action_limit(self) -> float:
+        """The largest bound of a continuous action space (1 for discrete spaces)."""
+        high, low = self.info["action_high"], self.info["action_low"]
+        return 1.0 if high is None else float(max(np.max(np.abs(high)), np.max(np.abs(low))))
+
     @property
     def substep_dt(self) -> float:
         return self.info["frame_dt"]

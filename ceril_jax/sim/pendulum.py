@@ -57,6 +57,12 @@ class Pendulum(SubsteppedEnv):
     def physics_vector(self, q):
         return jnp.stack([jnp.cos(q[0]), jnp.sin(q[0]), q[1]])
 
+    def q_from_physics(self, mu):
+        return jnp.stack([jnp.arctan2(mu[..., 1], mu[..., 0]), mu[..., 2]], axis=-1)
+
+    def action_limit(self) -> float:
+        return float(self.params.max_torque)
+
     # gymnasium's PendulumEnv.render geometry (500 x 500 screen; the torque arrow,
     # an image asset, is not drawn).
     BOUND = 2.2
