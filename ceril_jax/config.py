@@ -22,131 +22,176 @@ MODELS = ("ceril", "naturecnn", "naturecnn_e", "snn", "state")
 CONTROL_MODES = ("fixed", "random", "events")
 
 
+# Each field's docstring (the string under it) is its `--help` text and its row in the
+# README's key table (`key_table()`; a test keeps the README equal to it).
+
+
 @dataclass(frozen=True)
 class SimConfig:
     substeps: int = 5
+    """sub-steps N per decision: frames rendered, and event-camera samples, per decision interval"""
     height: int = 64
+    """frame height in pixels"""
     width: int = 64
+    """frame width in pixels"""
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
-    # host-bridged envs: components of mu kept as the projection target (empty: all)
+    """the part of gymnasium's screen drawn: (top, bottom, left, right) as fractions"""
     physics_index: tuple[int, ...] = ()
+    """host-bridged envs: components of mu kept as the projection target (empty: all; Pong's labelled RAM `[49,54,51,50]`)"""
 
 
 @dataclass(frozen=True)
 class EventsConfig:
     threshold_pos: float = 0.2
+    """contrast threshold C+ of an ON event (change of log intensity)"""
     threshold_neg: float = 0.2
+    """contrast threshold C- of an OFF event"""
     refractory: float = 0.0
+    """seconds: an event closer than this to the pixel's last one is dropped"""
     mismatch_sigma: float = 0.0
+    """relative std of the per-pixel thresholds, drawn once per env"""
     threshold_noise: float = 0.0
+    """std (log units) of per-frame threshold noise, as ESIM's"""
     shot_noise_rate: float = 0.0
+    """shot-noise events per pixel per second"""
     leak_rate: float = 0.0
+    """reference drift (leak events), thresholds per second"""
 
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """When decisions happen. fixed: every N sub-steps; random: after a uniform number of
-    sub-steps in [min_substeps, max_substeps]; events: once `min_events` events arrived
-    since the last decision, between min_substeps and max_substeps (0: N)."""
-
     mode: str = "fixed"
+    """when decisions happen: `fixed` (every N sub-steps), `random` (after a uniform number of sub-steps in [min, max]), `events` (once `control.min_events` events arrived, within [min, max])"""
     min_substeps: int = 1
-    max_substeps: int = 0  # 0: sim.substeps
+    """the shortest decision interval, in sub-steps"""
+    max_substeps: int = 0
+    """the longest decision interval, in sub-steps (0: N)"""
     min_events: int = 50
+    """`mode=events`: events that trigger the next decision"""
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     channels: tuple[int, ...] = (16, 32, 32)
+    """encoder convolution channels, per layer"""
     kernels: tuple[int, ...] = (8, 4, 3)
+    """encoder convolution kernel sizes"""
     strides: tuple[int, ...] = (4, 2, 1)
+    """encoder convolution strides"""
     features: int = 128
+    """encoder feature size (not `snn`)"""
     hidden: tuple[int, ...] = (64, 64)
-    # ceril: EDeC decay weight w ~ U(low, high), d = w / (1 + |w|); or a pair per layer
+    """actor and critic hidden layers"""
     decay_init: tuple[float, ...] = (-1.0, 1.0)
-    padding: str = "valid"  # ceril: "valid" (NatureCNN's) or "same" convolutions
-    # ceril: > 0 adds a leaky integral of the signed events (this decay per bin) as an input channel
+    """`ceril`: EDeC decay weights w ~ U(low, high) at init, d = w / (1 + abs(w)) (the authors' U(-1, 1)); or one (low, high) pair per layer"""
+    padding: str = "valid"
+    """`ceril`: `valid` (NatureCNN's) or `same` convolutions"""
     integrate: float = 0.0
-    # ceril, naturecnn_e, snn: the first convolution gathers at most this many occupied
-    # stride x stride blocks of each bin (events are sparse), dense when a batch holds more; 0: always dense
+    """`ceril`: > 0 adds an input channel, a leaky integral of the signed events with this decay per bin (a log-intensity change image), carried with the encoder's state"""
     sparse_blocks: int = 32
-    detach_encoder: bool | None = None  # None: True for ceril, False for the baselines
-    # what actor and critic read: the encoder's "features", its "projection" of mu, or "both"
+    """`ceril`, `naturecnn_e`, `snn`: the first convolution gathers at most this many occupied stride x stride blocks of each bin, dense for a batch that holds a fuller bin (the same sums either way); 0: always dense"""
+    detach_encoder: bool | None = None
+    """whether the encoder learns from the projection loss alone (null: true for `ceril`, as in the paper; false for the baselines)"""
     head_input: str = "features"
-    head_stack: int = 1  # with head_input=projection: the heads read the last this many decisions' projections
+    """what actor and critic read: `features` (the encoder's, as in the paper), `projection` (the projection head's estimate of mu), or `both`"""
+    head_stack: int = 1
+    """with `head_input=projection`: the heads read the last this many decisions' projections, oldest first (velocities by difference)"""
 
 
 @dataclass(frozen=True)
 class PPOConfig:
     num_envs: int = 8
+    """envs stepped in parallel (the global count over all devices)"""
     num_steps: int = 32
+    """decisions per env per rollout"""
     lr: float = 1e-3
-    encoder_lr: float | None = None  # the encoder and projection head's learning rate (None: lr)
+    """Adam learning rate of the heads (and of the encoder unless `encoder_lr`)"""
+    encoder_lr: float | None = None
+    """learning rate of the encoder and projection head, their own Adam (null: `lr`)"""
     anneal_lr: bool = False
+    """both learning rates decay linearly to 0 at `total_steps` env steps"""
     gamma: float = 0.98
+    """discount per env step (a decision of Delta env steps: gamma^Delta)"""
     gae_lambda: float = 0.8
+    """GAE lambda per env step (lambda^Delta per decision)"""
     epochs: int = 20
-    proj_epochs: int = 1  # encoder epochs on the projection loss (detached encoder only)
-    warmup_updates: int = 0  # first updates train only the encoder (detached), on the initial policy's rollouts
-    # ceril, detached: the projection loss on sequences of this many consecutive decisions,
-    # its gradient through the EDeC recurrence across them (1: one decision, the carry a
-    # constant, as the authors trained it)
+    """PPO epochs over each rollout"""
+    proj_epochs: int = 1
+    """detached encoder: epochs of the projection loss over each rollout"""
+    warmup_updates: int = 0
+    """detached encoder: first updates in which only the encoder learns (heads frozen at init)"""
     proj_sequence: int = 1
+    """`ceril`, detached: the projection loss on sequences of this many consecutive decisions, its gradient through the EDeC recurrence (1: one decision from the stored carry, as the authors trained)"""
     minibatch_size: int = 256
+    """decisions per minibatch"""
     clip: float = 0.2
+    """PPO clip range"""
     ent_coef: float = 0.0
+    """entropy bonus weight"""
     vf_coef: float = 0.5
+    """value loss weight"""
     proj_coef: float = 1.0
-    proj_normalize: bool = False  # projection L1 per component in units of its batch std
-    normalize_obs: bool = False  # model=state: running mean / variance normalisation of mu (SB3's VecNormalize)
-    normalize_targets: bool = False  # the projection head predicts mu normalised by its running mean / variance
-    normalize_reward: bool = False  # rewards divided by the running std of the discounted return (SB3's norm_reward)
+    """projection loss weight"""
+    proj_normalize: bool = False
+    """projection L1 per component in units of its minibatch std"""
+    normalize_obs: bool = False
+    """`model=state`: the MLP reads mu normalised by its running mean and variance (SB3's VecNormalize; saved with the parameters, used unchanged in evaluation)"""
+    normalize_targets: bool = False
+    """models with a projection head: the head predicts mu normalised by its running mean and variance"""
+    normalize_reward: bool = False
+    """rewards divided by the running std of the discounted return (SB3's `norm_reward`; gamma^Delta per decision), clipped at +-10"""
     max_grad_norm: float = 0.5
-    value_loss: str = "mse"  # "mse" or "l1" (paper eq. 6)
+    """global gradient-norm clip"""
+    value_loss: str = "mse"
+    """`mse`, or `l1` (paper eq. 6)"""
     normalize_advantages: bool = True
+    """advantages normalised per minibatch"""
 
 
 @dataclass(frozen=True)
 class DistributedConfig:
-    """Several processes (hosts) training one run, through `jax.distributed.initialize`.
-    `coordinator` "": one process (unless JAX_COORDINATOR_ADDRESS is set); "auto": the
-    cluster's own variables (SLURM, Open MPI, ...); else host:port of process 0, with
-    `num_processes` and `process_id`."""
-
     coordinator: str = ""
+    """several processes on `jax.distributed`: host:port of process 0, `auto` for the cluster's variables (SLURM, Open MPI, ...), or empty for one process (unless JAX_COORDINATOR_ADDRESS is set)"""
     num_processes: int = 0
+    """processes in the run (with a host:port coordinator)"""
     process_id: int = -1
+    """this process's index, 0 to num_processes - 1 (with a host:port coordinator)"""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     env: str = "cartpole"
+    """cartpole, pendulum, mountaincar, pong, or `gym:<gymnasium id>` (host bridge)"""
     model: str = "ceril"
-    preset: str = "best"  # "best": the best recipe measured per env and model; "paper": the authors' PPO table
+    """ceril, naturecnn, naturecnn_e, snn, state"""
+    preset: str = "best"
+    """`best`: the best recipe measured per env and model; `paper`: the authors' PPO table"""
     seed: int = 0
-    total_steps: int = 300_000  # env steps (decisions x interval), over all envs
-    out: str = ""  # run folder; empty: a new numbered folder runs/<env>_<model>_<n>
+    """PRNG seed (the same seed gives the same numbers on CPU)"""
+    total_steps: int = 300_000
+    """env steps to train (decisions x their intervals, over all envs)"""
+    out: str = ""
+    """run folder; empty: a new numbered folder `runs/<env>_<model>_<n>`"""
     resume: str = ""
-    updates_per_chunk: int = 10  # updates per jitted call (between logs/checkpoints)
-    eval_every: int = 2  # chunks between evaluations
+    """a run folder to continue from its last checkpoint"""
+    updates_per_chunk: int = 10
+    """updates per jitted call, between logs and checkpoints"""
+    eval_every: int = 2
+    """chunks between evaluations"""
     eval_episodes: int = 20
-    # Evaluate the policy's mode (SB3's `deterministic=True`), or sample from it, as
-    # rl-baselines3-zoo does for Atari, where a near-uniform policy's mode can be one
-    # fixed action.
+    """episodes per evaluation (envs and seeds of their own)"""
     eval_deterministic: bool = True
-    # At each evaluation, the first decisions of one evaluation episode are filmed and
-    # four of its frames logged to TensorBoard as an image (0: none; host-bridged envs
-    # are not filmed during training).
+    """evaluate the policy's most likely action (SB3's `deterministic=True`); false samples actions, as rl-baselines3-zoo evaluates Atari"""
     tb_video_decisions: int = 50
-    # Local devices the env batch is split over (0: all of this process's devices);
-    # ppo.num_envs is the global count and must divide by the devices of all processes.
+    """at each evaluation, film this many decisions of one evaluation episode and log four of its frames to TensorBoard (`eval_video`; not host-bridged envs); 0: none"""
     devices: int = 0
+    """local devices the env batch is split over (0: all); `ppo.num_envs` must divide by the devices of all processes"""
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     model_cfg: ModelConfig = field(default_factory=ModelConfig)
-    distributed: DistributedConfig = field(default_factory=DistributedConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
 
 PRESET_NAMES = ("best", "paper")
@@ -270,6 +315,75 @@ def preset(env: str, model: str, name: str = "best") -> dict[str, Any]:
 # CLI names: `model` picks the registry entry, `model.*` would clash, so the encoder's
 # options live under `net.*` on the command line.
 CLI_ALIASES = {"net": "model_cfg"}
+
+
+def field_docs(cls) -> dict[str, str]:
+    """A config dataclass's field docstrings (the string literal under each field)."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        is_doc = isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+        if isinstance(node, ast.AnnAssign) and is_doc and isinstance(after.value.value, str):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def keys(cls=None, prefix: str = "") -> list[tuple[str, Any, str | None]]:
+    """Every command-line key: (name as typed, e.g. `net.channels`; default; docstring)."""
+    cls = cls or TrainConfig
+    cli_names = {v: k for k, v in CLI_ALIASES.items()}
+    docs, rows = field_docs(cls), []
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            rows += keys(type(default), f"{prefix}{cli_names.get(f.name, f.name)}.")
+        else:
+            rows.append((prefix + f.name, default, docs.get(f.name)))
+    return rows
+
+
+def show_value(value) -> str:
+    if value is None or isinstance(value, bool):
+        return "null" if value is None else str(value).lower()
+    if isinstance(value, (tuple, list)):
+        return "[" + ",".join(show_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return '""' if value == "" else str(value)
+
+
+def preset_values(key: str) -> list[str]:
+    """Where `preset=best` sets `key` (the CLI name), as 'env: value' or 'env/model: value'."""
+    path = [CLI_ALIASES.get(part, part) for part in key.split(".")]
+
+    def lookup(layer):
+        for part in path:
+            if not isinstance(layer, dict) or part not in layer:
+                return dataclasses.MISSING
+            layer = layer[part]
+        return layer
+
+    layers = [(env, preset(env, "")) for env in ENVS]  # the env's own settings
+    layers += [("/".join(k), v) for k, v in BEST.items() if isinstance(k, tuple)]  # a model's on top
+    found = []
+    for name, layer in layers:
+        value = lookup(layer)
+        if value is not dataclasses.MISSING:
+            found.append(f"{name}: {show_value(value)}")
+    return found
+
+
+def key_table() -> str:
+    """The README's table of every key: default, what `preset=best` sets, meaning."""
+    lines = ["| key | default | preset=best sets | meaning |", "|---|---|---|---|"]
+    for name, default, doc in keys():
+        presets = "; ".join(preset_values(name)) or "-"
+        lines.append(f"| `{name}` | {show_value(default)} | {presets} | {doc or ''} |")
+    return "\n".join(lines) + "\n"
 
 
 def _schema():
@@ -500,3 +614,7 @@ def to_dict(cfg: TrainConfig) -> dict:
 def from_dict(values: dict) -> TrainConfig:
     """A saved config; keys added since it was written take their defaults."""
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))
+
+
+if __name__ == "__main__":  # python -m ceril_jax.config: the README's key table
+    print(key_table(), end="")

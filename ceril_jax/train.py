@@ -356,7 +356,17 @@ def check_devices(cfg: C.TrainConfig) -> None:
         )
 
 
+def usage() -> str:
+    lines = [__doc__.strip(), "", "keys (key=value; `preset=best` sets some per env, see README):"]
+    for name, default, doc in C.keys():
+        lines.append(f"  {name}={C.show_value(default)}\n      {doc}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
+    if any(a in ("-h", "--help") for a in argv):
+        print(usage())
+        return 0
     try:
         cfg = load_config(argv, numbered=not _coordinated(argv))
         start_processes(cfg)

@@ -1,0 +1,40 @@
+"""The key table: generated from the config dataclasses, equal to the README's, and
+every key in it is one the command line takes, with the default it shows."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from ceril_jax import config as C
+from ceril_jax.train import main
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def test_readme_key_table_is_the_generated_one():
+    text = README.read_text()
+    block = re.search(r"<!-- keys:[^\n]*-->\n(.*?)<!-- /keys -->", text, re.S)
+    assert block, "README has no generated key table"
+    assert block.group(1) == C.key_table(), "README's key table is stale: paste `python -m ceril_jax.config`"
+
+
+def test_every_key_is_documented():
+    undocumented = [name for name, _, doc in C.keys() if not doc]
+    assert not undocumented
+
+
+@pytest.mark.parametrize("name,default", [(n, d) for n, d, _ in C.keys() if n not in ("preset", "resume")])
+def test_each_key_is_taken_by_the_command_line_with_its_default(name, default):
+    # preset=paper on CartPole: the authors' CartPole row, which the PPO defaults are
+    cfg = C.parse(["env=cartpole", "preset=paper", f"{name}={C.show_value(default)}"])
+    value = C.to_dict(cfg)
+    for part in name.split("."):
+        value = value[C.CLI_ALIASES.get(part, part)]
+    assert (tuple(value) if isinstance(value, list) else value) == default
+
+
+def test_help_lists_every_key(capsys):
+    assert main(["--help"]) == 0
+    printed = capsys.readouterr().out
+    assert all(f"  {name}=" in printed for name, _, _ in C.keys())
