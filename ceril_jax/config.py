@@ -251,8 +251,10 @@ BEST: dict[Any, dict[str, Any]] = {
             "minibatch_size": 512,
         },
     },
+    # Both learning rates annealed to 0: the final policy holds (without, it swung from
+    # 500 to 335 in the last evaluations of one seed in three).
     ("cartpole", "ceril"): {
-        "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True},
+        "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
         "model_cfg": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
     },
     ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
