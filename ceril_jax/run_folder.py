@@ -79,8 +79,8 @@ def numbered_folder(root: Path, stem: str) -> Path:
 
 
 def remove_temporaries(out: Path) -> list[Path]:
-    """Delete the `.tmp` files an interrupted `atomic_write` left in `out`."""
-    leftovers = sorted(out.glob("*.tmp"))
+    """Delete the `.tmp` files an interrupted `atomic_write` (or video) left in `out`."""
+    leftovers = sorted(p for pattern in ("*.tmp", "*.tmp.gif", "*.tmp.mp4") for p in out.glob(pattern))
     for path in leftovers:
         path.unlink()
     return leftovers

@@ -199,20 +199,36 @@ def write_video(path: Path, frames, fps: float = 30.0) -> Path:
     if path.suffix == ".mp4" and not has_ffmpeg():
         raise ValueError(f"{path}: MP4 needs imageio's ffmpeg plugin (pip install imageio-ffmpeg), or write a .gif")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")  # renamed over `path` once complete, as atomic_write does
+    # Written to NAME.tmp.SUFFIX (ffmpeg picks its container by the suffix) and renamed
+    # over `path` once complete, as atomic_write does.
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
     if path.suffix == ".gif":
         writer = imageio.get_writer(tmp, format="GIF", mode="I", duration=1000.0 / fps, loop=0)
-    else:  # libx264 wants even sizes; macro_block_size=2 pads to them instead of 16
+    else:  # libx264's yuv420p wants even sizes: frames are padded to them (not resized)
         writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, macro_block_size=2, quality=8)
     try:
         with writer:
             for frame in frames:
-                writer.append_data(np.asarray(frame))
+                frame = np.asarray(frame)
+                if path.suffix == ".mp4":
+                    frame = _pad_even(frame)
+                writer.append_data(frame)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(path)
     return path
+
+
+def _pad_even(frame: np.ndarray) -> np.ndarray:
+    """`frame` padded at the bottom and right with the background to even sizes."""
+    h, w = frame.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return frame
+    out = np.empty((h + h % 2, w + w % 2, 3), np.uint8)
+    out[:] = BACKGROUND
+    out[:h, :w] = frame
+    return out
 
 
 def has_ffmpeg() -> bool:

@@ -97,3 +97,15 @@ def test_write_video_gif_round_trip(tmp_path):
     assert auto.suffix == (".mp4" if viz.has_ffmpeg() else ".gif") and auto.exists()
     with pytest.raises(ValueError, match="allowed video formats"):
         viz.write_video(tmp_path / "clip.avi", frames)
+
+
+def test_write_video_mp4_pads_to_even_sizes(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")  # the `video` extra (in the test extra too)
+    frames = np.zeros((4, 31, 47, 3), np.uint8)
+    frames[:, 10:20, 10:20] = (60, 150, 255)
+    path = viz.write_video(tmp_path / "clip.mp4", frames, fps=10)
+    back = iio.imread(path)
+    assert back.shape == (4, 32, 48, 3)  # padded with the background, not resized
+    assert np.abs(back[2, 15, 15].astype(int) - (60, 150, 255)).max() <= 12  # H.264 is lossy
+    assert np.abs(back[2, 31, 47].astype(int) - (16, 16, 22)).max() <= 12
+    assert not list(tmp_path.glob("*.tmp*"))
