@@ -19,9 +19,13 @@ from flax import struct
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
+from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import data_mesh, replicated, runner_shardings
 from ceril_jax.ppo.gae import continuous_gae, interval_reward
+from ceril_jax.ppo.losses import ProjectionBatch, apply_grads, decision_sequences, join_params, split_params
+
+__all__ = ["ProjectionBatch", "Runner", "Trainer", "TrainEnv", "make_train", "join_params", "split_params"]
 
 
 # ----------------------------------------------------------------------------- envs
@@ -112,17 +116,6 @@ class Transition(NamedTuple):
     events: jax.Array  # events in the interval
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     head_input: jax.Array  # what the heads read in the rollout (cached for the heads' epochs)
-
-
-class ProjectionBatch(NamedTuple):
-    """What the encoder's projection loss reads: sequences [B, K] of consecutive
-    decisions (K = ppo.proj_sequence), with the carry [B] before the first."""
-
-    obs: jax.Array
-    valid: jax.Array
-    reset: jax.Array
-    physics: jax.Array
-    carry: Any
 
 
 class EvalCarry(NamedTuple):
@@ -322,103 +315,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
         runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
         return runner, transition
 
-    def ppo_terms(policy, value, mb: Transition, advantages, returns):
-        log_prob = policy.log_prob(mb.action)
-        ratio = jnp.exp(log_prob - mb.log_prob)
-        adv = advantages
-        if p.normalize_advantages:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - p.clip, 1 + p.clip) * adv))
-        err = value - returns
-        value_loss = jnp.mean(jnp.abs(err)) if p.value_loss == "l1" else 0.5 * jnp.mean(err**2)
-        entropy = jnp.mean(policy.entropy())
-        loss = pg_loss + p.vf_coef * value_loss - p.ent_coef * entropy
-        approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
-        return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
-
-    def projection_error(projection, physics, target_stats):
-        # Target: mu at the same time as the observation, per environment; with
-        # normalize_targets, in units of its running mean and std (so the head, and the
-        # heads that read it, work in those units). Optionally each component's error
-        # in units of its spread in the minibatch, so that a small-range component
-        # (CartPole's angle, +-0.21 rad) weighs as much as a large one.
-        if target_stats is not None:
-            physics = running.normalize(target_stats, physics)
-        err = jnp.abs(projection - physics)
-        if p.proj_normalize:
-            spread = jnp.std(physics.reshape(-1, physics.shape[-1]), axis=0)
-            err = err / (jax.lax.stop_gradient(spread) + 1e-3)
-        return jnp.mean(err)
-
-    def joint_loss(params, mb, advantages, returns, target_stats):
-        out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
-        loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns)
-        proj = projection_error(out.projection, mb.physics, target_stats)
-        return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
-
-    def heads_loss(heads, mb, advantages, returns):
-        policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, method=agent.heads_only)
-        return ppo_terms(policy, value, mb, advantages, returns)
-
-    K = p.proj_sequence
-
-    def body_loss(body, heads, mb, target_stats):
-        params = join_params(jax.lax.stop_gradient(heads), body)
-        if K == 1:  # one decision from its stored carry (any encoder)
-            projection = agent.apply(params, mb.obs[:, 0], mb.carry, mb.reset[:, 0], mb.valid[:, 0]).projection[:, None]
-        else:
-            # mb: sequences [S, K, ...] of consecutive decisions from the carry before the
-            # first; the bins of all K run as one sequence, episode starts cut inside it.
-            S = mb.reset.shape[0]
-            starts = jnp.zeros(mb.valid.shape, bool).at[:, :, 0].set(mb.reset)
-            bins = lambda x: x.reshape((S, K * N) + x.shape[3:])
-            projection = agent.apply(
-                params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N
-            ).projection
-        proj = projection_error(projection, mb.physics, target_stats)
-        return p.proj_coef * proj, dict(projection_loss=proj)
-
-    def decision_sequences(traj: Transition) -> ProjectionBatch:
-        """[T, E] decisions -> [T / K * E] sequences of K consecutive decisions of one env,
-        with the carry before each sequence."""
-        steps, envs = traj.reset.shape
-
-        def split(x):
-            x = jnp.swapaxes(x.reshape((steps // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
-            return x.reshape((steps // K * envs, K) + x.shape[3:])
-
-        carry = jax.tree.map(lambda c: split(c)[:, 0], traj.carry)
-        return ProjectionBatch(
-            obs=split(traj.obs),
-            valid=split(traj.valid),
-            reset=split(traj.reset),
-            physics=split(traj.physics),
-            carry=carry,
-        )
-
-    def apply_grads(grads, state, tree, optimizer):
-        updates, state = optimizer.update(grads, state, tree)
-        return optax.apply_updates(tree, updates), state
-
-    def epochs(n_epochs, step_fn, carry, flat, key):
-        """`n_epochs` passes over `num_minibatches` shuffled minibatches of `flat` (items
-        along the leading axis), through `step_fn`."""
-        items = jax.tree.leaves(flat)[0].shape[0]
-
-        def minibatch_step(carry, indices):
-            # Gather each minibatch where it is used: a shuffled copy of the whole batch
-            # (event volumes: 256 MB at the CartPole defaults) would cost a pass more.
-            return step_fn(carry, jax.tree.map(lambda x: x[indices], flat))
-
-        def epoch(state, _):
-            carry, key = state
-            key, k_perm = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, items).reshape(num_minibatches, items // num_minibatches)
-            carry, metrics = jax.lax.scan(minibatch_step, carry, perm)
-            return (carry, key), metrics
-
-        (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
-        return carry, jax.tree.map(jnp.mean, metrics)
+    # The losses with this run's agent and settings bound (ceril_jax/ppo/losses.py).
+    joint_loss = partial(losses.joint_loss, agent, p)
+    heads_loss = partial(losses.heads_loss, agent, p)
+    body_loss = partial(losses.body_loss, agent, p, N)
+    epochs = partial(losses.epochs, num_minibatches=num_minibatches)
 
     def rollout(runner: Runner):
         return jax.lax.scan(rollout_step, runner, None, length=T)
@@ -466,13 +367,14 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb, target_stats)
                 return apply_grads(grads, state, body, body_opt), metrics
 
-            trained, metrics = epochs(p.epochs, heads_step, (heads, heads_state), flat, k_heads)
+            trained, metrics = epochs(p.epochs, step_fn=heads_step, carry=(heads, heads_state), flat=flat, key=k_heads)
             # Warm-up: the encoder first learns on the initial policy's rollouts, so the
             # heads do not chase features that are still forming.
             warm = runner.update < p.warmup_updates
             heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
+            sequences = decision_sequences(traj, p.proj_sequence)
             (body, body_state), body_metrics = epochs(
-                p.proj_epochs, body_step, (body, body_state), decision_sequences(traj), k_body
+                p.proj_epochs, step_fn=body_step, carry=(body, body_state), flat=sequences, key=k_body
             )
             metrics.update(body_metrics)
         else:
@@ -489,7 +391,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
                 return (heads, body, hs, bs), metrics
 
             (heads, body, heads_state, body_state), metrics = epochs(
-                p.epochs, joint_step, (heads, body, heads_state, body_state), flat, k_heads
+                p.epochs, step_fn=joint_step, carry=(heads, body, heads_state, body_state), flat=flat, key=k_heads
             )
         params, opt_state = {**runner.params, **join_params(heads, body)}, (heads_state, body_state)
         metrics["loss"] = (
@@ -582,7 +484,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     def projection_loss(params, traj: Transition):
         heads, body = split_params(params)
-        return body_loss(body, heads, decision_sequences(traj), params.get(running.TARGETS))[1]["projection_loss"]
+        sequences = decision_sequences(traj, p.proj_sequence)
+        return body_loss(body, heads, sequences, params.get(running.TARGETS))[1]["projection_loss"]
 
     return Trainer(
         config=cfg,
@@ -597,16 +500,6 @@ def make_train(cfg: TrainConfig) -> Trainer:
         projection_loss=projection_loss,
         evaluate=evaluate,
     )
-
-
-def split_params(params):
-    """{"params": {...}} -> (heads, body): actor-critic heads, and everything else."""
-    inner = params["params"]
-    return inner["heads"], {k: v for k, v in inner.items() if k != "heads"}
-
-
-def join_params(heads, body):
-    return {"params": {**body, "heads": heads}}
 
 
 def episode_decisions(cfg: TrainConfig, max_steps: int) -> int:

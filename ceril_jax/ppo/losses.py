@@ -1,0 +1,153 @@
+"""PPO's losses, the projection loss and the minibatch loop, as pure functions.
+
+Kept apart from the trainer (as brax keeps `losses.py`) so that each can be tested on
+its own: `ppo_terms` is the clipped surrogate, the value loss and the entropy of a
+minibatch; `projection_error` the encoder's loss against mu; `joint_loss`,
+`heads_loss` and `body_loss` apply the agent and combine them for the two update paths
+(end to end, or heads and a detached encoder apart); `epochs` runs shuffled minibatch
+passes of any step function.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from ceril_jax.config import PPOConfig
+from ceril_jax.ppo import normalize as running
+
+
+class ProjectionBatch(NamedTuple):
+    """What the encoder's projection loss reads: sequences [B, K] of consecutive
+    decisions (K = ppo.proj_sequence), with the carry [B] before the first."""
+
+    obs: jax.Array
+    valid: jax.Array
+    reset: jax.Array
+    physics: jax.Array
+    carry: Any
+
+
+def split_params(params):
+    """{"params": {...}} -> (heads, body): actor-critic heads, and everything else."""
+    inner = params["params"]
+    return inner["heads"], {k: v for k, v in inner.items() if k != "heads"}
+
+
+def join_params(heads, body):
+    return {"params": {**body, "heads": heads}}
+
+
+def ppo_terms(policy, value, mb, advantages, returns, p: PPOConfig):
+    """The PPO loss of a minibatch (`mb`: its actions and the rollout's log-probs) and its
+    parts: clipped surrogate, value loss (`p.value_loss`), entropy, approximate KL."""
+    log_prob = policy.log_prob(mb.action)
+    ratio = jnp.exp(log_prob - mb.log_prob)
+    adv = advantages
+    if p.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - p.clip, 1 + p.clip) * adv))
+    err = value - returns
+    value_loss = jnp.mean(jnp.abs(err)) if p.value_loss == "l1" else 0.5 * jnp.mean(err**2)
+    entropy = jnp.mean(policy.entropy())
+    loss = pg_loss + p.vf_coef * value_loss - p.ent_coef * entropy
+    approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
+    return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
+
+
+def projection_error(projection, physics, target_stats, proj_normalize: bool):
+    """Mean absolute error of the projection head against mu at the observation's time.
+    With running target statistics, mu in their units (the head, and the heads that read
+    it, work in those units); with `proj_normalize`, each component's error in units of
+    its spread in the minibatch, so that a small-range component (CartPole's angle,
+    +-0.21 rad) weighs as much as a large one."""
+    if target_stats is not None:
+        physics = running.normalize(target_stats, physics)
+    err = jnp.abs(projection - physics)
+    if proj_normalize:
+        spread = jnp.std(physics.reshape(-1, physics.shape[-1]), axis=0)
+        err = err / (jax.lax.stop_gradient(spread) + 1e-3)
+    return jnp.mean(err)
+
+
+def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stats):
+    """End to end: the PPO loss and the weighted projection loss, through the encoder."""
+    out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
+    loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns, p)
+    proj = projection_error(out.projection, mb.physics, target_stats, p.proj_normalize)
+    return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
+
+
+def heads_loss(agent, p: PPOConfig, heads, mb, advantages, returns):
+    """Detached encoder: the PPO loss of the heads on the inputs the rollout computed."""
+    policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, method=agent.heads_only)
+    return ppo_terms(policy, value, mb, advantages, returns, p)
+
+
+def body_loss(agent, p: PPOConfig, num_substeps: int, body, heads, mb: ProjectionBatch, target_stats):
+    """Detached encoder: the projection loss of the encoder and projection head, on
+    sequences of `p.proj_sequence` decisions (one: from each decision's stored carry)."""
+    params = join_params(jax.lax.stop_gradient(heads), body)
+    K, N = p.proj_sequence, num_substeps
+    if K == 1:  # one decision from its stored carry (any encoder)
+        projection = agent.apply(params, mb.obs[:, 0], mb.carry, mb.reset[:, 0], mb.valid[:, 0]).projection[:, None]
+    else:
+        # mb: sequences [S, K, ...] of consecutive decisions from the carry before the
+        # first; the bins of all K run as one sequence, episode starts cut inside it.
+        S = mb.reset.shape[0]
+        starts = jnp.zeros(mb.valid.shape, bool).at[:, :, 0].set(mb.reset)
+        bins = lambda x: x.reshape((S, K * N) + x.shape[3:])
+        projection = agent.apply(
+            params, bins(mb.obs), mb.carry, jnp.zeros(S, bool), bins(mb.valid), bins(starts), N
+        ).projection
+    proj = projection_error(projection, mb.physics, target_stats, p.proj_normalize)
+    return p.proj_coef * proj, dict(projection_loss=proj)
+
+
+def decision_sequences(traj, K: int) -> ProjectionBatch:
+    """A rollout's [T, E] decisions -> [T / K * E] sequences of K consecutive decisions of
+    one env, with the carry before each sequence."""
+    steps, envs = traj.reset.shape
+
+    def split(x):
+        x = jnp.swapaxes(x.reshape((steps // K, K) + x.shape[1:]), 1, 2)  # [T/K, E, K, ...]
+        return x.reshape((steps // K * envs, K) + x.shape[3:])
+
+    carry = jax.tree.map(lambda c: split(c)[:, 0], traj.carry)
+    return ProjectionBatch(
+        obs=split(traj.obs),
+        valid=split(traj.valid),
+        reset=split(traj.reset),
+        physics=split(traj.physics),
+        carry=carry,
+    )
+
+
+def apply_grads(grads, state, tree, optimizer):
+    updates, state = optimizer.update(grads, state, tree)
+    return optax.apply_updates(tree, updates), state
+
+
+def epochs(n_epochs: int, num_minibatches: int, step_fn, carry, flat, key):
+    """`n_epochs` passes over `num_minibatches` shuffled minibatches of `flat` (items
+    along the leading axis), through `step_fn(carry, minibatch) -> (carry, metrics)`;
+    the metrics averaged over all of them."""
+    items = jax.tree.leaves(flat)[0].shape[0]
+
+    def minibatch_step(carry, indices):
+        # Gather each minibatch where it is used: a shuffled copy of the whole batch
+        # (event volumes: 256 MB at the CartPole defaults) would cost a pass more.
+        return step_fn(carry, jax.tree.map(lambda x: x[indices], flat))
+
+    def epoch(state, _):
+        carry, key = state
+        key, k_perm = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, items).reshape(num_minibatches, items // num_minibatches)
+        carry, metrics = jax.lax.scan(minibatch_step, carry, perm)
+        return (carry, key), metrics
+
+    (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
+    return carry, jax.tree.map(jnp.mean, metrics)
