@@ -17,8 +17,10 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from ceril_jax.nets.registry import MODELS as REGISTRY
+
 ENVS = ("cartpole", "pendulum", "mountaincar", "pong")  # and "gym:<gymnasium id>" (host bridge)
-MODELS = ("ceril", "naturecnn", "naturecnn_e", "snn", "state")
+MODELS = tuple(REGISTRY)  # ceril_jax/nets/registry.py: one entry per model
 CONTROL_MODES = ("fixed", "random", "events")
 
 
@@ -514,13 +516,13 @@ def validate(cfg: TrainConfig) -> None:
         _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
     _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
     _check(
-        not p.normalize_obs or cfg.model == "state",
+        not p.normalize_obs or REGISTRY[cfg.model].input == "state",
         "ppo.normalize_obs",
         p.normalize_obs,
         "false unless model=state (the other models read pixels or events)",
     )
     _check(
-        not p.normalize_targets or cfg.model != "state",
+        not p.normalize_targets or REGISTRY[cfg.model].encoder is not None,
         "ppo.normalize_targets",
         p.normalize_targets,
         "false for model=state (it has no projection head; see ppo.normalize_obs)",
@@ -536,7 +538,7 @@ def validate(cfg: TrainConfig) -> None:
     )
     _check(c.min_events >= 1, "control.min_events", c.min_events, "integers >= 1")
     _check(
-        c.mode != "events" or cfg.model in ("ceril", "naturecnn_e", "snn"),
+        c.mode != "events" or REGISTRY[cfg.model].reads_events,
         "control.mode",
         c.mode,
         "'fixed' or 'random' for models that see no events",
@@ -551,15 +553,16 @@ def validate(cfg: TrainConfig) -> None:
         f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}",
     )
     m = cfg.model_cfg
-    detached = m.detach_encoder if m.detach_encoder is not None else cfg.model == "ceril"
+    info = REGISTRY[cfg.model]
+    detached = m.detach_encoder if m.detach_encoder is not None else info.detached
     _check(
-        p.warmup_updates == 0 or (detached and cfg.model != "state"),
+        p.warmup_updates == 0 or (detached and info.encoder is not None),
         "ppo.warmup_updates",
         p.warmup_updates,
         "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)",
     )
     _check(
-        p.proj_sequence == 1 or (detached and cfg.model == "ceril"),
+        p.proj_sequence == 1 or (detached and info.sequences),
         "ppo.proj_sequence",
         p.proj_sequence,
         "1 unless model=ceril with a detached encoder",
@@ -571,7 +574,7 @@ def validate(cfg: TrainConfig) -> None:
 
     _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
     _check(
-        m.head_input == "features" or cfg.model != "state",
+        m.head_input == "features" or REGISTRY[cfg.model].encoder is not None,
         "net.head_input",
         m.head_input,
         "'features' for model=state (its input is mu already)",

@@ -38,3 +38,18 @@ def test_help_lists_every_key(capsys):
     assert main(["--help"]) == 0
     printed = capsys.readouterr().out
     assert all(f"  {name}=" in printed for name, _, _ in C.keys())
+
+
+def test_model_registry_options_are_config_fields():
+    """Each model's net.* options exist in ModelConfig, and each ModelConfig field is read
+    by some model or by the agent (heads, detach), so none is set in vain."""
+    import dataclasses
+
+    from ceril_jax.nets.registry import MODELS
+
+    fields = {f.name for f in dataclasses.fields(C.ModelConfig)}
+    used = {option for info in MODELS.values() for option in info.options}
+    assert used <= fields
+    agent_fields = {"hidden", "detach_encoder", "head_input", "head_stack"}
+    assert fields - used == agent_fields
+    assert C.MODELS == tuple(MODELS)

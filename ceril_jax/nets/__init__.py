@@ -21,31 +21,13 @@ from ceril_jax.nets.distributions import Categorical, Gaussian
 from ceril_jax.nets.edec import EDeC, EDeNN, decay_recurrence, reset_carry
 from ceril_jax.nets.heads import ActorCritic, Projection
 from ceril_jax.nets.layers import SPARSE_BLOCKS
+from ceril_jax.nets.registry import MODELS, ModelInfo
 
-# What each model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
-# [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
-MODEL_INPUTS = {"ceril": "volume", "naturecnn": "rgb", "naturecnn_e": "event_frame", "snn": "volume", "state": "state"}
+# Derived from the registry (ceril_jax/nets/registry.py), kept for the library's users.
+MODEL_INPUTS = {name: info.input for name, info in MODELS.items()}
+ENCODER_OPTIONS = {name: info.encoder_options for name, info in MODELS.items()}
 # What the actor and critic may read (see Agent.head_input).
 HEAD_INPUTS = ("features", "projection", "both")
-# Encoder options a user may set per model (the rest of the agent: heads, detach).
-ENCODER_OPTIONS = {
-    "ceril": (
-        "channels",
-        "kernels",
-        "strides",
-        "features",
-        "partial",
-        "recurrence",
-        "decay_init",
-        "padding",
-        "integrate",
-        "sparse_blocks",
-    ),
-    "naturecnn": ("channels", "kernels", "strides", "features"),
-    "naturecnn_e": ("channels", "kernels", "strides", "features", "sparse_blocks"),
-    "snn": ("channels", "kernels", "strides", "leak", "threshold", "sparse_blocks"),
-    "state": (),
-}
 
 
 @struct.dataclass
@@ -174,25 +156,25 @@ def make_model(
         raise ValueError(
             f"unknown option(s) {unknown} for model {name!r}: allowed options are {list(ENCODER_OPTIONS[name])}"
         )
-    encoders = {"ceril": EDeNN, "naturecnn": NatureCNN, "naturecnn_e": NatureCNN, "snn": SNN}
-    if "sparse_blocks" in ENCODER_OPTIONS[name]:  # the models that read events (NatureCNN's default is dense, for RGB)
+    info = MODELS[name]
+    if "sparse_blocks" in info.options:  # the models that read events (NatureCNN's default is dense, for RGB)
         encoder_options.setdefault("sparse_blocks", SPARSE_BLOCKS)
+    encoder_cls = {"EDeNN": EDeNN, "NatureCNN": NatureCNN, "SNN": SNN}.get(info.encoder)
     encoder = (
-        encoders[name](**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()})
-        if name in encoders
+        encoder_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in encoder_options.items()})
+        if encoder_cls
         else None
     )
-    detach = (name == "ceril") if detach_encoder is None else detach_encoder
     agent = Agent(
         encoder=encoder,
         heads=ActorCritic(action_size, discrete, tuple(hidden)),
         state_size=state_size,
-        recurrent=name in ("ceril", "snn"),
-        detach_encoder=detach,
+        recurrent=info.recurrent,
+        detach_encoder=info.detached if detach_encoder is None else detach_encoder,
         head_input=head_input,
         head_stack=head_stack,
     )
-    return ModelSpec(name=name, input=MODEL_INPUTS[name], module=agent, obs_shape=tuple(obs_shape))
+    return ModelSpec(name=name, input=info.input, module=agent, obs_shape=tuple(obs_shape))
 
 
 __all__ = [
@@ -201,6 +183,8 @@ __all__ = [
     "Agent",
     "AgentOutput",
     "MODEL_INPUTS",
+    "MODELS",
+    "ModelInfo",
     "HEAD_INPUTS",
     "EDeC",
     "EDeNN",

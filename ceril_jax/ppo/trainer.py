@@ -147,15 +147,9 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     state_size = base.state_size
     obs = jax.eval_shape(lambda k: env.view(env.reset(k).obs), jax.random.PRNGKey(0))
     m = cfg.model_cfg
-    options = {}
-    if cfg.model in ("ceril", "naturecnn", "naturecnn_e", "snn"):
-        options = dict(channels=m.channels, kernels=m.kernels, strides=m.strides)
-        if cfg.model != "snn":
-            options["features"] = m.features
-        if "sparse_blocks" in nets.ENCODER_OPTIONS[cfg.model]:  # the models that read events
-            options["sparse_blocks"] = m.sparse_blocks
-        if cfg.model == "ceril":
-            options.update(decay_init=tuple(m.decay_init), padding=m.padding, integrate=m.integrate)
+    options = {name: getattr(m, name) for name in nets.MODELS[cfg.model].options}
+    if "decay_init" in options:
+        options["decay_init"] = tuple(options["decay_init"])
     return nets.make_model(
         cfg.model,
         obs_shape=obs.shape,
@@ -172,7 +166,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
 
 def make_train(cfg: TrainConfig) -> Trainer:
     p = cfg.ppo
-    env = TrainEnv(cfg, nets.MODEL_INPUTS[cfg.model])
+    env = TrainEnv(cfg, nets.MODELS[cfg.model].input)
     model = _model_spec(cfg, env)
     agent = model.module
     E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps

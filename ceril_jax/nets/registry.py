@@ -1,0 +1,51 @@
+"""The models, one entry each: what it reads, its encoder and the options it takes.
+
+Every fact about a model lives here; the config's checks, the trainer and `make_model`
+read them (this module imports nothing heavy, so the config can).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# What a model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
+# [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
+INPUTS = ("volume", "event_frame", "rgb", "state")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    input: str  # one of INPUTS
+    encoder: str | None  # the encoder's class in ceril_jax.nets (None: the heads read mu)
+    options: tuple[str, ...]  # ModelConfig fields (net.*) passed to the encoder
+    extra_options: tuple[str, ...] = ()  # encoder arguments for library users (not in ModelConfig)
+    recurrent: bool = False  # the encoder carries a state from decision to decision
+    detached: bool = False  # net.detach_encoder's default: the encoder learns from the projection loss alone
+    sequences: bool = False  # ppo.proj_sequence > 1 can train it through its recurrence
+
+    @property
+    def reads_events(self) -> bool:
+        return self.input in ("volume", "event_frame")
+
+    @property
+    def encoder_options(self) -> tuple[str, ...]:
+        return self.options + self.extra_options
+
+
+_CONVS = ("channels", "kernels", "strides")
+MODELS: dict[str, ModelInfo] = {
+    # The paper's CERiL: EDeNN on the event count volume, trained by the projection loss.
+    "ceril": ModelInfo(
+        "volume",
+        "EDeNN",
+        (*_CONVS, "features", "decay_init", "padding", "integrate", "sparse_blocks"),
+        extra_options=("partial", "recurrence"),
+        recurrent=True,
+        detached=True,
+        sequences=True,
+    ),
+    "naturecnn": ModelInfo("rgb", "NatureCNN", (*_CONVS, "features")),
+    "naturecnn_e": ModelInfo("event_frame", "NatureCNN", (*_CONVS, "features", "sparse_blocks")),
+    "snn": ModelInfo("volume", "SNN", (*_CONVS, "sparse_blocks"), extra_options=("leak", "threshold"), recurrent=True),
+    "state": ModelInfo("state", None, ()),
+}
