@@ -352,7 +352,8 @@ def check_devices(cfg: C.TrainConfig) -> None:
     check(cfg.devices, cfg.ppo.num_envs)
     if len(mesh_devices(cfg.devices)) > 1 and sim.is_bridged(cfg.env):
         raise ValueError(
-            f"env={cfg.env!r} runs on the host through the gymnasium bridge, on one device: give devices=1"
+            f"env={cfg.env!r} runs on the host through the gymnasium bridge, on one device of one process: "
+            "give devices=1 (and no distributed.coordinator)"
         )
 
 
