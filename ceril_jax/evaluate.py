@@ -12,7 +12,7 @@ Reloads the run's config and checkpoint, runs the policy (greedy, or sampled wit
 `video_format` says): the frame and, for event models, its events (ON blue, OFF red),
 the simulated time, the action held, the decision ticks, and the projection head's
 estimate of mu beside the true mu. Frames are upscaled `scale` times (0: to 320 pixels
-on the short side), and `episode.png` holds four frames of it side by side.
+on the short side), and `episode.png` holds four frames of it, two by two.
 """
 
 from __future__ import annotations
