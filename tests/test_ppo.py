@@ -108,13 +108,18 @@ def tiny(**overrides):
 
 
 def test_projection_target_is_per_env_and_time_aligned():
-    """With model=state the observation is mu itself: the stored target must equal it."""
+    """The stored target mu of each decision is the state the model saw: drawing it gives
+    the observed frame (model=naturecnn reads the latest RGB frame), env by env."""
     from ceril_jax.ppo.trainer import make_train
 
-    trainer = make_train(tiny(model="state", **{"ppo.num_steps": 60}))
+    trainer = make_train(tiny(model="naturecnn", **{"ppo.num_steps": 60}))
     runner = trainer.init(jax.random.PRNGKey(0))
     _, traj = jax.jit(trainer.rollout)(runner)
-    np.testing.assert_array_equal(traj.obs, traj.physics)
+    base = trainer.env.base
+    drawn = jax.vmap(jax.vmap(lambda mu: base.render(base.q_from_physics(mu))))(traj.physics)
+    np.testing.assert_allclose(np.asarray(drawn), np.asarray(traj.obs), atol=1e-5)
+    # a target one decision late would draw the next frame instead
+    assert np.abs(np.asarray(drawn[1:]) - np.asarray(traj.obs[:-1])).max() > 0.1
     assert np.abs(np.asarray(traj.physics[:, 0] - traj.physics[:, 1])).max() > 0  # not broadcast
     assert np.asarray(traj.done).sum() > 0  # covers episodes that ended and reset
 

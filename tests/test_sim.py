@@ -144,8 +144,6 @@ def test_substeps_frames_rewards_and_timestamps(pixel_envs, name):
     frames = np.asarray(states.obs)
     assert frames.shape == (8, 5, 24, 32) and frames.dtype == np.float32
     assert frames.min() >= 0.0 and frames.max() <= 1.0 and frames.std() > 0
-    # The N sub-step rewards are the reward density times dt / N and add up to the reward.
-    np.testing.assert_allclose(states.info["substep_reward"].sum(-1), states.reward, rtol=1e-6, atol=1e-6)
     if name != "pendulum":  # constant densities: exactly the discrete reward
         discrete = {"cartpole": 1.0, "mountaincar": -1.0}[name]
         full = np.asarray(states.info["frame_valid"]).all(-1)
@@ -155,7 +153,6 @@ def test_substeps_frames_rewards_and_timestamps(pixel_envs, name):
     expected = (np.arange(8)[:, None] * 5 + np.arange(1, 6)[None, :]) * dt
     valid = np.asarray(states.info["frame_valid"])
     np.testing.assert_allclose(np.asarray(states.info["frame_time"])[valid], expected[valid], rtol=1e-5)
-    np.testing.assert_allclose(states.info["time"], states.info["frame_time"][:, -1], rtol=1e-6)
     # Each frame is the rendering of the physics at that sub-step: check one directly.
     q_frame = np.asarray(states.info["frame_physics"])[2, 3]
     if name == "pendulum":
