@@ -396,3 +396,27 @@ def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
     assert done.any() and np.abs(want - raw).max() > 0.1
     np.testing.assert_allclose(scaled.reward, want, rtol=1e-4)
     np.testing.assert_array_equal(scaled.action, plain.action)
+
+
+def test_evaluate_returns_equal_a_plain_loop_per_episode():
+    """`trainer.evaluate` (batched, masked after each episode's end) against one episode at
+    a time in a Python loop: env.step until done, the greedy action of the same policy."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"eval_episodes": 3}))
+    params = trainer.init(jax.random.PRNGKey(0)).params
+    key = jax.random.PRNGKey(7)
+    batched = np.asarray(trainer.evaluate(params, key))
+    env, module = trainer.eval_env.env, trainer.model.module
+    step = jax.jit(env.step)
+    greedy = jax.jit(lambda obs: module.apply(params, obs[None], (), jnp.ones(1, bool)).policy.mode()[0])
+    reset_keys = jax.random.split(jax.random.split(key)[0], 3)  # evaluation's own reset seeds
+    for i in range(3):
+        state, total = env.reset(reset_keys[i]), 0.0
+        for _ in range(trainer.max_decisions):
+            state = step(state, greedy(state.obs))
+            total += float(state.reward)
+            if float(state.done) > 0:
+                break
+        np.testing.assert_allclose(batched[i], total, rtol=1e-5)
+    assert len(set(np.round(batched, 3))) > 1  # three different episodes
