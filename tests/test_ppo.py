@@ -420,3 +420,22 @@ def test_evaluate_returns_equal_a_plain_loop_per_episode():
                 break
         np.testing.assert_allclose(batched[i], total, rtol=1e-5)
     assert len(set(np.round(batched, 3))) > 1  # three different episodes
+
+
+def test_pendulum_rollout_stores_the_gaussian_log_density_of_its_actions():
+    """The continuous-action path: the log-probabilities PPO's ratio divides by are the
+    diagonal Gaussian's log density of the stored actions (NumPy, from the policy's mean
+    and std recomputed on the stored observations), and the torques are not all clipped."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(env="pendulum", model="state"))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(trainer.rollout)(runner)
+    module = trainer.model.module
+    obs = np.asarray(traj.obs).reshape(-1, traj.obs.shape[-1])
+    policy = module.apply(runner.params, jnp.asarray(obs), (), jnp.zeros(obs.shape[0], bool)).policy
+    mean, std = np.asarray(policy.mean), np.exp(np.asarray(policy.log_std))
+    action = np.asarray(traj.action).reshape(mean.shape)
+    density = np.sum(-0.5 * ((action - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(traj.log_prob).reshape(-1), density, rtol=1e-4, atol=1e-4)
+    assert action.shape[-1] == 1 and np.abs(action).min() < 2.0 and np.std(action) > 0.1
