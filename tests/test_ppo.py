@@ -439,3 +439,19 @@ def test_pendulum_rollout_stores_the_gaussian_log_density_of_its_actions():
     density = np.sum(-0.5 * ((action - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi), axis=-1)
     np.testing.assert_allclose(np.asarray(traj.log_prob).reshape(-1), density, rtol=1e-4, atol=1e-4)
     assert action.shape[-1] == 1 and np.abs(action).min() < 2.0 and np.std(action) > 0.1
+
+
+def test_auto_reset_starts_a_fresh_episode_after_each_end():
+    """After a decision that ended an episode the env continues from gymnasium's reset
+    distribution (CartPole: every component in [-0.05, 0.05]); the others continue."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"ppo.num_steps": 80}))
+    _, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(1)))
+    done, mu = np.asarray(traj.done) > 0, np.asarray(traj.physics)
+    ended = np.argwhere(done[:-1])
+    assert len(ended) >= 2
+    for t, e in ended:
+        assert np.abs(mu[t + 1, e]).max() <= 0.05, (t, e, mu[t + 1, e])
+    # a continuing env moves on from where it was (the pole has left the reset box)
+    assert (np.abs(mu[1:][~done[:-1]]) > 0.05).any()
