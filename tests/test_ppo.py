@@ -455,3 +455,18 @@ def test_auto_reset_starts_a_fresh_episode_after_each_end():
         assert np.abs(mu[t + 1, e]).max() <= 0.05, (t, e, mu[t + 1, e])
     # a continuing env moves on from where it was (the pole has left the reset box)
     assert (np.abs(mu[1:][~done[:-1]]) > 0.05).any()
+
+
+@pytest.mark.slow
+def test_ppo_learns_cartpole_from_the_state():
+    """Learning at all: the CartPole state preset lifts the greedy policy from about 10 to
+    at least 200 within 30k env steps (it reaches 500 at 15-20k in docs/RESULTS.md)."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(C.parse(["env=cartpole", "model=state", "updates_per_chunk=40", "eval_episodes=10"]))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    before = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    for _ in range(3):  # 3 x 40 updates x 256 decisions = 30,720 env steps
+        runner, _ = trainer.train_chunk(runner)
+    after = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    assert before < 100 and after >= 200, (before, after)
