@@ -108,13 +108,18 @@ def tiny(**overrides):
 
 
 def test_projection_target_is_per_env_and_time_aligned():
-    """With model=state the observation is mu itself: the stored target must equal it."""
+    """The stored target mu of each decision is the state the model saw: drawing it gives
+    the observed frame (model=naturecnn reads the latest RGB frame), env by env."""
     from ceril_jax.ppo.trainer import make_train
 
-    trainer = make_train(tiny(model="state", **{"ppo.num_steps": 60}))
+    trainer = make_train(tiny(model="naturecnn", **{"ppo.num_steps": 60}))
     runner = trainer.init(jax.random.PRNGKey(0))
     _, traj = jax.jit(trainer.rollout)(runner)
-    np.testing.assert_array_equal(traj.obs, traj.physics)
+    base = trainer.env.base
+    drawn = jax.vmap(jax.vmap(lambda mu: base.render(base.q_from_physics(mu))))(traj.physics)
+    np.testing.assert_allclose(np.asarray(drawn), np.asarray(traj.obs), atol=1e-5)
+    # a target one decision late would draw the next frame instead
+    assert np.abs(np.asarray(drawn[1:]) - np.asarray(traj.obs[:-1])).max() > 0.1
     assert np.abs(np.asarray(traj.physics[:, 0] - traj.physics[:, 1])).max() > 0  # not broadcast
     assert np.asarray(traj.done).sum() > 0  # covers episodes that ended and reset
 
@@ -391,3 +396,77 @@ def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
     assert done.any() and np.abs(want - raw).max() > 0.1
     np.testing.assert_allclose(scaled.reward, want, rtol=1e-4)
     np.testing.assert_array_equal(scaled.action, plain.action)
+
+
+def test_evaluate_returns_equal_a_plain_loop_per_episode():
+    """`trainer.evaluate` (batched, masked after each episode's end) against one episode at
+    a time in a Python loop: env.step until done, the greedy action of the same policy."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"eval_episodes": 3}))
+    params = trainer.init(jax.random.PRNGKey(0)).params
+    key = jax.random.PRNGKey(7)
+    batched = np.asarray(trainer.evaluate(params, key))
+    env, module = trainer.eval_env.env, trainer.model.module
+    step = jax.jit(env.step)
+    greedy = jax.jit(lambda obs: module.apply(params, obs[None], (), jnp.ones(1, bool)).policy.mode()[0])
+    reset_keys = jax.random.split(jax.random.split(key)[0], 3)  # evaluation's own reset seeds
+    for i in range(3):
+        state, total = env.reset(reset_keys[i]), 0.0
+        for _ in range(trainer.max_decisions):
+            state = step(state, greedy(state.obs))
+            total += float(state.reward)
+            if float(state.done) > 0:
+                break
+        np.testing.assert_allclose(batched[i], total, rtol=1e-5)
+    assert len(set(np.round(batched, 3))) > 1  # three different episodes
+
+
+def test_pendulum_rollout_stores_the_gaussian_log_density_of_its_actions():
+    """The continuous-action path: the log-probabilities PPO's ratio divides by are the
+    diagonal Gaussian's log density of the stored actions (NumPy, from the policy's mean
+    and std recomputed on the stored observations), and the torques are not all clipped."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(env="pendulum", model="state"))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(trainer.rollout)(runner)
+    module = trainer.model.module
+    obs = np.asarray(traj.obs).reshape(-1, traj.obs.shape[-1])
+    policy = module.apply(runner.params, jnp.asarray(obs), (), jnp.zeros(obs.shape[0], bool)).policy
+    mean, std = np.asarray(policy.mean), np.exp(np.asarray(policy.log_std))
+    action = np.asarray(traj.action).reshape(mean.shape)
+    density = np.sum(-0.5 * ((action - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi), axis=-1)
+    np.testing.assert_allclose(np.asarray(traj.log_prob).reshape(-1), density, rtol=1e-4, atol=1e-4)
+    assert action.shape[-1] == 1 and np.abs(action).min() < 2.0 and np.std(action) > 0.1
+
+
+def test_auto_reset_starts_a_fresh_episode_after_each_end():
+    """After a decision that ended an episode the env continues from gymnasium's reset
+    distribution (CartPole: every component in [-0.05, 0.05]); the others continue."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(tiny(model="state", **{"ppo.num_steps": 80}))
+    _, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(1)))
+    done, mu = np.asarray(traj.done) > 0, np.asarray(traj.physics)
+    ended = np.argwhere(done[:-1])
+    assert len(ended) >= 2
+    for t, e in ended:
+        assert np.abs(mu[t + 1, e]).max() <= 0.05, (t, e, mu[t + 1, e])
+    # a continuing env moves on from where it was (the pole has left the reset box)
+    assert (np.abs(mu[1:][~done[:-1]]) > 0.05).any()
+
+
+@pytest.mark.slow
+def test_ppo_learns_cartpole_from_the_state():
+    """Learning at all: the CartPole state preset lifts the greedy policy from about 10 to
+    at least 200 within 30k env steps (it reaches 500 at 15-20k in docs/RESULTS.md)."""
+    from ceril_jax.ppo.trainer import make_train
+
+    trainer = make_train(C.parse(["env=cartpole", "model=state", "updates_per_chunk=40", "eval_episodes=10"]))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    before = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    for _ in range(3):  # 3 x 40 updates x 256 decisions = 30,720 env steps
+        runner, _ = trainer.train_chunk(runner)
+    after = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    assert before < 100 and after >= 200, (before, after)
