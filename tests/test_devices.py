@@ -23,6 +23,7 @@ TINY = [
     "net.channels=[4,8,8]",
     "net.features=16",
     "net.hidden=[16,16]",
+    "net.sparse_blocks=0",  # the dense first layer: the same sums (tests/test_nets.py), a shorter compile
     "tb_video_decisions=0",
 ]
 
@@ -55,35 +56,31 @@ print("REPORT " + json.dumps(report))
 """
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    out = tmp_path_factory.mktemp("devices")
+def test_same_parameters_on_1_2_and_4_devices(tmp_path):
+    """One subprocess (one compile per model and device count; xdist workers would each
+    start their own if this were split over several tests)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     done = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(out), json.dumps(TINY)], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", SCRIPT, str(tmp_path), json.dumps(TINY)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(done.stdout.split("REPORT ", 1)[1])
-    return out, report, done.stderr
-
-
-def test_env_batch_that_does_not_divide_is_a_named_error(trained):
-    _, report, stderr = trained
+    # an env batch that does not divide over the devices: a named error, before any folder
     assert report["bad"] == 2 and not report["bad_folder"]
-    assert "ppo.num_envs=6" in stderr and "divide by 4" in stderr
-
-
-@pytest.mark.parametrize("model", ["state", "ceril"])
-def test_same_parameters_on_1_2_and_4_devices(trained, model):
-    out, report, _ = trained
-    # the env batch split over the devices, the parameters on every one of them
-    assert [report[f"{model}{n}"]["env_devices"] for n in (1, 2, 4)] == [1, 2, 4]
-    assert [report[f"{model}{n}"]["param_devices"] for n in (1, 2, 4)] == [1, 2, 4]
-    one = np.load(out / f"{model}1.npz")
-    for n in (2, 4):
-        many = np.load(out / f"{model}{n}.npz")
-        assert sorted(many.files) == sorted(one.files)
-        for name in one.files:
-            # the same global batch and random streams; only float32 sums are reassociated
-            np.testing.assert_allclose(many[name], one[name], rtol=1e-4, atol=1e-5, err_msg=f"{model} {n} devices")
-        assert report[f"{model}{n}"]["return"] == pytest.approx(report[f"{model}1"]["return"], rel=1e-5)
+    assert "ppo.num_envs=6" in done.stderr and "divide by 4" in done.stderr
+    for model in ("state", "ceril"):
+        # the env batch split over the devices, the parameters on every one of them
+        assert [report[f"{model}{n}"]["env_devices"] for n in (1, 2, 4)] == [1, 2, 4]
+        assert [report[f"{model}{n}"]["param_devices"] for n in (1, 2, 4)] == [1, 2, 4]
+        one = np.load(tmp_path / f"{model}1.npz")
+        for n in (2, 4):
+            many = np.load(tmp_path / f"{model}{n}.npz")
+            assert sorted(many.files) == sorted(one.files)
+            for name in one.files:
+                # the same global batch and random streams; only float32 sums are reassociated
+                np.testing.assert_allclose(many[name], one[name], rtol=1e-4, atol=1e-5, err_msg=f"{model} {n} devices")
+            assert report[f"{model}{n}"]["return"] == pytest.approx(report[f"{model}1"]["return"], rel=1e-5)

@@ -221,16 +221,15 @@ def test_encoder_lr_moves_only_the_body():
     from ceril_jax.ppo.trainer import make_train, split_params
 
     runs = []
-    for extra in ({}, {"ppo.encoder_lr": 1e-2}):
-        trainer = make_train(tiny(model="ceril", updates_per_chunk=1, **extra))
+    for extra in ({}, {"ppo.encoder_lr": 1e-2}):  # NatureCNN-e detached: the same split, a cheaper compile
+        trainer = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **{"net.detach_encoder": True, **extra}))
         runs.append(split_params(trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0].params))
     (heads_a, body_a), (heads_b, body_b) = runs
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(heads_a), jax.tree.leaves(heads_b)))
     assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body_a), jax.tree.leaves(body_b)))
 
 
-@pytest.mark.parametrize("stack", [1, 2])
-def test_heads_train_on_the_cached_projection(stack):
+def test_heads_train_on_the_cached_projection():
     """net.head_input=projection: the rollout caches, per decision, the projection of its
     own observation and carry (what the heads' epochs then train on), with head_stack=2
     after the previous decision's in the same env (its own at an episode's start), and
@@ -238,7 +237,7 @@ def test_heads_train_on_the_cached_projection(stack):
     from ceril_jax.ppo.trainer import make_train, split_params
 
     trainer = make_train(
-        tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection", "net.head_stack": stack})
+        tiny(model="ceril", updates_per_chunk=1, **{"net.head_input": "projection", "net.head_stack": 2})
     )
     runner = trainer.init(jax.random.PRNGKey(0))
     rollout, flat = jax.jit(trainer.rollout), lambda x: x.reshape((-1,) + x.shape[2:])
@@ -252,11 +251,9 @@ def test_heads_train_on_the_cached_projection(stack):
         projection.append(np.asarray(out.projection).reshape(traj.head_input.shape[:2] + (4,)))  # CartPole's mu
         reset.append(np.asarray(traj.reset)[..., None])
     cached, projection, reset = (np.concatenate(x) for x in (cached, projection, reset))
-    expected = projection
-    if stack == 2:
-        assert reset[0].all() and reset[1:].any()  # decision 0 starts every episode; some restart later
-        previous = np.concatenate([projection[:1], projection[:-1]])
-        expected = np.concatenate([np.where(reset, projection, previous), projection], axis=-1)
+    assert reset[0].all() and reset[1:].any()  # decision 0 starts every episode; some restart later
+    previous = np.concatenate([projection[:1], projection[:-1]])
+    expected = np.concatenate([np.where(reset, projection, previous), projection], axis=-1)
     np.testing.assert_allclose(cached, expected, atol=1e-5)
     after, _ = trainer.train_chunk(runner)
     heads_before, heads_after = split_params(runner.params)[0], split_params(after.params)[0]

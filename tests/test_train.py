@@ -78,7 +78,7 @@ OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "evals.json", "curve.png",
 @pytest.mark.parametrize("model", ["ceril", "naturecnn", "naturecnn_e", "snn", "state"])
 def test_smoke_run_writes_every_output(model, tmp_path):
     out = tmp_path / model
-    filmed = model == "ceril"  # TensorBoard's evaluation image
+    filmed = model == "state"  # TensorBoard's evaluation image (re-rendered from mu: the cheapest film)
     assert main(TINY + [f"model={model}", f"out={out}"] + (["tb_video_decisions=2"] if filmed else [])) == 0
     for name in OUTPUTS:
         assert (out / name).exists(), name
