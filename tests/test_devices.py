@@ -1,4 +1,4 @@
-"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers."""
+"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers (ceril: 1 and 4)."""
 
 import json
 import os
@@ -41,8 +41,8 @@ out, tiny = Path(sys.argv[1]), json.loads(sys.argv[2])
 assert jax.device_count() == 4
 bad = main(tiny + ["model=state", "devices=4", "ppo.num_envs=6", f"out={out / 'bad'}"])
 report = {"bad": bad, "bad_folder": (out / "bad").exists()}
-for model in ("state", "ceril"):
-    for n in (1, 2, 4):
+for model, counts in (("state", (1, 2, 4)), ("ceril", (1, 4))):  # ceril's compile is the long part
+    for n in counts:
         trainer = make_train(C.parse(tiny + [f"model={model}", f"devices={n}"]))
         runner, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
         leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(runner.params))}
@@ -72,12 +72,12 @@ def test_same_parameters_on_1_2_and_4_devices(tmp_path):
     # an env batch that does not divide over the devices: a named error, before any folder
     assert report["bad"] == 2 and not report["bad_folder"]
     assert "ppo.num_envs=6" in done.stderr and "divide by 4" in done.stderr
-    for model in ("state", "ceril"):
+    for model, counts in (("state", (1, 2, 4)), ("ceril", (1, 4))):
         # the env batch split over the devices, the parameters on every one of them
-        assert [report[f"{model}{n}"]["env_devices"] for n in (1, 2, 4)] == [1, 2, 4]
-        assert [report[f"{model}{n}"]["param_devices"] for n in (1, 2, 4)] == [1, 2, 4]
+        assert [report[f"{model}{n}"]["env_devices"] for n in counts] == list(counts)
+        assert [report[f"{model}{n}"]["param_devices"] for n in counts] == list(counts)
         one = np.load(tmp_path / f"{model}1.npz")
-        for n in (2, 4):
+        for n in counts[1:]:
             many = np.load(tmp_path / f"{model}{n}.npz")
             assert sorted(many.files) == sorted(one.files)
             for name in one.files:

@@ -16,9 +16,7 @@ from ceril_jax import run_folder
 from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
-# Every test here trains through the CLI; one worker runs them all, so the finished run
-# they share (a module fixture) is trained once, not once per xdist worker.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("run_folder")]
+pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
 # A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
 TINY = [
