@@ -36,30 +36,16 @@ def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[floa
     """SB3 PPO + NatureCNN on event frames at the CartPole preset's PPO settings, trained
     for `seconds` of wall time with a greedy evaluation every 10 updates: (best
     evaluation, env steps trained)."""
-    from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
-    from train_throughput import GymEventFrames
+    from train_throughput import GymEventFrames, sb3_ppo
 
     from ceril_jax import config as C
 
     cfg = C.parse(["env=cartpole", "model=naturecnn_e", f"seed={seed}"])
     p = cfg.ppo
-    venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=seed, env_kwargs=dict(cfg=cfg))
+    model, _ = sb3_ppo(cfg)  # the same SB3 setup train_throughput.py times
     eval_env = make_vec_env(GymEventFrames, n_envs=1, seed=seed + 1000, env_kwargs=dict(cfg=cfg))
-    model = PPO(
-        "CnnPolicy",
-        venv,
-        learning_rate=p.lr,
-        n_steps=p.num_steps,
-        batch_size=p.minibatch_size,
-        n_epochs=p.epochs,
-        gamma=p.gamma,
-        gae_lambda=p.gae_lambda,
-        seed=seed,
-        device="cpu",
-        policy_kwargs=dict(normalize_images=False),
-    )
     best, start = -np.inf, time.perf_counter()
     while time.perf_counter() - start < seconds:
         model.learn(10 * p.num_envs * p.num_steps, reset_num_timesteps=False)

@@ -143,9 +143,9 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
     )
 
 
-def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
-    """Decisions/s of SB3 PPO + NatureCNN on `GymEventFrames`, `cfg.updates_per_chunk`
-    updates per timing, after one untimed update; the PPO settings are `cfg`'s."""
+def sb3_ppo(cfg: C.TrainConfig):
+    """SB3's PPO with its NatureCNN on `GymEventFrames`, at `cfg`'s envs, rollout length,
+    epochs, minibatch, heads and PPO constants: (model, its vectorised envs)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -174,6 +174,14 @@ def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
             normalize_images=False,
         ),
     )
+    return model, venv
+
+
+def time_sb3(cfg: C.TrainConfig, repeats: int) -> float:
+    """Decisions/s of SB3 PPO + NatureCNN on `GymEventFrames`, `cfg.updates_per_chunk`
+    updates per timing, after one untimed update; the PPO settings are `cfg`'s."""
+    model, venv = sb3_ppo(cfg)
+    p = cfg.ppo
     per_update = p.num_envs * p.num_steps
     model.learn(per_update)
     # reset_num_timesteps=False: each call runs `updates_per_chunk` more updates from where the last stopped

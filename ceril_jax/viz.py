@@ -53,8 +53,7 @@ def events_rgb(counts) -> np.ndarray:
     in the colour of its majority polarity (ON on ties), every other pixel dark."""
     counts = np.asarray(counts)
     on, off = counts[..., 0], counts[..., 1]
-    image = np.empty(counts.shape[:2] + (3,), np.uint8)
-    image[:] = BACKGROUND
+    image = canvas(*counts.shape[:2])
     image[(on > 0) & (on >= off)] = ON
     image[(off > 0) & (off > on)] = OFF
     return image
@@ -113,37 +112,44 @@ def titled(image: np.ndarray, title: str, size: int = 16) -> np.ndarray:
     return np.concatenate([text_strip(image.shape[1], [title], size), image], axis=0)
 
 
-def hstack(images: Sequence[np.ndarray], gap: int = GAP) -> np.ndarray:
-    """Images side by side, top-aligned, on the background."""
-    height = max(im.shape[0] for im in images)
-    width = sum(im.shape[1] for im in images) + gap * (len(images) - 1)
+def canvas(height: int, width: int) -> np.ndarray:
+    """An [height, width, 3] uint8 image of the background colour."""
     out = np.empty((height, width, 3), np.uint8)
     out[:] = BACKGROUND
-    x = 0
-    for im in images:
-        out[: im.shape[0], x : x + im.shape[1]] = im
-        x += im.shape[1] + gap
     return out
+
+
+def _stack(images: Sequence[np.ndarray], axis: int, gap: int) -> np.ndarray:
+    """Images along `axis` (0: one above another, 1: side by side), `gap` pixels apart,
+    aligned at the top left, on the background."""
+    across = max(im.shape[1 - axis] for im in images)
+    along = sum(im.shape[axis] for im in images) + gap * (len(images) - 1)
+    out = canvas(*((along, across) if axis == 0 else (across, along)))
+    start = 0
+    for im in images:
+        h, w = im.shape[:2]
+        if axis == 0:
+            out[start : start + h, :w] = im
+        else:
+            out[:h, start : start + w] = im
+        start += im.shape[axis] + gap
+    return out
+
+
+def hstack(images: Sequence[np.ndarray], gap: int = GAP) -> np.ndarray:
+    """Images side by side, top-aligned, on the background."""
+    return _stack(images, 1, gap)
 
 
 def vstack(images: Sequence[np.ndarray], gap: int = GAP) -> np.ndarray:
     """Images one above another, left-aligned, on the background."""
-    width = max(im.shape[1] for im in images)
-    height = sum(im.shape[0] for im in images) + gap * (len(images) - 1)
-    out = np.empty((height, width, 3), np.uint8)
-    out[:] = BACKGROUND
-    y = 0
-    for im in images:
-        out[y : y + im.shape[0], : im.shape[1]] = im
-        y += im.shape[0] + gap
-    return out
+    return _stack(images, 0, gap)
 
 
 def action_bar(width: int, action, num_actions: int = 0, limit: float = 1.0, height: int = 18) -> np.ndarray:
     """The action held. Discrete (`num_actions` > 0): one cell per action, the chosen one
     filled. Continuous: a bar from the centre to the action's value in [-limit, limit]."""
-    bar = np.empty((height, width, 3), np.uint8)
-    bar[:] = BACKGROUND
+    bar = canvas(height, width)
     value = float(np.asarray(action).reshape(-1)[0])
     if num_actions > 0:
         edges = np.linspace(0, width, num_actions + 1).astype(int)
@@ -164,8 +170,7 @@ def action_bar(width: int, action, num_actions: int = 0, limit: float = 1.0, hei
 def timeline(width: int, ticks: Sequence[float], now: float, start: float, end: float, height: int = 14) -> np.ndarray:
     """A time axis from `start` to `end`: a tick at every decision time in `ticks`, and a
     cursor at `now`."""
-    strip = np.empty((height, width, 3), np.uint8)
-    strip[:] = BACKGROUND
+    strip = canvas(height, width)
     strip[height // 2, :] = MUTED
     span = max(end - start, 1e-9)
 
@@ -225,8 +230,7 @@ def _pad_even(frame: np.ndarray) -> np.ndarray:
     h, w = frame.shape[:2]
     if h % 2 == 0 and w % 2 == 0:
         return frame
-    out = np.empty((h + h % 2, w + w % 2, 3), np.uint8)
-    out[:] = BACKGROUND
+    out = canvas(h + h % 2, w + w % 2)
     out[:h, :w] = frame
     return out
 
