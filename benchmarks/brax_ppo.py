@@ -16,9 +16,9 @@ import time
 import brax
 import jax
 from brax.envs.base import Wrapper
-from common import machine
 
 from ceril_jax import sim
+from ceril_jax.timing import machine
 
 
 class ScaleAction(Wrapper):

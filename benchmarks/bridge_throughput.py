@@ -18,11 +18,11 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import machine, median_seconds
 
 from ceril_jax import events as ev
 from ceril_jax import sim
 from ceril_jax.sim.gym_bridge import resolve
+from ceril_jax.timing import machine, median_seconds
 
 
 def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):

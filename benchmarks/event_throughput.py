@@ -18,12 +18,12 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import machine
 from PIL import Image
 from sim_throughput import GYM_IDS, random_actions, throughput_parser, time_jax
 
 from ceril_jax import events as ev
 from ceril_jax import sim
+from ceril_jax.timing import machine
 
 
 class NumpyESIM:

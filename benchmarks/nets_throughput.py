@@ -16,9 +16,9 @@ import argparse
 
 import jax
 import jax.numpy as jnp
-from common import machine, median_seconds
 
 from ceril_jax import nets
+from ceril_jax.timing import machine, median_seconds
 
 COMPACT = {"channels": (16, 32, 32), "features": 128}
 

@@ -63,7 +63,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=2, help="PPO updates per timed chunk")
     parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
     args = parser.parse_args()
-    from common import machine
+    from ceril_jax.timing import machine
 
     print(machine())
     here = os.path.dirname(os.path.abspath(__file__))

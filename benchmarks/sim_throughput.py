@@ -17,10 +17,10 @@ import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-from common import machine, median_seconds
 from PIL import Image
 
 from ceril_jax import sim
+from ceril_jax.timing import machine, median_seconds
 
 GYM_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1", "mountaincar": "MountainCar-v0"}
 

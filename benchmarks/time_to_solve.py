@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import machine
 
 from ceril_jax import table
+from ceril_jax.timing import machine
 
 SOLVED = 475.0
 

@@ -33,7 +33,6 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygam
 import gymnasium as gym
 import jax
 import numpy as np
-from common import machine, median_seconds
 from PIL import Image
 
 from ceril_jax import config as C
@@ -41,6 +40,7 @@ from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
+from ceril_jax.timing import machine, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
@@ -149,7 +149,7 @@ def sb3_ppo(cfg: C.TrainConfig):
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    p, hidden = cfg.ppo, list(cfg.model_cfg.hidden)
+    p, hidden = cfg.ppo, list(cfg.net.hidden)
     venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=dict(cfg=cfg))
     model = PPO(
         "CnnPolicy",
@@ -169,7 +169,7 @@ def sb3_ppo(cfg: C.TrainConfig):
         device="cpu",
         # Event counts are read raw, as ceril_jax's naturecnn_e reads them (not / 255).
         policy_kwargs=dict(
-            features_extractor_kwargs=dict(features_dim=cfg.model_cfg.features),
+            features_extractor_kwargs=dict(features_dim=cfg.net.features),
             net_arch=dict(pi=hidden, vf=hidden),
             normalize_images=False,
         ),
@@ -255,7 +255,7 @@ def main():
     rates, dense_ratios = {}, {}
     for model, cfg in configs.items():
         variants = [(model, cfg)]
-        if args.dense and "sparse_blocks" in ENCODER_OPTIONS[model] and cfg.model_cfg.sparse_blocks:
+        if args.dense and "sparse_blocks" in ENCODER_OPTIONS[model] and cfg.net.sparse_blocks:
             variants.append((f"{model} (dense first layer)", parse(model, "net.sparse_blocks=0")))
         for name, variant in variants:
             result = time_ceril_jax(variant, args.repeats)

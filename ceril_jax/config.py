@@ -191,7 +191,7 @@ class TrainConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
-    model_cfg: ModelConfig = field(default_factory=ModelConfig)
+    net: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
 
@@ -257,7 +257,7 @@ BEST: dict[Any, dict[str, Any]] = {
     # 500 to 335 in the last evaluations of one seed in three).
     ("cartpole", "ceril"): {
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
-        "model_cfg": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
+        "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
     },
     ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
     "pendulum": {
@@ -275,7 +275,7 @@ BEST: dict[Any, dict[str, Any]] = {
     # both learning rates annealed to 0 (the policy at the end of the budget is the best).
     ("pendulum", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 3e-3, "anneal_lr": True},
-        "model_cfg": {"head_input": "projection", "head_stack": 2},
+        "net": {"head_input": "projection", "head_stack": 2},
     },
     # rl-baselines3-zoo's MountainCar-v0 PPO: observations normalised, lambda 0.98.
     "mountaincar": {
@@ -292,7 +292,7 @@ BEST: dict[Any, dict[str, Any]] = {
     ("mountaincar", "state"): {"ppo": {"normalize_obs": True}},
     ("mountaincar", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 1e-3},
-        "model_cfg": {"head_input": "projection", "head_stack": 2},
+        "net": {"head_input": "projection", "head_stack": 2},
     },
     "pong": {"ppo": PAPER_PPO["pong"]},
     # The projection targets are the labelled positions (ball x / y, both paddles' y; the
@@ -301,7 +301,7 @@ BEST: dict[Any, dict[str, Any]] = {
     ("pong", "ceril"): {
         "sim": {"physics_index": (49, 54, 51, 50)},
         "ppo": {"gae_lambda": 0.95, "lr": 1e-3, "epochs": 10, "encoder_lr": 1e-3, "proj_normalize": True},
-        "model_cfg": {"head_input": "projection", "head_stack": 2},
+        "net": {"head_input": "projection", "head_stack": 2},
     },
 }
 
@@ -314,11 +314,6 @@ def preset(env: str, model: str, name: str = "best") -> dict[str, Any]:
     else:
         layers += [BEST.get(env, {}), BEST.get((env, model), {})]
     return OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.create(layer) for layer in layers]))
-
-
-# CLI names: `model` picks the registry entry, `model.*` would clash, so the encoder's
-# options live under `net.*` on the command line.
-CLI_ALIASES = {"net": "model_cfg"}
 
 
 def field_docs(cls) -> dict[str, str]:
@@ -339,12 +334,11 @@ def field_docs(cls) -> dict[str, str]:
 def keys(cls=None, prefix: str = "") -> list[tuple[str, Any, str | None]]:
     """Every command-line key: (name as typed, e.g. `net.channels`; default; docstring)."""
     cls = cls or TrainConfig
-    cli_names = {v: k for k, v in CLI_ALIASES.items()}
     docs, rows = field_docs(cls), []
     for f in dataclasses.fields(cls):
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         if dataclasses.is_dataclass(default):
-            rows += keys(type(default), f"{prefix}{cli_names.get(f.name, f.name)}.")
+            rows += keys(type(default), f"{prefix}{f.name}.")
         else:
             rows.append((prefix + f.name, default, docs.get(f.name)))
     return rows
@@ -362,7 +356,7 @@ def show_value(value) -> str:
 
 def preset_values(key: str) -> list[str]:
     """Where `preset=best` sets `key` (the CLI name), as 'env: value' or 'env/model: value'."""
-    path = [CLI_ALIASES.get(part, part) for part in key.split(".")]
+    path = key.split(".")
 
     def lookup(layer):
         for part in path:
@@ -412,8 +406,6 @@ def _dotlist(argv: list[str]) -> list[str]:
         if "=" not in arg:
             raise ValueError(f"argument {arg!r} is not key=value")
         key, value = arg.split("=", 1)
-        head, _, rest = key.partition(".")
-        key = CLI_ALIASES.get(head, head) + ("." + rest if rest else "")
         dotlist.append(f"{key}={value}")
     return dotlist
 
@@ -437,17 +429,11 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
         allowed = _allowed_keys(schema, key)
-        reason = str(e).splitlines()[0].replace("'model_cfg'", "'net'").replace("'ModelConfig'", "'net'")
-        raise ValueError(f"bad option {_cli_name(key)!r}: {reason}. Allowed keys: {allowed}") from None
+        reason = str(e).splitlines()[0].replace("'ModelConfig'", "'net'")
+        raise ValueError(f"bad option {key!r}: {reason}. Allowed keys: {allowed}") from None
     cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
     validate(cfg)
     return cfg
-
-
-def _cli_name(key: str) -> str:
-    head, dot, rest = key.partition(".")
-    inverse = {v: k for k, v in CLI_ALIASES.items()}
-    return inverse.get(head, head) + dot + rest
 
 
 def _allowed_keys(schema, key: str) -> list[str]:
@@ -455,7 +441,7 @@ def _allowed_keys(schema, key: str) -> list[str]:
     node = OmegaConf.select(schema, parent) if parent else schema
     if node is None or not OmegaConf.is_config(node):
         node = schema
-    return sorted(_cli_name(f"{parent}.{k}" if parent else k) for k in node.keys())
+    return sorted(f"{parent}.{k}" if parent else k for k in node.keys())
 
 
 def _check(cond: bool, key: str, value, allowed: str):
@@ -552,7 +538,7 @@ def validate(cfg: TrainConfig) -> None:
         c.mode,
         f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}",
     )
-    m = cfg.model_cfg
+    m = cfg.net
     info = REGISTRY[cfg.model]
     detached = m.detach_encoder if m.detach_encoder is not None else info.detached
     _check(
@@ -617,7 +603,10 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 
 def from_dict(values: dict) -> TrainConfig:
-    """A saved config; keys added since it was written take their defaults."""
+    """A saved config; keys added since it was written take their defaults (and
+    `model_cfg`, the name `net` had in config files written before, is read as `net`)."""
+    if "model_cfg" in values and "net" not in values:
+        values = {("net" if k == "model_cfg" else k): v for k, v in values.items()}
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))
 
 

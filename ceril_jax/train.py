@@ -127,7 +127,9 @@ def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
-def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
+def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -> dict:
+    """Train `cfg` into its run folder (resuming where `cfg.resume` says); the summary
+    that `eval.json` holds. `observation_transform`: see `ppo.trainer.make_train`."""
     from omegaconf import OmegaConf
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
@@ -150,7 +152,7 @@ def run(cfg: C.TrainConfig, progress: bool = True) -> dict:
     for leftover in remove_temporaries(out) if primary else ():
         print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
     write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
-    trainer = make_train(cfg)
+    trainer = make_train(cfg, observation_transform)
     ckpt = Checkpoints(out)
     runner = trainer.init(jax.random.PRNGKey(cfg.seed))
     devices = {

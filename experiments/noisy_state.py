@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 
 from ceril_jax import train
-from ceril_jax.ppo import trainer
 
 ENCODER_ERROR = "0.074,0.135,0.029,0.220"  # `proj_epochs=3` seed 0, best checkpoint
 # The PPO settings the study's figures in docs/RESULTS.md were measured with (overrides
@@ -35,17 +34,15 @@ STUDY_PPO = [
 ]  # fmt: skip
 
 
-def noisy_view(std):
-    plain = trainer.TrainEnv.view
+def noise(std):
+    """The true state plus noise of std `std`, seeded by the state's bits."""
 
-    def view(self, obs):
-        if self.input != "state":
-            return plain(self, obs)
+    def transform(obs):
         bits = jax.lax.bitcast_convert_type(obs, jnp.uint32)
         key = jax.random.PRNGKey(jnp.sum(bits * jnp.arange(1, obs.shape[-1] + 1, dtype=jnp.uint32)))
         return obs + std * jax.random.normal(key, obs.shape)
 
-    return view
+    return transform
 
 
 def main():
@@ -59,7 +56,6 @@ def main():
     overrides = args.overrides
     parse = lambda text: jnp.array([float(v) for v in text.split(",")])
     std = parse(args.scale) * parse(args.error)
-    trainer.TrainEnv.view = noisy_view(std)
     with tempfile.TemporaryDirectory() as out:
         argv = [
             "env=cartpole",
@@ -70,8 +66,9 @@ def main():
             f"out={out}/run",
             *overrides,
         ]
-        if train.main(argv) != 0:
-            sys.exit("training failed")
+        summary = train.run(train.load_config(argv), progress=False, observation_transform=noise(std))
+        if not summary["status"].startswith("finished"):
+            sys.exit(f"training {summary['status']}")
         evals = json.loads((Path(out) / "run" / "evals.json").read_text())
     print(f"noise std {[round(float(s), 4) for s in std]}, seed {args.seed}, overrides {overrides}")
     print(

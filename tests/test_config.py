@@ -30,7 +30,7 @@ def test_each_key_is_taken_by_the_command_line_with_its_default(name, default):
     cfg = C.parse(["env=cartpole", "preset=paper", f"{name}={C.show_value(default)}"])
     value = C.to_dict(cfg)
     for part in name.split("."):
-        value = value[C.CLI_ALIASES.get(part, part)]
+        value = value[part]
     assert (tuple(value) if isinstance(value, list) else value) == default
 
 
@@ -53,3 +53,11 @@ def test_model_registry_options_are_config_fields():
     agent_fields = {"hidden", "detach_encoder", "head_input", "head_stack"}
     assert fields - used == agent_fields
     assert C.MODELS == tuple(MODELS)
+
+
+def test_config_files_written_with_the_old_net_name_still_load():
+    """Run folders written when `net` was saved as `model_cfg` resume and evaluate as they were."""
+    cfg = C.parse(["env=pendulum", "net.features=96", "ppo.lr=1e-4"])
+    saved = {("model_cfg" if k == "net" else k): v for k, v in C.to_dict(cfg).items()}
+    assert "net" not in saved
+    assert C.from_dict(saved) == cfg

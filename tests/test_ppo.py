@@ -107,6 +107,71 @@ def tiny(**overrides):
     return C.parse(args)
 
 
+@pytest.mark.parametrize("env", ["pendulum", "cartpole"])
+def test_rollout_bootstraps_from_the_right_values(env):
+    """The trainer's advantages against the NumPy loop fed with independently wired
+    values: after a truncation (Pendulum's 200-step limit, inside this rollout) the value
+    of the episode's final observation, stepped here by gymnasium from the recorded state
+    and action (not the reset state's, which the trainer's next decision sees); after a
+    termination (CartPole's falls) no bootstrap; after the rollout's last decision the
+    value of the state it left."""
+    import gymnasium as gym
+
+    from ceril_jax.ppo.trainer import make_train
+
+    T, E = (205, 2) if env == "pendulum" else (64, 4)
+    cfg = tiny(
+        env=env,
+        model="state",
+        **{"sim.substeps": 1, "ppo.num_envs": E, "ppo.num_steps": T, "ppo.minibatch_size": E * T},
+        **{"ppo.normalize_obs": False, "ppo.normalize_reward": False, "ppo.gamma": 0.9, "ppo.gae_lambda": 0.8},
+    )
+    trainer = make_train(cfg)
+    after, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
+    advantages, _ = jax.jit(trainer.targets)(after, traj)
+    params, agent = after.params, trainer.model.module
+    value = lambda obs: np.asarray(
+        agent.apply(
+            params,
+            jnp.asarray(obs, jnp.float32),
+            trainer.model.initial_carry(len(obs)),
+            jnp.zeros(len(obs), bool),
+            jnp.ones((len(obs), 1), bool),
+        ).value
+    )
+    tr = jax.tree.map(np.asarray, traj)
+    truncated = (tr.done > 0) & (tr.terminated == 0)
+    assert truncated.any() == (env == "pendulum") and (tr.terminated > 0).any() == (env == "cartpole")
+    nxt = np.concatenate([tr.value[1:], value(np.asarray(after.env_state.obs))[None]])
+    gym_env = gym.make("Pendulum-v1").unwrapped
+    gym_env.reset(seed=0)
+    for t, e in zip(*np.nonzero(truncated)):
+        cos, sin, thdot = tr.physics[t, e]
+        gym_env.state = np.array([np.arctan2(sin, cos), thdot], np.float64)
+        final_obs, *_ = gym_env.step(tr.action[t, e].reshape(1).astype(np.float64))
+        nxt[t, e] = value(final_obs[None])[0]
+        assert abs(nxt[t, e] - tr.value[(t + 1) % T, e]) > 1e-3  # the reset state's value differs
+    nxt[tr.terminated > 0] = np.nan  # never read
+    want, _ = numpy_continuous_gae(tr.reward, tr.value, nxt, tr.delta, tr.terminated, tr.done, 0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(advantages), want, rtol=1e-4, atol=1e-4)
+
+
+def test_observation_transform_is_what_the_model_sees():
+    """`observation_transform` (experiments/noisy_state.py's noise) changes the model's
+    input in the rollout and in evaluation, and nothing else: CartPole's state input is
+    mu, so the rollout's observations are the recorded physics transformed."""
+    from ceril_jax.ppo.trainer import make_train
+
+    shift = jnp.array([1.0, -2.0, 3.0, 0.5])
+    trainer = make_train(tiny(model="state"), observation_transform=lambda obs: 2.0 * obs + shift)
+    _, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
+    np.testing.assert_allclose(np.asarray(traj.obs), 2.0 * np.asarray(traj.physics) + np.asarray(shift), rtol=1e-6)
+    state = trainer.eval_env.reset(jax.random.PRNGKey(1))
+    np.testing.assert_allclose(
+        np.asarray(trainer.eval_env.view(state.obs)), 2.0 * np.asarray(state.info["physics"]) + np.asarray(shift)
+    )
+
+
 def test_projection_target_is_per_env_and_time_aligned():
     """The stored target mu of each decision is the state the model saw: drawing it gives
     the observed frame (model=naturecnn reads the latest RGB frame), env by env."""
@@ -182,7 +247,8 @@ def test_warmup_trains_only_the_encoder_first():
     at init while the encoder learns; the second update trains the heads too."""
     from ceril_jax.ppo.trainer import make_train, split_params
 
-    trainer = make_train(tiny(model="ceril", **{"ppo.warmup_updates": 1, "updates_per_chunk": 1}))
+    overrides = {"net.detach_encoder": True, "ppo.warmup_updates": 1}  # ceril's split, a cheaper compile
+    trainer = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **overrides))
     runner = trainer.init(jax.random.PRNGKey(0))
     first, _ = trainer.train_chunk(runner)
     second, _ = trainer.train_chunk(first)

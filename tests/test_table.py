@@ -31,8 +31,8 @@ def test_paper_preset_is_the_authors_table(env, model):
 def test_best_preset_differs_by_model_and_the_command_line_wins():
     ceril = C.parse(["env=cartpole", "model=ceril"])
     state = C.parse(["env=cartpole", "model=state"])
-    assert ceril.model_cfg.head_input == "projection" and ceril.ppo.epochs == 10
-    assert state.model_cfg.head_input == "features" and state.ppo.anneal_lr
+    assert ceril.net.head_input == "projection" and ceril.ppo.epochs == 10
+    assert state.net.head_input == "features" and state.ppo.anneal_lr
     assert ceril.total_steps == state.total_steps  # one budget per env
     assert C.parse(["env=mountaincar", "model=state"]).ppo.normalize_obs
     assert not C.parse(["env=mountaincar", "model=ceril"]).ppo.normalize_obs

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import imageio.v3 as iio
+import jax
 import numpy as np
 import pytest
 
@@ -79,7 +80,10 @@ OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "evals.json", "curve.png",
 def test_smoke_run_writes_every_output(model, tmp_path):
     out = tmp_path / model
     filmed = model == "state"  # TensorBoard's evaluation image (re-rendered from mu: the cheapest film)
-    assert main(TINY + [f"model={model}", f"out={out}"] + (["tb_video_decisions=2"] if filmed else [])) == 0
+    # ceril: a detached encoder, its own optimiser; a constant rate, so that stopping at
+    # half the env steps and resuming follows the straight run exactly
+    args = TINY + [f"model={model}"] + (["tb_video_decisions=2"] if filmed else ["ppo.anneal_lr=false"])
+    assert main(args + [f"out={out}"]) == 0
     for name in OUTPUTS:
         assert (out / name).exists(), name
     summary = json.loads((out / "eval.json").read_text())
@@ -113,6 +117,14 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         assert (out / "episode.png").stat().st_size > 0
     if filmed:
         assert tensorboard_images(out / "tb") == ["eval_video"] * len(json.loads((out / "evals.json").read_text()))
+    if model == "ceril":  # stopped halfway and resumed: both optimiser states come back, bitwise
+        halves = tmp_path / "halves"
+        assert main(args + ["total_steps=32", f"out={halves}"]) == 0
+        assert main([f"resume={halves}", "total_steps=64"]) == 0
+        (step_a, params_a), (step_b, params_b) = _final_params(out), _final_params(halves)
+        assert step_a == step_b >= 2
+        for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 def tensorboard_images(folder: Path) -> list[str]:
@@ -170,8 +182,6 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     step_b, params_b = _final_params(killed)
     assert step_a == step_b >= 10
     assert float(params_b["obs_stats"]["count"]) > 300  # one per env and decision, restored with the run
-    import jax
-
     for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
         np.testing.assert_array_equal(a, b)  # bitwise on CPU
     rows = (killed / "metrics.csv").read_text().splitlines()
@@ -208,16 +218,11 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     assert any((out / "checkpoints").glob("*"))
 
 
-@pytest.mark.parametrize("mode", ["random", "events"])
-def test_irregular_decision_intervals(mode, tmp_path):
-    out = tmp_path / mode
-    args = TINY + [
-        "model=ceril",
-        f"control.mode={mode}",
-        "control.min_substeps=1",
-        "control.min_events=5",
-        f"out={out}",
-    ]
+def test_irregular_decision_intervals(tmp_path):
+    """control.mode=random through the CLI (the event-triggered mode's semantics:
+    tests/test_ppo.py, on the trainer's own rollout)."""
+    out = tmp_path / "random"
+    args = TINY + ["model=state", "control.mode=random", "control.min_substeps=1", f"out={out}"]
     assert main(args) == 0
     import csv
 

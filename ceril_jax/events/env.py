@@ -10,7 +10,7 @@ from flax import struct
 from ceril_jax.events import representations as rep
 from ceril_jax.events import simulator as esim
 from ceril_jax.events.timestamp import Timestamp
-from ceril_jax.sim.base import SubsteppedEnv
+from ceril_jax.sim.base import FrameEnv
 
 
 @struct.dataclass
@@ -32,13 +32,13 @@ class EventEnv(Wrapper):
 
     def __init__(
         self,
-        env: SubsteppedEnv,
+        env: FrameEnv,
         config: esim.EventConfig = esim.EventConfig(),
         capacity: int = 0,
         keep_frames: bool = False,
     ):
         base = env.unwrapped
-        if getattr(base, "obs_kind", "pixels") != "pixels" or base.viewport.rgb:
+        if base.obs_kind != "pixels" or base.viewport.rgb:
             raise ValueError("EventEnv needs an env with grey pixel observations (obs='pixels', rgb=False)")
         if not isinstance(capacity, int) or capacity < 0:
             raise ValueError(f"capacity={capacity!r} is invalid: allowed values are integers >= 0")
@@ -109,6 +109,6 @@ class EventEnv(Wrapper):
 
 
 def wrap(
-    env: SubsteppedEnv, config: esim.EventConfig | None = None, capacity: int = 0, keep_frames: bool = False
+    env: FrameEnv, config: esim.EventConfig | None = None, capacity: int = 0, keep_frames: bool = False
 ) -> EventEnv:
     return EventEnv(env, config if config is not None else esim.EventConfig(), capacity, keep_frames)

@@ -1,4 +1,9 @@
-"""The two action distributions PPO needs, as pytrees with the same methods."""
+"""The two action distributions PPO needs, as pytrees with the same methods.
+
+Not distrax's: distrax 0.1.9 (and rlax, through it) runs on the installed JAX but
+requires `tfp-nightly`, a nightly build with no pinned release, for what is here a few
+lines each (tested against NumPy's log-densities and entropies).
+"""
 
 from __future__ import annotations
 

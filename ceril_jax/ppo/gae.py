@@ -5,6 +5,11 @@ Decision k happens at time tau_k and holds for an interval of Delta_k original e
 over the interval, sum_j gamma^(t_j - tau_k) r_j over its sub-steps; GAE then uses
 gamma^Delta and (gamma lambda)^Delta in place of gamma and gamma lambda. Truncation
 bootstraps from the value of the final observation, termination does not.
+
+Not rlax's `truncated_generalized_advantage_estimation` (rlax 0.1.9 runs on the
+installed JAX, and takes per-step discounts and lambdas): it reads one value sequence as
+both the bootstrap of decision k and the baseline of decision k + 1, and after a
+truncation those differ (the episode's final observation, the reset state's).
 """
 
 from __future__ import annotations
@@ -19,6 +24,15 @@ def interval_reward(substep_rewards, substep_valid, substeps_per_step: int, gamm
     discount = gamma ** (offset / substeps_per_step)
     reward = jnp.sum(jnp.where(substep_valid, discount * substep_rewards, 0.0), axis=-1)
     return reward, jnp.sum(substep_valid, axis=-1) / substeps_per_step
+
+
+def next_values(values, last_value, final_values, done):
+    """V of the observation after each decision of a rollout [T, ...]: the next decision's
+    value (`last_value`, after the rollout's end, for the last), except where the episode
+    ended at the decision, where it is the value of its final observation, before the
+    reset (`final_values`; termination then drops it in `continuous_gae`)."""
+    following = jnp.concatenate([values[1:], last_value[None]])
+    return jnp.where(done > 0, final_values, following)
 
 
 def continuous_gae(rewards, values, next_values, deltas, terminated, done, gamma: float, lam: float):

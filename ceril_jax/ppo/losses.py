@@ -3,9 +3,11 @@
 Kept apart from the trainer (as brax keeps `losses.py`) so that each can be tested on
 its own: `ppo_terms` is the clipped surrogate, the value loss and the entropy of a
 minibatch; `projection_error` the encoder's loss against mu; `joint_loss`,
-`heads_loss` and `body_loss` apply the agent and combine them for the two update paths
-(end to end, or heads and a detached encoder apart); `epochs` runs shuffled minibatch
-passes of any step function.
+`heads_loss` and `body_loss` apply the agent and combine them for the two update paths,
+`joint_update` (end to end) and `detached_update` (heads and a detached encoder apart);
+`epochs` runs shuffled minibatch passes of any step function. The clipped surrogate is
+rlax's `clipped_surrogate_pg_loss` in one line; rlax is not a dependency (see
+ppo/gae.py and nets/distributions.py).
 """
 
 from __future__ import annotations
@@ -78,13 +80,15 @@ def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stat
     out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid)
     loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns, p)
     proj = projection_error(out.projection, mb.physics, target_stats, p.proj_normalize)
-    return loss + p.proj_coef * proj, dict(metrics, projection_loss=proj)
+    total = loss + p.proj_coef * proj
+    return total, dict(metrics, projection_loss=proj, loss=total)
 
 
 def heads_loss(agent, p: PPOConfig, heads, mb, advantages, returns):
     """Detached encoder: the PPO loss of the heads on the inputs the rollout computed."""
     policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, method=agent.heads_only)
-    return ppo_terms(policy, value, mb, advantages, returns, p)
+    loss, metrics = ppo_terms(policy, value, mb, advantages, returns, p)
+    return loss, dict(metrics, loss=loss)
 
 
 def body_loss(agent, p: PPOConfig, num_substeps: int, body, heads, mb: ProjectionBatch, target_stats):
@@ -151,3 +155,91 @@ def epochs(n_epochs: int, num_minibatches: int, step_fn, carry, flat, key):
 
     (carry, _), metrics = jax.lax.scan(epoch, (carry, key), None, length=n_epochs)
     return carry, jax.tree.map(jnp.mean, metrics)
+
+
+class Optimisers(NamedTuple):
+    """The two parameter groups' optimisers: the heads (actor, critic) and the body
+    (encoder, projection). With a detached encoder they learn from different losses, and
+    one Adam would keep moving the body on the heads' zero gradients by its momentum."""
+
+    heads: optax.GradientTransformation
+    body: optax.GradientTransformation
+
+
+def optimisers(p: PPOConfig) -> Optimisers:
+    """Adam with global-norm clipping for each group (the body at `p.encoder_lr`). With
+    `p.anneal_lr` the rate is a hyperparameter of the optimiser state, which
+    `scale_learning_rates` sets before each update (SB3's progress_remaining)."""
+
+    def adam(lr):
+        make = lambda learning_rate: optax.chain(
+            optax.clip_by_global_norm(p.max_grad_norm), optax.adam(learning_rate, eps=1e-5)
+        )
+        return optax.inject_hyperparams(make)(learning_rate=lr) if p.anneal_lr else make(lr)
+
+    return Optimisers(heads=adam(p.lr), body=adam(p.lr if p.encoder_lr is None else p.encoder_lr))
+
+
+def scale_learning_rates(p: PPOConfig, states, fraction):
+    """The (heads', body's) optimiser states with their rates at `fraction` of the
+    configured ones (`p.anneal_lr` only)."""
+    rates = (p.lr, p.lr if p.encoder_lr is None else p.encoder_lr)
+    return tuple(
+        state._replace(hyperparams={**state.hyperparams, "learning_rate": lr * fraction})
+        for state, lr in zip(states, rates)
+    )
+
+
+def joint_update(agent, p: PPOConfig, opt: Optimisers, num_minibatches, heads, body, states, flat, target_stats, key):
+    """End to end: `p.epochs` passes of the joint loss over the rollout `flat` (its
+    transitions, advantages and returns); both groups step on every minibatch.
+    -> (heads, body, (heads' state, body's state), metrics)."""
+
+    def step(carry, mb):
+        heads, body, hs, bs = carry
+        tr, adv, ret = mb
+        grads, metrics = jax.grad(joint_loss, argnums=2, has_aux=True)(
+            agent, p, join_params(heads, body), tr, adv, ret, target_stats
+        )
+        g_heads, g_body = split_params(grads)
+        heads, hs = apply_grads(g_heads, hs, heads, opt.heads)
+        body, bs = apply_grads(g_body, bs, body, opt.body)
+        return (heads, body, hs, bs), metrics
+
+    (heads, body, hs, bs), metrics = epochs(p.epochs, num_minibatches, step, (heads, body, *states), flat, key)
+    return heads, body, (hs, bs), metrics
+
+
+def detached_update(
+    agent, p: PPOConfig, num_substeps, opt: Optimisers, num_minibatches, heads, body, states, flat, traj, target_stats,
+    warm, keys,
+):  # fmt: skip
+    """Detached encoder: the PPO epochs train the heads on the features the rollout
+    already computed (the encoder gets no gradient from them), then the encoder and
+    projection head learn from `p.proj_epochs` passes of the projection loss over the
+    rollout `traj`'s decision sequences. While `warm` (the first `p.warmup_updates`)
+    the heads keep their parameters, so that they do not chase features still forming.
+    -> (heads, body, (heads' state, body's state), metrics)."""
+    heads_state, body_state = states
+    k_heads, k_body = keys
+
+    def heads_step(carry, mb):
+        heads, state = carry
+        tr, adv, ret = mb
+        grads, metrics = jax.grad(heads_loss, argnums=2, has_aux=True)(agent, p, heads, tr, adv, ret)
+        return apply_grads(grads, state, heads, opt.heads), metrics
+
+    def body_step(carry, mb):
+        body, state = carry
+        grads, metrics = jax.grad(body_loss, argnums=3, has_aux=True)(
+            agent, p, num_substeps, body, heads, mb, target_stats
+        )
+        return apply_grads(grads, state, body, opt.body), metrics
+
+    trained, metrics = epochs(p.epochs, num_minibatches, heads_step, (heads, heads_state), flat, k_heads)
+    heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
+    sequences = decision_sequences(traj, p.proj_sequence)
+    (body, body_state), body_metrics = epochs(
+        p.proj_epochs, num_minibatches, body_step, (body, body_state), sequences, k_body
+    )
+    return heads, body, (heads_state, body_state), {**metrics, **body_metrics}

@@ -8,12 +8,14 @@ Python only starts it, logs and checkpoints between chunks.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from functools import partial
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
+from brax.envs.base import State
 from flax import struct
 
 from ceril_jax import events as ev
@@ -22,8 +24,8 @@ from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import data_mesh, replicated, runner_shardings
-from ceril_jax.ppo.gae import continuous_gae, interval_reward
-from ceril_jax.ppo.losses import ProjectionBatch, apply_grads, decision_sequences, join_params, split_params
+from ceril_jax.ppo.gae import continuous_gae, interval_reward, next_values
+from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_params, split_params
 
 __all__ = ["ProjectionBatch", "Runner", "Trainer", "TrainEnv", "make_train", "join_params", "split_params"]
 
@@ -34,10 +36,12 @@ class TrainEnv:
 
     `step` returns the post-step state with, for episodes that ended, the *reset* state
     in its place (brax's convention) and the final observation and physics kept aside
-    for the truncation bootstrap and the logs.
+    for the truncation bootstrap and the logs. `transform`, a function of one env's
+    model input, changes what the model sees in training and evaluation (gymnasium's
+    `TransformObservation`; experiments/noisy_state.py adds noise to the true state).
     """
 
-    def __init__(self, cfg: TrainConfig, model_input: str):
+    def __init__(self, cfg: TrainConfig, model_input: str, transform: Callable[[jax.Array], jax.Array] | None = None):
         s = cfg.sim
         options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
         if s.physics_index:
@@ -55,14 +59,15 @@ class TrainEnv:
             self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)), keep_frames=keep)
         self.base = base
         self.input = model_input
+        self.transform = transform
 
     def view(self, obs):
         """The model's input from the env's observation (one env)."""
         if self.input == "event_frame":
-            return ev.event_frame(obs)
-        if self.input == "rgb":
-            return obs[-1]
-        return obs
+            obs = ev.event_frame(obs)
+        elif self.input == "rgb":
+            obs = obs[-1]
+        return obs if self.transform is None else self.transform(obs)
 
     def reset(self, key):
         return self.env.reset(key)
@@ -84,12 +89,15 @@ class Stats:
     discounted_return: jax.Array  # [E] discounted return so far (ppo.normalize_reward's statistic)
 
 
+Params = dict[str, Any]  # flax variables: {"params": ...} and the running statistics
+
+
 @struct.dataclass
 class Runner:
-    params: Any
-    opt_state: Any
-    env_state: Any  # batched env State
-    carry: Any  # encoder carry, batched
+    params: Params
+    opt_state: tuple[optax.OptState, optax.OptState]  # the heads' and the body's
+    env_state: State  # batched
+    carry: Any  # encoder carry pytree, batched (None for feed-forward models)
     reset: jax.Array  # [E] the next decision starts an episode
     stats: Stats
     key: jax.Array
@@ -105,7 +113,7 @@ class Transition(NamedTuple):
     action: jax.Array
     log_prob: jax.Array
     value: jax.Array
-    next_value: jax.Array
+    final_value: jax.Array  # V of the episode's final observation where it was truncated here (else unused)
     reward: jax.Array
     delta: jax.Array
     terminated: jax.Array
@@ -119,7 +127,7 @@ class Transition(NamedTuple):
 
 
 class EvalCarry(NamedTuple):
-    state: Any  # batched env State
+    state: State  # batched
     carry: Any  # encoder carry
     reset: jax.Array
     episode_return: jax.Array
@@ -134,19 +142,23 @@ class Trainer(NamedTuple):
     env: TrainEnv
     eval_env: TrainEnv  # the same object for pure-JAX envs; own host envs when bridged
     max_decisions: int  # decisions that cover the longest episode
-    init: Any  # key -> Runner
-    rollout: Any  # Runner -> (Runner, Transition [T, E]): one rollout, no update
-    train_chunk: Any  # Runner -> (Runner, metrics)
-    eval_step: Any  # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
-    projection_loss: Any  # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
-    evaluate: Any  # (params, key) -> per-episode returns [eval_episodes]
+    init: Callable[[jax.Array], Runner]  # key -> Runner
+    rollout: Callable[[Runner], tuple[Runner, Transition]]  # one rollout [T, E], no update
+    # (Runner after the rollout, its Transition [T, E]) -> (advantages, returns) [T, E]
+    targets: Callable[[Runner, Transition], tuple[jax.Array, jax.Array]]
+    train_chunk: Callable[[Runner], tuple[Runner, dict[str, jax.Array]]]  # updates_per_chunk updates, their metrics
+    # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
+    eval_step: Callable[[Params, State, Any, jax.Array, jax.Array], tuple[State, nets.AgentOutput, jax.Array]]
+    # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
+    projection_loss: Callable[[Params, Transition], jax.Array]
+    evaluate: Callable[[Params, jax.Array], jax.Array]  # (params, key) -> per-episode returns [eval_episodes]
 
 
 def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     base = env.base
     state_size = base.state_size
     obs = jax.eval_shape(lambda k: env.view(env.reset(k).obs), jax.random.PRNGKey(0))
-    m = cfg.model_cfg
+    m = cfg.net
     options = {name: getattr(m, name) for name in nets.MODELS[cfg.model].options}
     if "decay_init" in options:
         options["decay_init"] = tuple(options["decay_init"])
@@ -164,9 +176,10 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     )
 
 
-def make_train(cfg: TrainConfig) -> Trainer:
+def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Trainer:
+    """The jitted pieces of a run (see `Trainer`); `observation_transform` as `TrainEnv`'s."""
     p = cfg.ppo
-    env = TrainEnv(cfg, nets.MODELS[cfg.model].input)
+    env = TrainEnv(cfg, nets.MODELS[cfg.model].input, observation_transform)
     model = _model_spec(cfg, env)
     agent = model.module
     E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
@@ -175,21 +188,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     split_mode = model.module.separate_encoder_update
 
-    def adam(lr):
-        # Annealed: the rate is a hyperparameter of the optimiser state, set before each
-        # update from the env steps done (SB3's progress_remaining), so irregular
-        # decision intervals still reach 0 exactly at `total_steps`.
-        make = lambda learning_rate: optax.chain(
-            optax.clip_by_global_norm(p.max_grad_norm), optax.adam(learning_rate, eps=1e-5)
-        )
-        return optax.inject_hyperparams(make)(learning_rate=lr) if p.anneal_lr else make(lr)
-
-    # Two parameter groups with their own optimisers: the heads (actor, critic) and the
-    # body (encoder, projection). With a detached encoder they learn from different
-    # losses, and a shared Adam would keep moving the body on the heads' zero gradients
-    # through its momentum.
-    encoder_lr = p.lr if p.encoder_lr is None else p.encoder_lr
-    heads_opt, body_opt = adam(p.lr), adam(encoder_lr)
+    optimisers = losses.optimisers(p)
     vstep = jax.vmap(env.step)
     vview = jax.vmap(env.view)
 
@@ -206,7 +205,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
         return Runner(
             params=params,
-            opt_state=(heads_opt.init(heads), body_opt.init(body)),
+            opt_state=(optimisers.heads.init(heads), optimisers.body.init(body)),
             env_state=env_state,
             carry=model.initial_carry(E),
             reset=jnp.ones(E, bool),
@@ -293,7 +292,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
             action=action,
             log_prob=out.policy.log_prob(action),
             value=out.value,
-            next_value=final_value,
+            final_value=final_value,
             reward=reward,
             delta=delta,
             terminated=terminated,
@@ -309,93 +308,47 @@ def make_train(cfg: TrainConfig) -> Trainer:
         runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
         return runner, transition
 
-    # The losses with this run's agent and settings bound (ceril_jax/ppo/losses.py).
-    joint_loss = partial(losses.joint_loss, agent, p)
-    heads_loss = partial(losses.heads_loss, agent, p)
-    body_loss = partial(losses.body_loss, agent, p, N)
-    epochs = partial(losses.epochs, num_minibatches=num_minibatches)
-
     def rollout(runner: Runner):
         return jax.lax.scan(rollout_step, runner, None, length=T)
 
+    def targets(runner: Runner, traj: Transition):
+        """Advantages and returns of the rollout `traj` that left `runner`: bootstrapped
+        from the value after the rollout's last decision, from each truncated episode's
+        final observation, and not at all where an episode terminated."""
+        last = runner.env_state
+        last_value = agent.apply(
+            runner.params, observe(runner.params, last.obs), runner.carry, runner.reset, last.info["frame_valid"]
+        ).value
+        following = next_values(traj.value, last_value, traj.final_value, traj.done)
+        return continuous_gae(
+            traj.reward, traj.value, following, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
+        )
+
     def update_step(runner: Runner, _):
         runner, traj = rollout(runner)
-        # V(s_(k+1)): the next decision's value, except where the episode ended there.
-        last_state = runner.env_state
-        last_value = agent.apply(
-            runner.params,
-            observe(runner.params, last_state.obs),
-            runner.carry,
-            runner.reset,
-            last_state.info["frame_valid"],
-        ).value
-        following = jnp.concatenate([traj.value[1:], last_value[None]])
-        next_values = jnp.where(traj.done > 0, traj.next_value, following)
-        advantages, returns = continuous_gae(
-            traj.reward, traj.value, next_values, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
-        )
+        advantages, returns = targets(runner, traj)
         flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), (traj, advantages, returns))
         key, k_heads, k_body = jax.random.split(runner.key, 3)
         heads, body = split_params(runner.params)
         heads_state, body_state = runner.opt_state
         target_stats = runner.params.get(running.TARGETS)
-        if p.anneal_lr:
+        if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
             remaining = jnp.clip(1.0 - runner.env_steps / cfg.total_steps, 0.0, 1.0)
-            heads_state, body_state = (
-                state._replace(hyperparams={**state.hyperparams, "learning_rate": lr * remaining})
-                for state, lr in ((heads_state, p.lr), (body_state, encoder_lr))
-            )
+            heads_state, body_state = losses.scale_learning_rates(p, (heads_state, body_state), remaining)
 
         if split_mode:
-            # Detached encoder: the PPO epochs train the heads on the features the
-            # rollout already computed (the encoder gets no gradient from them), and the
-            # encoder and projection head learn from the projection loss on their own.
-            def heads_step(carry, mb):
-                heads, state = carry
-                tr, adv, ret = mb
-                grads, metrics = jax.grad(heads_loss, has_aux=True)(heads, tr, adv, ret)
-                return apply_grads(grads, state, heads, heads_opt), metrics
-
-            def body_step(carry, mb):
-                body, state = carry
-                grads, metrics = jax.grad(body_loss, has_aux=True)(body, heads, mb, target_stats)
-                return apply_grads(grads, state, body, body_opt), metrics
-
-            trained, metrics = epochs(p.epochs, step_fn=heads_step, carry=(heads, heads_state), flat=flat, key=k_heads)
-            # Warm-up: the encoder first learns on the initial policy's rollouts, so the
-            # heads do not chase features that are still forming.
             warm = runner.update < p.warmup_updates
-            heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
-            sequences = decision_sequences(traj, p.proj_sequence)
-            (body, body_state), body_metrics = epochs(
-                p.proj_epochs, step_fn=body_step, carry=(body, body_state), flat=sequences, key=k_body
-            )
-            metrics.update(body_metrics)
+            heads, body, opt_state, metrics = losses.detached_update(
+                agent, p, N, optimisers, num_minibatches, heads, body, (heads_state, body_state), flat, traj,
+                target_stats, warm, (k_heads, k_body),
+            )  # fmt: skip
         else:
-
-            def joint_step(carry, mb):
-                heads, body, hs, bs = carry
-                tr, adv, ret = mb
-                grads, metrics = jax.grad(joint_loss, has_aux=True)(
-                    join_params(heads, body), tr, adv, ret, target_stats
-                )
-                g_heads, g_body = split_params(grads)
-                heads, hs = apply_grads(g_heads, hs, heads, heads_opt)
-                body, bs = apply_grads(g_body, bs, body, body_opt)
-                return (heads, body, hs, bs), metrics
-
-            (heads, body, heads_state, body_state), metrics = epochs(
-                p.epochs, step_fn=joint_step, carry=(heads, body, heads_state, body_state), flat=flat, key=k_heads
-            )
-        params, opt_state = {**runner.params, **join_params(heads, body)}, (heads_state, body_state)
-        metrics["loss"] = (
-            metrics["policy_loss"]
-            + p.vf_coef * metrics["value_loss"]
-            - p.ent_coef * metrics["entropy"]
-            + p.proj_coef * metrics["projection_loss"]
-        )
+            heads, body, opt_state, metrics = losses.joint_update(
+                agent, p, optimisers, num_minibatches, heads, body, (heads_state, body_state), flat, target_stats,
+                k_heads,
+            )  # fmt: skip
+        params = {**runner.params, **join_params(heads, body)}
         ended = jnp.sum(traj.done)
-        # Projection error on the rollout's own observations, before this update.
         metrics.update(
             episodes=ended,
             episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
@@ -425,7 +378,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
-    eval_env = TrainEnv(cfg, model.input) if env.base.host_backed else env
+    eval_env = TrainEnv(cfg, model.input, observation_transform) if env.base.host_backed else env
     max_decisions = episode_decisions(cfg, env.base.max_steps)
 
     def eval_step(params, state, carry, reset, key):
@@ -479,7 +432,8 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def projection_loss(params, traj: Transition):
         heads, body = split_params(params)
         sequences = decision_sequences(traj, p.proj_sequence)
-        return body_loss(body, heads, sequences, params.get(running.TARGETS))[1]["projection_loss"]
+        _, metrics = losses.body_loss(agent, p, N, body, heads, sequences, params.get(running.TARGETS))
+        return metrics["projection_loss"]
 
     return Trainer(
         config=cfg,
@@ -489,6 +443,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         max_decisions=max_decisions,
         init=jax.jit(init, out_shardings=shardings),
         rollout=rollout,
+        targets=targets,
         train_chunk=train_chunk,
         eval_step=eval_step,
         projection_loss=projection_loss,

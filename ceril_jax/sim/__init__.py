@@ -10,7 +10,7 @@ import math
 from typing import Any
 
 from ceril_jax.sim import gym_bridge
-from ceril_jax.sim.base import OBS_KINDS, PhysicsState, SubsteppedEnv
+from ceril_jax.sim.base import OBS_KINDS, FrameEnv, PhysicsState, SubsteppedEnv
 from ceril_jax.sim.cartpole import CartPole, CartPoleParams
 from ceril_jax.sim.gym_bridge import GymBridge
 from ceril_jax.sim.mountaincar import MountainCar, MountainCarParams
@@ -85,7 +85,7 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def make(name: str, **options) -> SubsteppedEnv | GymBridge:
+def make(name: str, **options) -> FrameEnv:
     """Build an env by name. Options: substeps (default 5; 4 host frames for bridged
     envs), resolution (int or (H, W), default 64 x 64, Pong 84 x 84), obs ("pixels" or
     "state"), rgb (False: grey frames), crop ((left, right, bottom, top) fractions of
@@ -102,6 +102,7 @@ __all__ = [
     "REGISTRY",
     "GymBridge",
     "is_bridged",
+    "FrameEnv",
     "SubsteppedEnv",
     "PhysicsState",
     "CartPole",

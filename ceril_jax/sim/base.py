@@ -1,10 +1,12 @@
-"""The sub-stepped environment contract shared by every pure-JAX env.
+"""The env contract (`FrameEnv`) and the sub-stepped base of every pure-JAX env.
 
 An env is a brax `Env`: `reset(key) -> State`, `step(state, action) -> State`. One `step`
 holds the action for `substeps` sub-steps of length dt / N (the paper's continuous-time
 rollout, section 3.1), renders a frame after every sub-step and returns all N of them.
-Subclasses supply only the physics of one sub-step, the reward density, the termination
-test and the drawing; sub-stepping, time limits, masking and rendering live here once.
+`SubsteppedEnv`'s subclasses supply only the physics of one sub-step, the reward
+density, the termination test and the drawing; sub-stepping, time limits, masking and
+rendering live there once. The gymnasium bridge (`gym_bridge.GymBridge`) keeps the same
+contract with a host emulator behind it.
 """
 
 from __future__ import annotations
@@ -32,7 +34,60 @@ class PhysicsState:
     terminated: jax.Array  # bool: the episode ended; further steps integrate nothing
 
 
-class SubsteppedEnv(Env, abc.ABC):
+class FrameEnv(Env, abc.ABC):
+    """What the event camera, the trainer and the pictures read of an env: N frames (or
+    mu) per decision, episode time in `info`, and brax's auto-reset through `restart`."""
+
+    # The pure-JAX envs step on the device; the gymnasium bridge steps on the host (its
+    # frames cannot be re-rendered from mu, and its evaluation needs envs of its own).
+    host_backed: ClassVar[bool] = False
+
+    name: str
+    substeps: int  # N: sub-steps (frames) per decision
+    obs_kind: str  # "pixels" or "state" (mu)
+    viewport: R.Viewport
+    discrete: bool
+    num_actions: int = 0  # discrete envs: the count
+    max_steps: int  # decisions per episode at most (the time limit)
+
+    @abc.abstractmethod
+    def step(self, state: State, action: jax.Array, params=None, num_substeps=None) -> State:
+        """Hold `action` for N sub-steps, or for the first `num_substeps` (1..N)."""
+
+    @abc.abstractmethod
+    def restart(self, state: State, rng: jax.Array) -> State:
+        """The first state of the episode after the one that ended in `state`."""
+
+    @property
+    @abc.abstractmethod
+    def state_size(self) -> int:
+        """Size of the physics state mu (the projection target)."""
+
+    @property
+    @abc.abstractmethod
+    def substep_dt(self) -> float:
+        """Simulated time of one sub-step."""
+
+    @property
+    @abc.abstractmethod
+    def time_limit(self) -> float:
+        """Episode time limit in simulated time."""
+
+    def action_limit(self) -> float:
+        """Continuous actions are clipped to [-limit, limit] (pictures scale the bar to it)."""
+        return 1.0
+
+    @property
+    def observation_size(self):
+        return self.state_size if self.obs_kind == "state" else self.frame_shape
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        vp = self.viewport
+        return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
+
+
+class SubsteppedEnv(FrameEnv):
     """Base class of the pure-JAX classic-control envs.
 
     Class attributes a subclass sets: `name`, `dt` (simulated seconds per gymnasium step;
@@ -40,10 +95,6 @@ class SubsteppedEnv(Env, abc.ABC):
     `discrete`, `num_actions` (discrete envs), `screen` (gymnasium's surface size) and
     `default_resolution`.
     """
-
-    # The pure-JAX envs step on the device; the gymnasium bridge steps on the host (its
-    # frames cannot be re-rendered from mu, and its evaluation needs envs of its own).
-    host_backed: ClassVar[bool] = False
 
     name: ClassVar[str]
     dt: ClassVar[float]
@@ -70,10 +121,6 @@ class SubsteppedEnv(Env, abc.ABC):
         self.params = params if params is not None else self.params_cls()
         self._grid = self.viewport.grid()
         self._background, self._foreground = self._static_layers()
-
-    def action_limit(self) -> float:
-        """Continuous actions are clipped to [-limit, limit] (pictures scale the bar to it)."""
-        return 1.0
 
     def q_from_physics(self, mu: jax.Array) -> jax.Array:
         """The internal state q that `physics_vector` maps to `mu` (to re-render frames)."""
@@ -134,17 +181,7 @@ class SubsteppedEnv(Env, abc.ABC):
 
     # ------------------------------------------------------------------ brax contract
     @property
-    def observation_size(self):
-        return self.state_size if self.obs_kind == "state" else self.frame_shape
-
-    @property
-    def frame_shape(self) -> tuple[int, ...]:
-        vp = self.viewport
-        return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
-
-    @property
     def state_size(self) -> int:
-        """Size of the physics state mu (the projection target)."""
         return int(self.physics_vector(self.sample_initial(jax.random.PRNGKey(0), self.params)).shape[-1])
 
     @property

@@ -23,17 +23,19 @@ takes, so XLA runs them in order; their results are consumed, so none is dropped
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
+from brax.envs.base import State
 from flax import struct
 
 from ceril_jax.sim import render as R
-from ceril_jax.sim.base import step_info
+from ceril_jax.sim.base import FrameEnv, step_info
 
 try:  # Atari ids ("ALE/...") are registered by ale-py
     import ale_py
@@ -62,6 +64,53 @@ class HostState:
     token: jax.Array
 
 
+@dataclasses.dataclass(frozen=True)
+class HostSpec:
+    """What the JAX side needs to know of a gymnasium env, read once on the host (`probe`)."""
+
+    env_id: str
+    kwargs: dict[str, Any]  # gymnasium.make options
+    default_resolution: tuple[int, int]
+    screen: tuple[int, int]  # rendered frame (rows, columns)
+    state_size: int  # mu's size
+    physics_index: tuple[int, ...]  # the entries of the host state that make mu (empty: all)
+    discrete: bool
+    num_actions: int  # discrete: the count (else 0)
+    action_shape: tuple[int, ...]
+    action_low: np.ndarray | None  # Box actions' bounds (None: discrete)
+    action_high: np.ndarray | None
+    max_episode_steps: int
+    frame_dt: float  # seconds per rendered frame (1 / render_fps)
+
+
+class HostReset(NamedTuple):
+    """What a host reset returns, per env."""
+
+    frame: np.ndarray  # uint8 [H, W, 3] the first frame
+    physics: np.ndarray  # float32 [P] its mu
+    token: np.ndarray  # int32 []
+
+
+class HostStep(NamedTuple):
+    """What a host step returns, per env (N: frames per decision, P: mu's size)."""
+
+    frames: np.ndarray  # uint8 [N, H, W, 3]; after the decision's last frame, repeated
+    rewards: np.ndarray  # float32 [N]
+    valid: np.ndarray  # bool [N] frames the decision held for
+    clock: np.ndarray  # int32 [N] each frame's index in its episode
+    terminated: np.ndarray  # bool []
+    truncated: np.ndarray  # bool []
+    physics: np.ndarray  # float32 [N, P] mu at each frame
+    next_frame: np.ndarray  # uint8 [H, W, 3] the next episode's first frame where this one ended, else the last
+    next_physics: np.ndarray  # float32 [P] its mu
+    token: np.ndarray  # int32 []
+
+
+def _first(result):
+    """An unbatched call's result: entry 0 of every field."""
+    return type(result)(*(x[0] for x in result))
+
+
 def host_seed(key: jax.Array) -> jax.Array:
     """The gymnasium `reset(seed=...)` an env's JAX reset key stands for."""
     return jax.random.randint(key, (), 0, 2**31 - 1)
@@ -76,7 +125,7 @@ def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
     return name[len(PREFIX) :], {}, (64, 64)
 
 
-def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> dict:
+def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> HostSpec:
     """Make the env once on the host and read what the JAX side needs (checks the id and
     its rendering, in plain Python, before anything is compiled). Cached: validating a
     config and building its train and evaluation envs make the same env once."""
@@ -90,7 +139,7 @@ def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, .
 
 
 @functools.cache
-def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
+def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> HostSpec:
     env_id, kwargs, resolution = resolve(name)
     kwargs = {**kwargs, **dict(gym_items)}
     try:
@@ -117,7 +166,7 @@ def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> dict:
             )
         fps = env.metadata.get("render_fps") or 50
         spec = env.spec
-        return dict(
+        return HostSpec(
             env_id=env_id,
             kwargs=kwargs,
             default_resolution=resolution,
@@ -152,8 +201,8 @@ def _physics(env) -> np.ndarray:
 class HostVector:
     """B gymnasium envs on the host, each stepped for its own number of frames."""
 
-    def __init__(self, name: str, info: dict, substeps: int, rows: slice, cols: slice):
-        self.name, self.info, self.substeps = name, info, substeps
+    def __init__(self, name: str, spec: HostSpec, substeps: int, rows: slice, cols: slice):
+        self.name, self.spec, self.substeps = name, spec, substeps
         self.rows, self.cols = rows, cols
         self.envs: list = []
         self.clock = np.zeros(0, np.int64)
@@ -165,11 +214,11 @@ class HostVector:
             env.close()
         self.envs = self.envs[:count]
         while len(self.envs) < count:
-            self.envs.append(gym.make(self.info["env_id"], render_mode="rgb_array", **self.info["kwargs"]))
+            self.envs.append(gym.make(self.spec.env_id, render_mode="rgb_array", **self.spec.kwargs))
 
     def _mu(self, env) -> np.ndarray:
         mu = _physics(env)
-        return mu[list(self.info["physics_index"])] if self.info["physics_index"] else mu
+        return mu[list(self.spec.physics_index)] if self.spec.physics_index else mu
 
     def _frame(self, env) -> np.ndarray:
         return np.asarray(env.render())[self.rows, self.cols]
@@ -189,8 +238,8 @@ class HostVector:
         self.steps = 0
         frames, physics = zip(*(self._start(i, s) for i, s in enumerate(seeds)))
         self.calls += 1
-        out = (np.stack(frames), np.stack(physics), np.full(len(seeds), self.calls, np.int32))
-        return out if batched else tuple(x[0] for x in out)
+        out = HostReset(np.stack(frames), np.stack(physics), np.full(len(seeds), self.calls, np.int32))
+        return out if batched else _first(out)
 
     def step(self, actions, counts, tokens):
         actions, counts, tokens = np.asarray(actions), np.asarray(counts), np.asarray(tokens)
@@ -211,12 +260,12 @@ class HostVector:
         rewards = np.zeros((b, n), np.float32)
         valid = np.zeros((b, n), bool)
         clock = np.zeros((b, n), np.int32)
-        physics = np.empty((b, n, self.info["state_size"]), np.float32)
+        physics = np.empty((b, n, self.spec.state_size), np.float32)
         terminated, truncated = np.zeros(b, bool), np.zeros(b, bool)
         next_frames = np.empty((b, h, w, 3), np.uint8)
-        next_physics = np.empty((b, self.info["state_size"]), np.float32)
+        next_physics = np.empty((b, self.spec.state_size), np.float32)
         for i, env in enumerate(self.envs):
-            action = actions[i].item() if self.info["discrete"] else actions[i]
+            action = actions[i].item() if self.spec.discrete else actions[i]
             frame, mu, ended = None, None, False
             for j in range(n):
                 if j < counts[i] and not ended:
@@ -224,7 +273,7 @@ class HostVector:
                         _, reward, term, trunc, _ = env.step(action)
                     except Exception as e:  # the host env's own error, with where it happened
                         raise RuntimeError(
-                            f"env={self.name!r} ({self.info['env_id']}): host env {i} raised during step "
+                            f"env={self.name!r} ({self.spec.env_id}): host env {i} raised during step "
                             f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
                         ) from e
                     self.clock[i] += 1
@@ -243,13 +292,13 @@ class HostVector:
         self.steps += 1
         self.calls += 1
         token = np.full(b, self.calls, np.int32)
-        out = (frames, rewards, valid, clock, terminated, truncated, physics, next_frames, next_physics, token)
-        return out if batched else tuple(x[0] for x in out)
+        out = HostStep(frames, rewards, valid, clock, terminated, truncated, physics, next_frames, next_physics, token)
+        return out if batched else _first(out)
 
     @property
     def _frame_shape(self):
-        rows = range(*self.rows.indices(self.info["screen"][0]))
-        cols = range(*self.cols.indices(self.info["screen"][1]))
+        rows = range(*self.rows.indices(self.spec.screen[0]))
+        cols = range(*self.cols.indices(self.spec.screen[1]))
         return len(rows), len(cols)
 
     def close(self):
@@ -258,8 +307,8 @@ class HostVector:
         self.envs = []
 
 
-class GymBridge(Env):
-    """A gymnasium env behind `jax.pure_callback`, with `SubsteppedEnv`'s contract.
+class GymBridge(FrameEnv):
+    """A gymnasium env behind `jax.pure_callback`, with the pure-JAX envs' contract.
 
     One sub-step is one host step (for Atari with `frameskip=1`, one emulator frame), so
     `max_steps` counts decisions of N frames and `substep_dt` is one frame's duration.
@@ -280,34 +329,25 @@ class GymBridge(Env):
         gym_kwargs: dict | None = None,
         physics_index: tuple[int, ...] = (),
     ):
-        info = probe(name, gym_kwargs, physics_index)
-        self.name, self.info = name, info
+        spec = probe(name, gym_kwargs, physics_index)
+        self.name, self.spec = name, spec
         self.substeps, self.obs_kind = substeps, obs
-        height, width = resolution if resolution is not None else info["default_resolution"]
-        sh, sw = info["screen"]
+        height, width = resolution if resolution is not None else spec.default_resolution
+        sh, sw = spec.screen
         self.viewport = R.Viewport(int(height), int(width), (sw, sh), tuple(crop), rgb)
-        self.host = HostVector(name, info, substeps, *self.viewport.screen_slices())
+        self.host = HostVector(name, spec, substeps, *self.viewport.screen_slices())
         self._resize_ops = self._resize_matrices()
-        self.discrete, self.num_actions = info["discrete"], info["num_actions"]
-        self.max_steps = -(-info["max_episode_steps"] // substeps)
+        self.discrete, self.num_actions = spec.discrete, spec.num_actions
+        self.max_steps = -(-spec.max_episode_steps // substeps)
 
     # ------------------------------------------------------------------ shapes
     @property
     def state_size(self) -> int:
-        return self.info["state_size"]
-
-    @property
-    def frame_shape(self):
-        vp = self.viewport
-        return (self.substeps, vp.height, vp.width) + ((3,) if vp.rgb else ())
-
-    @property
-    def observation_size(self):
-        return self.state_size if self.obs_kind == "state" else self.frame_shape
+        return self.spec.state_size
 
     @property
     def action_size(self) -> int:
-        return self.num_actions if self.discrete else int(np.prod(self.info["action_shape"]))
+        return self.num_actions if self.discrete else int(np.prod(self.spec.action_shape))
 
     @property
     def backend(self) -> str:
@@ -315,16 +355,16 @@ class GymBridge(Env):
 
     def action_limit(self) -> float:
         """The largest bound of a continuous action space (1 for discrete spaces)."""
-        high, low = self.info["action_high"], self.info["action_low"]
+        high, low = self.spec.action_high, self.spec.action_low
         return 1.0 if high is None else float(max(np.max(np.abs(high)), np.max(np.abs(low))))
 
     @property
     def substep_dt(self) -> float:
-        return self.info["frame_dt"]
+        return self.spec.frame_dt
 
     @property
     def time_limit(self) -> float:
-        return self.info["max_episode_steps"] * self.substep_dt
+        return self.spec.max_episode_steps * self.substep_dt
 
     @property
     def _raw_shape(self):
@@ -368,33 +408,33 @@ class GymBridge(Env):
 
     # ------------------------------------------------------------------ host calls
     def _host_reset(self, seed):
-        shapes = (
-            jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
-            jax.ShapeDtypeStruct((self.state_size,), jnp.float32),
-            jax.ShapeDtypeStruct((), jnp.int32),
+        shapes = HostReset(
+            frame=jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
+            physics=jax.ShapeDtypeStruct((self.state_size,), jnp.float32),
+            token=jax.ShapeDtypeStruct((), jnp.int32),
         )
         return jax.pure_callback(self.host.reset, shapes, seed, vmap_method="broadcast_all")
 
     def _host_step(self, action, counts, token):
         n, p = self.substeps, self.state_size
-        shapes = (
-            jax.ShapeDtypeStruct((n,) + self._raw_shape, jnp.uint8),
-            jax.ShapeDtypeStruct((n,), jnp.float32),
-            jax.ShapeDtypeStruct((n,), jnp.bool_),
-            jax.ShapeDtypeStruct((n,), jnp.int32),
-            jax.ShapeDtypeStruct((), jnp.bool_),
-            jax.ShapeDtypeStruct((), jnp.bool_),
-            jax.ShapeDtypeStruct((n, p), jnp.float32),
-            jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
-            jax.ShapeDtypeStruct((p,), jnp.float32),
-            jax.ShapeDtypeStruct((), jnp.int32),
+        shapes = HostStep(
+            frames=jax.ShapeDtypeStruct((n,) + self._raw_shape, jnp.uint8),
+            rewards=jax.ShapeDtypeStruct((n,), jnp.float32),
+            valid=jax.ShapeDtypeStruct((n,), jnp.bool_),
+            clock=jax.ShapeDtypeStruct((n,), jnp.int32),
+            terminated=jax.ShapeDtypeStruct((), jnp.bool_),
+            truncated=jax.ShapeDtypeStruct((), jnp.bool_),
+            physics=jax.ShapeDtypeStruct((n, p), jnp.float32),
+            next_frame=jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
+            next_physics=jax.ShapeDtypeStruct((p,), jnp.float32),
+            token=jax.ShapeDtypeStruct((), jnp.int32),
         )
         return jax.pure_callback(self.host.step, shapes, action, counts, token, vmap_method="broadcast_all")
 
     # ------------------------------------------------------------------ brax contract
     def reset(self, rng: jax.Array, params=None) -> State:
-        rgb, physics, token = self._host_reset(host_seed(rng))
-        return self._start(rgb, physics, token)
+        first = self._host_reset(host_seed(rng))
+        return self._start(first.frame, first.physics, first.token)
 
     def restart(self, state: State, rng: jax.Array) -> State:
         """The first state of the episode that follows `state` (already reset on the host)."""
@@ -429,23 +469,22 @@ class GymBridge(Env):
         counts = jnp.asarray(n if num_substeps is None else num_substeps, jnp.int32)
         action = jnp.asarray(action, jnp.int32 if self.discrete else jnp.float32)
         if not self.discrete:
-            action = jnp.clip(
-                action.reshape(self.info["action_shape"]), self.info["action_low"], self.info["action_high"]
-            )
-        result = self._host_step(action, counts, state.pipeline_state.token)
-        rgb, rewards, valid, clock, terminated, truncated, physics, next_rgb, next_physics, token = result
+            action = jnp.clip(action.reshape(self.spec.action_shape), self.spec.action_low, self.spec.action_high)
+        r = self._host_step(action, counts, state.pipeline_state.token)
         ps = HostState(
-            substep=state.pipeline_state.substep + jnp.sum(valid).astype(jnp.int32), terminated=terminated, token=token
+            substep=state.pipeline_state.substep + jnp.sum(r.valid).astype(jnp.int32),
+            terminated=r.terminated,
+            token=r.token,
+        )
+        info = self._info(
+            ps, r.rewards, r.valid, r.clock, r.truncated, r.physics, r.physics[-1], r.next_frame, r.next_physics
         )
         return state.replace(
             pipeline_state=ps,
-            obs=self._observe(rgb, physics[-1]),
-            reward=jnp.sum(rewards),
-            done=(terminated | truncated).astype(jnp.float32),
-            info={
-                **state.info,
-                **self._info(ps, rewards, valid, clock, truncated, physics, physics[-1], next_rgb, next_physics),
-            },
+            obs=self._observe(r.frames, r.physics[-1]),
+            reward=jnp.sum(r.rewards),
+            done=(r.terminated | r.truncated).astype(jnp.float32),
+            info={**state.info, **info},
         )
 
     def _observe(self, rgb, physics):

@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark scripts."""
+"""Timing helpers of the benchmark scripts (`benchmarks/`): the machine line their
+output starts with, and a median wall time."""
 
 from __future__ import annotations
 
