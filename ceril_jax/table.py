@@ -6,8 +6,10 @@
 Each run trains `python -m ceril_jax.train env=E model=M seed=S` at the preset (the same
 env-step budget for every model of an env; `budget=` scales it, for a quick look) into
 `out/runs/<env>/<model>/seed<S>/`. A finished run is skipped, a killed one resumed, one
-finished at a smaller budget extended (resume with the larger `total_steps`), and one
-whose settings differ from the current preset reported as stale and left untouched.
+finished at a smaller budget extended (resume with the larger `total_steps`) unless its
+learning rate was annealed over the smaller budget (the extension would not follow the
+larger budget's schedule: reported, kept as it is), and one whose settings differ from
+the current preset reported as stale and left untouched.
 `train=false` only rebuilds the table and plots from the run folders. Pong is opt-in
 (`envs=pong`). Writes `out/table.md`, `out/table.csv` and `out/<env>.png`.
 """
@@ -121,8 +123,8 @@ def stale_cells(cells: list[Cell]) -> dict:
 
 
 def status(cell: Cell, stale: dict) -> str:
-    """'done', 'stale', 'extend', 'resume' or 'new' (`stale`: the cells whose folder holds
-    a run at other settings)."""
+    """'done', 'stale', 'extend', 'short' (finished at a smaller budget, annealed over it),
+    'resume' or 'new' (`stale`: the cells whose folder holds a run at other settings)."""
     saved = _saved_config(cell.folder)
     if saved is None:
         return "new"
@@ -130,7 +132,9 @@ def status(cell: Cell, stale: dict) -> str:
         return "stale"
     summary = cell.folder / "eval.json"
     if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
-        return "done" if saved["total_steps"] >= cell.total_steps else "extend"
+        if saved["total_steps"] >= cell.total_steps:
+            return "done"
+        return "short" if C.from_dict(saved).ppo.anneal_lr else "extend"
     return "resume"
 
 
@@ -195,7 +199,7 @@ def markdown(rows: list[dict]) -> str:
         seeds = (
             ""
             if not r["seeds"]
-            else f" ({r['seeds']} seeds)"
+            else f" ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''})"
             if r["seeds"] == r["of"]
             else f" ({r['seeds']} of {r['of']} seeds)"
         )
@@ -278,6 +282,13 @@ def main(argv: list[str]) -> int:
             print(
                 f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(stale[cell])}); "
                 "left as it is and out of the table: move it away to rerun it",
+                flush=True,
+            )
+        elif state == "short":
+            print(
+                f"[table] {cell.folder}: finished at total_steps={_saved_config(cell.folder)['total_steps']} with "
+                "the learning rate annealed over it; extending it would not follow the larger budget's schedule: "
+                "kept as it is (move it away to rerun it)",
                 flush=True,
             )
         elif state != "done" and opts["train"] and train(cell, state) != 0:

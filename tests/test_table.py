@@ -77,6 +77,12 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
     assert "(1 of 2 seeds)" in (tmp_path / "table.md").read_text()
+    # A larger budget: the state preset anneals its rate over the budget, so the finished
+    # run is not extended (its schedule ended at the smaller one) and stays in the table.
+    assert table.main(["envs=cartpole", "seeds=0", "budget=0.008", f"out={tmp_path}", "models=state"]) == 0
+    printed = capsys.readouterr().out
+    assert "python -m ceril_jax.train" not in printed and "annealed over it" in printed
+    assert "| cartpole | state | " in printed and "not run" not in printed
     # train=false: the table only; naturecnn has no run and trains none.
     assert table.main(grid + ["models=state,naturecnn", "train=false"]) == 0
     assert "| cartpole | naturecnn | not run |" in (tmp_path / "table.md").read_text()

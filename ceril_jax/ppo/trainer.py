@@ -97,7 +97,7 @@ class Runner:
     params: Params
     opt_state: tuple[optax.OptState, optax.OptState]  # the heads' and the body's
     env_state: State  # batched
-    carry: Any  # encoder carry pytree, batched (None for feed-forward models)
+    carry: Any  # encoder carry pytree, batched (() for feed-forward models)
     reset: jax.Array  # [E] the next decision starts an episode
     stats: Stats
     key: jax.Array

@@ -36,7 +36,9 @@ class PhysicsState:
 
 class FrameEnv(Env, abc.ABC):
     """What the event camera, the trainer and the pictures read of an env: N frames (or
-    mu) per decision, episode time in `info`, and brax's auto-reset through `restart`."""
+    mu) per decision, brax's auto-reset through `restart`, and in `State.info` the keys
+    `step_info` writes (episode time and clock, termination and truncation, mu, and per
+    frame its time, clock, validity, reward and mu)."""
 
     # The pure-JAX envs step on the device; the gymnasium bridge steps on the host (its
     # frames cannot be re-rendered from mu, and its evaluation needs envs of its own).
