@@ -34,7 +34,7 @@ control:
   min_substeps: 1
   max_substeps: 0
   min_events: 50
-model_cfg:
+net:
   channels:
   - 16
   - 32
