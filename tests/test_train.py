@@ -82,7 +82,8 @@ def test_smoke_run_writes_every_output(model, tmp_path):
     filmed = model == "state"  # TensorBoard's evaluation image (re-rendered from mu: the cheapest film)
     # ceril: a detached encoder, its own optimiser; a constant rate, so that stopping at
     # half the env steps and resuming follows the straight run exactly
-    args = TINY + [f"model={model}"] + (["tb_video_decisions=2"] if filmed else ["ppo.anneal_lr=false"])
+    args = TINY + [f"model={model}"] + (["tb_video_decisions=2"] if filmed else [])
+    args += ["ppo.anneal_lr=false"] if model == "ceril" else []
     assert main(args + [f"out={out}"]) == 0
     for name in OUTPUTS:
         assert (out / name).exists(), name

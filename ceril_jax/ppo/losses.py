@@ -166,6 +166,11 @@ class Optimisers(NamedTuple):
     body: optax.GradientTransformation
 
 
+def learning_rates(p: PPOConfig) -> tuple[float, float]:
+    """The heads' and the body's configured rates (the body's: `p.encoder_lr`, or `p.lr`)."""
+    return p.lr, p.lr if p.encoder_lr is None else p.encoder_lr
+
+
 def optimisers(p: PPOConfig) -> Optimisers:
     """Adam with global-norm clipping for each group (the body at `p.encoder_lr`). With
     `p.anneal_lr` the rate is a hyperparameter of the optimiser state, which
@@ -177,16 +182,15 @@ def optimisers(p: PPOConfig) -> Optimisers:
         )
         return optax.inject_hyperparams(make)(learning_rate=lr) if p.anneal_lr else make(lr)
 
-    return Optimisers(heads=adam(p.lr), body=adam(p.lr if p.encoder_lr is None else p.encoder_lr))
+    return Optimisers(*(adam(lr) for lr in learning_rates(p)))
 
 
 def scale_learning_rates(p: PPOConfig, states, fraction):
     """The (heads', body's) optimiser states with their rates at `fraction` of the
     configured ones (`p.anneal_lr` only)."""
-    rates = (p.lr, p.lr if p.encoder_lr is None else p.encoder_lr)
     return tuple(
         state._replace(hyperparams={**state.hyperparams, "learning_rate": lr * fraction})
-        for state, lr in zip(states, rates)
+        for state, lr in zip(states, learning_rates(p))
     )
 
 

@@ -330,22 +330,21 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), (traj, advantages, returns))
         key, k_heads, k_body = jax.random.split(runner.key, 3)
         heads, body = split_params(runner.params)
-        heads_state, body_state = runner.opt_state
+        opt_state = runner.opt_state
         target_stats = runner.params.get(running.TARGETS)
         if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
             remaining = jnp.clip(1.0 - runner.env_steps / cfg.total_steps, 0.0, 1.0)
-            heads_state, body_state = losses.scale_learning_rates(p, (heads_state, body_state), remaining)
+            opt_state = losses.scale_learning_rates(p, opt_state, remaining)
 
         if split_mode:
             warm = runner.update < p.warmup_updates
             heads, body, opt_state, metrics = losses.detached_update(
-                agent, p, N, optimisers, num_minibatches, heads, body, (heads_state, body_state), flat, traj,
-                target_stats, warm, (k_heads, k_body),
+                agent, p, N, optimisers, num_minibatches, heads, body, opt_state, flat, traj, target_stats, warm,
+                (k_heads, k_body),
             )  # fmt: skip
         else:
             heads, body, opt_state, metrics = losses.joint_update(
-                agent, p, optimisers, num_minibatches, heads, body, (heads_state, body_state), flat, target_stats,
-                k_heads,
+                agent, p, optimisers, num_minibatches, heads, body, opt_state, flat, target_stats, k_heads,
             )  # fmt: skip
         params = {**runner.params, **join_params(heads, body)}
         ended = jnp.sum(traj.done)
