@@ -1,7 +1,7 @@
 """The paper's Table 1, rebuilt: every env x model x seed at its preset, one command.
 
     python -m ceril_jax.table [envs=cartpole,pendulum,mountaincar] [models=ceril,naturecnn,naturecnn_e,snn,state]
-                              [seeds=0,1,2] [budget=1.0] [out=results] [train=true]
+                              [seeds=0,1,2] [budget=1.0] [out=results] [train=true] [vmap_seeds=true]
 
 Each run trains `python -m ceril_jax.train env=E model=M seed=S` at the preset (the same
 env-step budget for every model of an env; `budget=` scales it, for a quick look) into
@@ -9,7 +9,9 @@ env-step budget for every model of an env; `budget=` scales it, for a quick look
 finished at a smaller budget extended (resume with the larger `total_steps`) unless its
 learning rate was annealed over the smaller budget (the extension would not follow the
 larger budget's schedule: reported, kept as it is), and one whose settings differ from
-the current preset reported as stale and left untouched.
+the current preset reported as stale and left untouched. The fresh seeds of a model
+train together, vmapped in one program (`python -m ceril_jax.train seeds=...`; pure-JAX
+envs), unless `vmap_seeds=false`.
 `train=false` only rebuilds the table and plots from the run folders. Pong is opt-in
 (`envs=pong`). Writes `out/table.md`, `out/table.csv` and `out/<env>.png`.
 """
@@ -28,6 +30,7 @@ import numpy as np
 
 from ceril_jax import config as C
 from ceril_jax import plots
+from ceril_jax.sim import is_bridged
 
 # The paper's Table 1 (best average reward), per env and model.
 PAPER_TABLE = {
@@ -50,6 +53,7 @@ DEFAULTS = {
     "budget": 1.0,
     "out": "results",
     "train": True,
+    "vmap_seeds": True,
 }
 # Keys that do not change what a run computes: a run that differs only in these is current.
 NOT_COMPARED = (
@@ -136,6 +140,23 @@ def status(cell: Cell, stale: dict) -> str:
             return "done"
         return "short" if C.from_dict(saved).ppo.anneal_lr else "extend"
     return "resume"
+
+
+def train_together(cells: list[Cell]) -> int:
+    """Fresh runs of one env and model, their seeds vmapped in one program (`seeds=`)."""
+    first = cells[0]
+    seeds = ",".join(str(c.seed) for c in cells)
+    argv = [a for a in first.argv if not a.startswith(("seed=", "out="))]
+    argv += [f"seeds={seeds}", f"out={first.folder.parent}"]
+    print(
+        f"[table] {first.env} / {first.model} / seeds {seeds}: new: python -m ceril_jax.train {' '.join(argv)}",
+        flush=True,
+    )
+    first.folder.parent.mkdir(parents=True, exist_ok=True)
+    with open(first.folder.parent / f"seeds{seeds.replace(',', '_')}.log", "a") as log:
+        return subprocess.run(
+            [sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT
+        ).returncode
 
 
 def train(cell: Cell, state: str) -> int:
@@ -260,10 +281,17 @@ def _parse(argv: list[str]) -> dict:
             f"seeds={options['seeds']!r} / budget={options['budget']!r}: seeds are integers, budget a number"
         ) from None
     C._check(budget > 0, "budget", budget, "> 0 (a fraction of each preset's env steps)")
-    train_flag = str(options["train"]).lower()
-    C._check(train_flag in ("true", "false"), "train", options["train"], "true or false")
+    flags = {}
+    for name in ("train", "vmap_seeds"):
+        flags[name] = str(options[name]).lower()
+        C._check(flags[name] in ("true", "false"), name, options[name], "true or false")
     return dict(
-        envs=envs, models=models, seeds=seeds, budget=budget, out=Path(options["out"]), train=train_flag == "true"
+        envs=envs,
+        models=models,
+        seeds=seeds,
+        budget=budget,
+        out=Path(options["out"]),
+        **{k: v == "true" for k, v in flags.items()},
     )
 
 
@@ -275,24 +303,32 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    failed = []
+    states = {cell: status(cell, stale) for cell in cells}
     for cell in cells:
-        state = status(cell, stale)
-        if state == "stale":
+        if states[cell] == "stale":
             print(
                 f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(stale[cell])}); "
                 "left as it is and out of the table: move it away to rerun it",
                 flush=True,
             )
-        elif state == "short":
+        elif states[cell] == "short":
             print(
                 f"[table] {cell.folder}: finished at total_steps={_saved_config(cell.folder)['total_steps']} with "
                 "the learning rate annealed over it; extending it would not follow the larger budget's schedule: "
                 "kept as it is (move it away to rerun it)",
                 flush=True,
             )
-        elif state != "done" and opts["train"] and train(cell, state) != 0:
-            failed.append(cell)
+    failed = []  # (cells, their log)
+    for env, model in dict.fromkeys((c.env, c.model) for c in cells) if opts["train"] else ():
+        todo = [c for c in cells if (c.env, c.model) == (env, model) and states[c] in ("new", "resume", "extend")]
+        fresh = [c for c in todo if states[c] == "new"]
+        if opts["vmap_seeds"] and len(fresh) > 1 and not is_bridged(env):
+            if train_together(fresh) != 0:
+                failed.append((fresh, fresh[0].folder.parent / f"seeds{'_'.join(str(c.seed) for c in fresh)}.log"))
+            todo = [c for c in todo if c not in fresh]
+        for cell in todo:
+            if train(cell, states[cell]) != 0:
+                failed.append(([cell], cell.folder.parent / f"seed{cell.seed}.log"))
     from ceril_jax.run_folder import atomic_write
 
     out = opts["out"]
@@ -303,8 +339,8 @@ def main(argv: list[str]) -> int:
     for env in opts["envs"]:
         plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
     print(markdown(rows))
-    for cell in failed:
-        print(f"[table] failed: {cell.folder} (log: {cell.folder.parent / f'seed{cell.seed}.log'})", file=sys.stderr)
+    for group, log in failed:
+        print(f"[table] failed: {', '.join(str(c.folder) for c in group)} (log: {log})", file=sys.stderr)
     return 1 if failed else 0
 
 

@@ -6,6 +6,10 @@ Without `out=` a new folder `runs/<env>_<model>_<n>` is numbered; a folder that 
 holds a run is refused. `resume=runs/NAME` continues from the last good checkpoint;
 SIGINT / SIGTERM save one and exit; a NaN loss or a full disk stops the run, naming the
 update or the file, with the last good checkpoint kept (ceril_jax.run_folder).
+
+`seeds=0,1,2` (instead of `seed=`) trains those seeds in one program, vmapped over the
+seeds, into `out/seed<S>/` each (pure-JAX envs, one device); a seed's folder resumes on
+its own (`resume=out/seed<S>`).
 """
 
 from __future__ import annotations
@@ -127,56 +131,227 @@ def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
+class _Record:
+    """One run folder of a training program: its metrics rows, evaluations, checkpoints
+    and TensorBoard log, and how the run ended (`status`, None while it trains)."""
+
+    def __init__(self, cfg: C.TrainConfig, primary: bool):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.primary = primary
+        self.write = atomic_write if primary else lambda path, data: None
+        self.rows: list[dict] = []
+        self.evals: list[dict] = []
+        self.status: str | None = None
+        self.update = 0  # updates done
+        self.saved = None  # the update of the newest checkpoint on disk
+        self.eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)  # evaluation envs get their own seeds
+
+    def open(self) -> None:
+        from omegaconf import OmegaConf
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        for leftover in remove_temporaries(self.out) if self.primary else ():
+            print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
+        self.write(self.out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(self.cfg))))
+        self.ckpt = Checkpoints(self.out)
+
+    def restore(self, runner):
+        """The runner to continue from: the last good checkpoint for `cfg.resume` (the
+        logs cut back to it), else `runner` itself."""
+        step, restored = self.ckpt.restore_latest_good(self.ckpt.latest, runner) if self.cfg.resume else (None, None)
+        if step is not None:
+            runner, self.saved = restored, step
+            done = int(runner.update)
+            self.rows = [r for r in _read_rows(self.out / "metrics.csv") if r["update"] <= done]
+            evals_path = self.out / "evals.json"
+            if evals_path.exists():
+                self.evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done]
+        self.update = int(runner.update)
+        return runner
+
+    def start(self, t0: float) -> None:
+        from tensorboardX import SummaryWriter
+
+        self.t0 = t0 - (self.rows[-1]["wall_s"] if self.rows else 0.0)  # a resumed run's clock goes on
+        self.writer = SummaryWriter(str(self.out / "tb")) if self.primary else _Quiet()
+
+    @property
+    def env_steps(self) -> float:
+        return self.rows[-1]["env_steps"] if self.rows else 0.0
+
+    @property
+    def training(self) -> bool:
+        return self.status is None and self.env_steps < self.cfg.total_steps
+
+    def log_chunk(self, metrics: dict, elapsed: float) -> None:
+        """The rows of one chunk of updates (`metrics`: this run's [updates_per_chunk] arrays)."""
+        chunk = self.cfg.updates_per_chunk
+        steps_done = self.env_steps
+        for i in range(chunk):
+            steps_done += float(metrics["env_steps"][i])
+            row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
+            row.update(
+                update=self.update + i + 1,
+                env_steps=steps_done,
+                wall_s=time.perf_counter() - self.t0,
+                steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed,
+            )
+            self.rows.append(row)
+            for k, v in row.items():
+                if k != "update":
+                    self.writer.add_scalar(k, v, int(row["env_steps"]))
+        self.update += chunk
+        self.write(self.out / "metrics.csv", _csv_text(self.rows))
+
+    def log_evaluation(self, returns: np.ndarray, runner) -> None:
+        """An evaluation of the policy in `runner` (this run's): evals.json, the curve,
+        and the best checkpoint when it is the best so far."""
+        row = self.rows[-1]
+        self.evals.append(
+            {
+                "update": self.update,
+                "env_steps": row["env_steps"],
+                "mean_return": float(returns.mean()),
+                "std_return": float(returns.std()),
+                "wall_s": row["wall_s"],
+            }
+        )
+        self.writer.add_scalar("eval_return", self.evals[-1]["mean_return"], int(row["env_steps"]))
+        if self.evals[-1]["mean_return"] >= max(e["mean_return"] for e in self.evals):
+            self.ckpt.save(self.ckpt.best, self.update, runner)
+        self.write(self.out / "evals.json", json.dumps(self.evals, indent=1))
+        if self.primary:
+            cfg = self.cfg
+            plots.run_curve(self.evals, self.out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
+
+    def save(self, runner) -> None:
+        self.ckpt.save(self.ckpt.latest, self.update, runner)
+        self.saved = self.update
+
+    def stop_on_error(self, error: Exception, runner) -> None:
+        """Save `runner` (the last good state) and say why the run stopped."""
+        lines = [line for line in str(error).splitlines() if line.strip()]
+        # A host env's own message (it names the env and the step) is the useful line of
+        # the runtime error that carries it out of the compiled program.
+        reason = next(
+            (line for line in lines if "raised during step" in line), lines[0] if lines else type(error).__name__
+        )
+        self.save(runner)
+        self.fail(f"stopped: {reason.strip()}; checkpoint saved at update {self.update}")
+
+    def fail(self, status: str) -> None:
+        self.status = status
+        print(f"error: {status}" if status.startswith("stopped") else status, file=sys.stderr)
+
+    def disk_full(self, error: DiskFullError) -> None:
+        kept = (
+            f"the last good checkpoint (update {self.saved}) is kept"
+            if self.saved is not None
+            else "no checkpoint had been written"
+        )
+        self.fail(f"stopped: no space left on device writing {error.filename}; {kept}")
+
+    def summary(self, final_returns, devices: dict) -> dict:
+        """eval.json: how the run ended and, when it finished, its final and best
+        evaluations (`final_returns()` evaluates the final policy when no evaluation was
+        made at the last update)."""
+        status = self.status or "finished"
+        summary = {"status": status, "updates": self.update}
+        if status == "finished":
+            if self.evals and self.evals[-1]["update"] == self.update:
+                final = self.evals[-1]
+            else:
+                returns = final_returns()
+                final = {"mean_return": float(returns.mean()), "std_return": float(returns.std())}
+                final["env_steps"] = self.env_steps
+            best = max(self.evals, key=lambda e: e["mean_return"]) if self.evals else final
+            summary.update(
+                mean_return=final["mean_return"],
+                std_return=final["std_return"],
+                episodes=self.cfg.eval_episodes,
+                env_steps=final["env_steps"],
+                wall_s=self.rows[-1]["wall_s"],
+                best_mean_return=best["mean_return"],
+                best_env_steps=best["env_steps"],
+                **devices,
+            )
+            try:
+                self.write(self.out / "eval.json", json.dumps(summary, indent=1))
+            except DiskFullError as e:
+                self.disk_full(e)
+                summary["status"] = self.status
+        return summary
+
+
 def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -> dict:
     """Train `cfg` into its run folder (resuming where `cfg.resume` says); the summary
     that `eval.json` holds. `observation_transform`: see `ppo.trainer.make_train`."""
-    from omegaconf import OmegaConf
-    from tensorboardX import SummaryWriter
+    return run_seeds([cfg], progress, observation_transform)[0]
+
+
+def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_transform=None) -> list[dict]:
+    """Train runs that differ only in `seed` and `out` in one program, `jax.vmap`ped over
+    the seeds (as PureJaxRL trains seeds), each into its own folder as `run` writes one;
+    their summaries. Each seed stops at its own `total_steps` (its env steps are its
+    own). A seed's numbers are those of its run alone up to float reassociation. Several
+    seeds start fresh; one may resume."""
     from tqdm import tqdm
 
     from ceril_jax.evaluate import film_episode, make_film, still
     from ceril_jax.ppo.trainer import make_train
 
-    out = Path(cfg.out)
-    if not cfg.resume:
-        check_fresh(out)  # before anything is written or compiled
+    cfg = cfgs[0]
+    vmapped = len(cfgs) > 1
+    if vmapped:
+        check_group(cfgs)
+    for c in cfgs:
+        if not c.resume:
+            check_fresh(Path(c.out))  # before anything is written or compiled
     # Several processes: each checks the folder, then process 0 alone writes the files
     # (orbax coordinates the checkpoints itself).
     primary = jax.process_index() == 0
-    write = atomic_write if primary else lambda path, data: None
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        multihost_utils.sync_global_devices(f"ceril_jax: {out} checked")
-    out.mkdir(parents=True, exist_ok=True)
-    for leftover in remove_temporaries(out) if primary else ():
-        print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
-    write(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(cfg))))
+        multihost_utils.sync_global_devices(f"ceril_jax: {cfg.out} checked")
+    records = [_Record(c, primary) for c in cfgs]
+    for record in records:
+        record.open()
     trainer = make_train(cfg, observation_transform)
-    ckpt = Checkpoints(out)
-    runner = trainer.init(jax.random.PRNGKey(cfg.seed))
+    keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
+    if vmapped:
+        init, train_chunk, evaluate = (
+            jax.jit(jax.vmap(f)) for f in (trainer.init, trainer.train_chunk, trainer.evaluate)
+        )
+        runner = init(jax.numpy.stack(keys))
+
+        def pick(tree, i):
+            return jax.tree.map(lambda x: x[i], tree)
+    else:
+        train_chunk, evaluate = trainer.train_chunk, trainer.evaluate
+        runner = records[0].restore(trainer.init(keys[0]))
+
+        def pick(tree, i):
+            return tree
+
     devices = {
         "backend": jax.default_backend(),
         "devices": [str(d) for d in mesh_devices(cfg.devices)],
         "processes": jax.process_count(),
     }
+    if vmapped:
+        devices["program_seeds"] = [c.seed for c in cfgs]
     print(f"training on {devices['backend']}: {', '.join(devices['devices'])}", file=sys.stderr)
-    rows, evals = [], []
-    step, restored = ckpt.restore_latest_good(ckpt.latest, runner) if cfg.resume else (None, None)
-    if step is not None:
-        runner = restored
-        done_updates = int(runner.update)
-        rows = [r for r in _read_rows(out / "metrics.csv") if r["update"] <= done_updates]
-        evals_path = out / "evals.json"
-        evals = (
-            [e for e in json.loads(evals_path.read_text()) if e["update"] <= done_updates]
-            if evals_path.exists()
-            else []
-        )
-    wall_offset = rows[-1]["wall_s"] if rows else 0.0
-    writer = SummaryWriter(str(out / "tb")) if primary else _Quiet()
-    host_env = trainer.env.base.host_backed
-    film = make_film(trainer, cfg.tb_video_decisions) if cfg.tb_video_decisions and not host_env else None
+    film = (
+        make_film(trainer, cfg.tb_video_decisions)
+        if cfg.tb_video_decisions and not trainer.env.base.host_backed
+        else None
+    )
+
+    def eval_keys():
+        folded = [jax.random.fold_in(r.eval_key, r.update) for r in records]
+        return jax.numpy.stack(folded) if vmapped else folded[0]
 
     stop = {"signal": None}
 
@@ -184,113 +359,114 @@ def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -
         stop["signal"] = signum
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)  # evaluation envs get their own seeds
     bar = tqdm(
         total=cfg.total_steps,
-        initial=int(rows[-1]["env_steps"]) if rows else 0,
+        initial=int(min(r.env_steps for r in records)),
         unit="step",
         disable=not (progress and primary),
         dynamic_ncols=True,
     )
     t0 = time.perf_counter()
+    for record in records:
+        record.start(t0)
     chunk = 0
-    status = "finished"
-    saved = step  # the update of the newest checkpoint on disk
+    training = [i for i, r in enumerate(records) if r.training]
     try:
-        while (rows[-1]["env_steps"] if rows else 0.0) < cfg.total_steps:
+        while training:
             t_chunk = time.perf_counter()
             try:
-                new_runner, metrics = trainer.train_chunk(runner)
+                new_runner, metrics = train_chunk(runner)
                 metrics = jax.device_get(metrics)
             except Exception as e:  # e.g. a host-bridged env raised: keep what was learnt
-                status = _stop_on_error(e, ckpt, runner)
+                for i in training:
+                    records[i].stop_on_error(e, pick(runner, i))
                 break
-            if not np.all(np.isfinite(metrics["loss"])):
-                bad = int(runner.update) + int(np.argmin(np.isfinite(metrics["loss"]))) + 1
-                status = (
-                    f"stopped: NaN loss at update {bad}; the last good checkpoint (update {int(runner.update)}) is kept"
-                )
-                print(f"error: {status}", file=sys.stderr)
-                break
-            runner = new_runner
             elapsed = time.perf_counter() - t_chunk
-            steps_done = rows[-1]["env_steps"] if rows else 0.0
-            for i in range(cfg.updates_per_chunk):
-                steps_done += float(metrics["env_steps"][i])
-                row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
-                row.update(
-                    update=int(runner.update) - cfg.updates_per_chunk + i + 1,
-                    env_steps=steps_done,
-                    wall_s=wall_offset + time.perf_counter() - t0,
-                    steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed,
-                )
-                rows.append(row)
-                for k, v in row.items():
-                    if k != "update":
-                        writer.add_scalar(k, v, int(row["env_steps"]))
-            write(out / "metrics.csv", _csv_text(rows))
+            for i in list(training):
+                record, mine = records[i], pick(metrics, i)
+                if not np.all(np.isfinite(mine["loss"])):
+                    bad = record.update + int(np.argmin(np.isfinite(mine["loss"]))) + 1
+                    record.fail(
+                        f"stopped: NaN loss at update {bad}; the last good checkpoint (update {record.update}) is kept"
+                    )
+                    training.remove(i)
+                    continue
+                record.log_chunk(mine, elapsed)
+            runner = new_runner
             chunk += 1
-            last = steps_done >= cfg.total_steps
-            if chunk % cfg.eval_every == 0 or last:
+            due = [i for i in training if chunk % cfg.eval_every == 0 or not records[i].training]
+            if due:
                 try:
-                    evals.append(_evaluate(trainer, runner, eval_key, rows[-1]))
+                    returns = np.asarray(evaluate(runner.params, eval_keys()))
                 except Exception as e:
-                    status = _stop_on_error(e, ckpt, runner)
+                    for i in training:
+                        records[i].stop_on_error(e, pick(runner, i))
                     break
-                writer.add_scalar("eval_return", evals[-1]["mean_return"], int(rows[-1]["env_steps"]))
-                if film is not None:
-                    key = jax.random.fold_in(eval_key, int(runner.update))
-                    filmed = film_episode(trainer, runner.params, key, film=film)
-                    picture = still(trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
-                    writer.add_image("eval_video", picture, int(rows[-1]["env_steps"]), dataformats="HWC")
-                if evals[-1]["mean_return"] >= max(e["mean_return"] for e in evals):
-                    ckpt.save(ckpt.best, int(runner.update), runner)
-                write(out / "evals.json", json.dumps(evals, indent=1))
-                if primary:
-                    plots.run_curve(evals, out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
-            ckpt.save(ckpt.latest, int(runner.update), runner)
-            saved = int(runner.update)
-            recent = [r["episode_return"] for r in rows[-cfg.updates_per_chunk :] if r["episodes"] > 0]
-            bar.update(int(np.sum(metrics["env_steps"])))
+                for i in due:
+                    records[i].log_evaluation(pick(returns, i), pick(runner, i))
+                    if film is not None:
+                        record = records[i]
+                        key = jax.random.fold_in(record.eval_key, record.update)
+                        filmed = film_episode(trainer, pick(runner.params, i), key, film=film)
+                        picture = still(trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
+                        record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
+            for i in training:
+                records[i].save(pick(runner, i))
+            shown = [records[i] for i in training]
+            bar.update(int(min(r.env_steps for r in shown)) - bar.n)
+            recent = [
+                row["episode_return"] for r in shown for row in r.rows[-cfg.updates_per_chunk :] if row["episodes"] > 0
+            ]
             bar.set_postfix(
                 ret=f"{np.mean(recent):.1f}" if recent else "-",
-                sps=f"{rows[-1]['steps_per_s']:.0f}",
-                eval=f"{evals[-1]['mean_return']:.1f}" if evals else "-",
+                sps=f"{np.sum([r.rows[-1]['steps_per_s'] for r in shown]):.0f}",
+                eval=f"{np.mean([r.evals[-1]['mean_return'] for r in shown if r.evals]):.1f}"
+                if any(r.evals for r in shown)
+                else "-",
             )
+            training = [i for i in training if records[i].training]
             if stop["signal"] is not None:
-                status = f"interrupted by signal {stop['signal']}: checkpoint saved at update {int(runner.update)}"
+                for i in training:
+                    records[i].fail(
+                        f"interrupted by signal {stop['signal']}: checkpoint saved at update {records[i].update}"
+                    )
                 break
     except DiskFullError as e:
-        status = _disk_full(e, saved)
+        for i in training:
+            records[i].disk_full(e)
     finally:
         bar.close()
-        writer.close()
         for s, h in old_handlers.items():
             signal.signal(s, h)
-    summary = {"status": status, "updates": int(runner.update)}
-    if status == "finished":
-        final = (
-            evals[-1]
-            if evals and evals[-1]["update"] == int(runner.update)
-            else _evaluate(trainer, runner, eval_key, rows[-1])
+    summaries = []
+    for i, record in enumerate(records):
+        final = lambda i=i, record=record: np.asarray(  # noqa: E731
+            trainer.evaluate(pick(runner.params, i), jax.random.fold_in(record.eval_key, record.update))
         )
-        best = max(evals, key=lambda e: e["mean_return"]) if evals else final
-        summary.update(
-            mean_return=final["mean_return"],
-            std_return=final["std_return"],
-            episodes=cfg.eval_episodes,
-            env_steps=final["env_steps"],
-            wall_s=rows[-1]["wall_s"],
-            best_mean_return=best["mean_return"],
-            best_env_steps=best["env_steps"],
-            **devices,
+        summaries.append(record.summary(final, devices))
+        record.writer.close()
+        print(json.dumps(summaries[-1]))
+    return summaries
+
+
+def check_group(cfgs: list[C.TrainConfig]) -> None:
+    """Named errors, before anything compiles, for seeds that cannot share one program."""
+    same = lambda c: {k: v for k, v in C.to_dict(c).items() if k not in ("seed", "out")}  # noqa: E731
+    for c in cfgs[1:]:
+        if same(c) != same(cfgs[0]):
+            raise ValueError("seeds= trains runs that differ only in seed and out in one program; these differ further")
+    seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != len(seeds) or len({c.out for c in cfgs}) != len(cfgs):
+        raise ValueError(f"seeds={','.join(map(str, seeds))} is invalid: each seed once, each into its own folder")
+    cfg = cfgs[0]
+    if any(c.resume for c in cfgs):
+        raise ValueError("seeds= starts fresh runs: resume each seed's folder on its own (resume=DIR/seed<S>)")
+    if sim.is_bridged(cfg.env):
+        raise ValueError(
+            f"seeds= with env={cfg.env!r}: a host-bridged env steps one set of host envs; train its seeds one by one"
         )
-        try:
-            write(out / "eval.json", json.dumps(summary, indent=1))
-        except DiskFullError as e:
-            summary["status"] = _disk_full(e, saved)
-    print(json.dumps(summary))
-    return summary
+    if len(mesh_devices(cfg.devices)) > 1:
+        raise ValueError("seeds= trains on one device: give devices=1 (the seeds share it)")
 
 
 class _Quiet:
@@ -298,39 +474,6 @@ class _Quiet:
 
     def __getattr__(self, name):
         return lambda *args, **kwargs: None
-
-
-def _disk_full(error: DiskFullError, saved) -> str:
-    kept = (
-        f"the last good checkpoint (update {saved}) is kept" if saved is not None else "no checkpoint had been written"
-    )
-    status = f"stopped: no space left on device writing {error.filename}; {kept}"
-    print(f"error: {status}", file=sys.stderr)
-    return status
-
-
-def _stop_on_error(error: Exception, ckpt, runner) -> str:
-    """Save `runner` (the last good state) and say why the run stopped."""
-    lines = [line for line in str(error).splitlines() if line.strip()]
-    # A host env's own message (it names the env and the step) is the useful line of
-    # the runtime error that carries it out of the compiled program.
-    reason = next((line for line in lines if "raised during step" in line), lines[0] if lines else type(error).__name__)
-    ckpt.save(ckpt.latest, int(runner.update), runner)  # runner: the state before the failed chunk
-    status = f"stopped: {reason.strip()}; checkpoint saved at update {int(runner.update)}"
-    print(f"error: {status}", file=sys.stderr)
-    return status
-
-
-def _evaluate(trainer, runner, key, row) -> dict:
-    update = int(runner.update)
-    returns = np.asarray(trainer.evaluate(runner.params, jax.random.fold_in(key, update)))
-    return {
-        "update": update,
-        "env_steps": row["env_steps"],
-        "mean_return": float(returns.mean()),
-        "std_return": float(returns.std()),
-        "wall_s": row["wall_s"],
-    }
 
 
 def start_processes(cfg: C.TrainConfig) -> None:
@@ -370,16 +513,46 @@ def main(argv: list[str]) -> int:
     if any(a in ("-h", "--help") for a in argv):
         print(usage())
         return 0
+    progress = sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1"
     try:
-        cfg = load_config(argv, numbered=not _coordinated(argv))
-        start_processes(cfg)
-        check_devices(cfg)
-        print(f"run folder: {cfg.out}", file=sys.stderr)
-        summary = run(cfg, progress=sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1")
+        cfgs = seed_configs(argv)
+        if cfgs:
+            check_devices(cfgs[0])
+            print(f"run folders: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
+            summaries = run_seeds(cfgs, progress=progress)
+        else:
+            cfg = load_config(argv, numbered=not _coordinated(argv))
+            start_processes(cfg)
+            check_devices(cfg)
+            print(f"run folder: {cfg.out}", file=sys.stderr)
+            summaries = [run(cfg, progress=progress)]
     except ValueError as e:  # bad options, or a run folder that cannot be used as asked
         print(f"error: {e}", file=sys.stderr)
         return 2
-    return 0 if summary["status"].startswith(("finished", "interrupted")) else 1
+    return 0 if all(s["status"].startswith(("finished", "interrupted")) for s in summaries) else 1
+
+
+def seed_configs(argv: list[str]) -> list[C.TrainConfig] | None:
+    """For `seeds=S1,S2,...`: one config per seed, into `out/seed<S>` (`out` numbered
+    under runs/ when not given); None without `seeds=`."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith("seeds=")]
+    if not given:
+        return None
+    try:
+        seeds = [int(s) for s in given[-1].split(",") if s.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds:
+        raise ValueError(f"seeds={given[-1]!r} is invalid: give integers separated by commas, e.g. seeds=0,1,2")
+    rest = [a for a in argv if not a.startswith("seeds=")]
+    for key in ("seed", "resume"):
+        if any(a.startswith(f"{key}=") for a in rest):
+            raise ValueError(f"{key}= cannot be given with seeds= (resume each seed's folder on its own)")
+    if _coordinated(rest):
+        raise ValueError("seeds= trains in one process: give no distributed.coordinator")
+    base = C.parse(rest)
+    parent = Path(base.out) if base.out else numbered_folder(Path("runs"), f"{base.env}_{base.model}")
+    return [dataclasses.replace(base, seed=s, out=str(parent / f"seed{s}")) for s in seeds]
 
 
 if __name__ == "__main__":

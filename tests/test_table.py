@@ -55,7 +55,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     grid = ["envs=cartpole", "seeds=0,1", "budget=0.004", f"out={tmp_path}"]  # 2,880 env steps a run
     assert table.main(grid + ["models=state"]) == 0
     printed = capsys.readouterr().out
-    assert printed.count(": new: python -m ceril_jax.train") == 2
+    assert printed.count(": new: python -m ceril_jax.train") == 1 and "seeds=0,1 " in printed  # one program
     for seed in (0, 1):
         folder = tmp_path / "runs" / "cartpole" / "state" / f"seed{seed}"
         for name in ("config.yaml", "evals.json", "eval.json"):

@@ -242,3 +242,59 @@ def test_same_seed_same_metrics(tmp_path):
         ",".join(r.split(",")[:3] + r.split(",")[4:-1]) for r in (p / "metrics.csv").read_text().splitlines()
     ]
     assert strip(a) == strip(b)  # everything but wall time and steps/s
+
+
+def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
+    """seeds=0,1 trains both seeds in one vmapped program: each seed's folder holds what
+    its run alone writes, up to float reassociation."""
+    args = TINY + ["model=state", "total_steps=128"]
+    group = tmp_path / "group"
+    assert main(args + ["seeds=0,1", f"out={group}"]) == 0
+    finals = []
+    for seed in (0, 1):
+        alone = tmp_path / f"alone{seed}"
+        assert main(args + [f"seed={seed}", f"out={alone}"]) == 0
+        mine = group / f"seed{seed}"
+        assert C.from_dict(_yaml(mine / "config.yaml")) == C.parse(args + [f"seed={seed}", f"out={mine}"])
+        a, b = _numbers(alone / "metrics.csv"), _numbers(mine / "metrics.csv")
+        assert a.keys() == b.keys() and len(a["update"]) == len(b["update"]) >= 2
+        for k in a.keys() - {"wall_s", "steps_per_s"}:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-6, err_msg=k)
+        step_a, params_a = _final_params(alone)
+        step_b, params_b = _final_params(mine)
+        assert step_a == step_b == len(a["update"])
+        for x, y in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-6)
+        evals_a, evals_b = (json.loads((f / "evals.json").read_text()) for f in (alone, mine))
+        assert [e["mean_return"] for e in evals_a] == pytest.approx([e["mean_return"] for e in evals_b], abs=1e-3)
+        assert json.loads((mine / "eval.json").read_text())["program_seeds"] == [0, 1]
+        finals.append(params_b)
+    assert not np.allclose(jax.tree.leaves(finals[0])[0], jax.tree.leaves(finals[1])[0])  # two seeds, two runs
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        ("seeds=0,x", "seeds='0,x' is invalid"),
+        ("seeds=0,0", "each seed once"),
+        ("seeds=0,1 seed=2", "seed= cannot be given with seeds="),
+        ("seeds=0,1 env=pong", "host-bridged"),
+    ],
+)
+def test_bad_seeds_are_named_before_anything_is_written(args, needle, capsys, tmp_path):
+    assert main([f"out={tmp_path / 'runs'}", *args.split()]) == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def _yaml(path: Path) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(path))
+
+
+def _numbers(path: Path) -> dict:
+    import csv
+
+    rows = list(csv.DictReader(open(path)))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}

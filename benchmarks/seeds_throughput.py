@@ -1,0 +1,60 @@
+"""Seeds in one program: decisions/s of S seeds vmapped together against one seed alone.
+
+    python benchmarks/seeds_throughput.py [--env cartpole] [--models state naturecnn_e ceril] [--seeds 3]
+                                          [--updates 2] [--repeats 3] [key=value ...]
+
+Times the trainer's jitted chunk of PPO updates at each model's preset (rollout, events,
+GAE, every epoch), after compilation, once for a single seed and once `jax.vmap`ped over
+`--seeds` seeds (what `python -m ceril_jax.train seeds=0,1,2` and `ceril_jax.table` run),
+and prints the decisions/s of both (summed over the seeds) and their ratio, measured side
+by side in one run. A ratio above 1 is time saved on a table of seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+
+from ceril_jax import config as C
+from ceril_jax.ppo.trainer import make_train
+from ceril_jax.timing import machine, median_seconds
+
+
+def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
+    trainer = make_train(cfg)
+    keys = [jax.random.PRNGKey(s) for s in range(seeds)]
+    if seeds == 1:
+        chunk, runner = trainer.train_chunk, trainer.init(keys[0])
+    else:
+        chunk, runner = jax.jit(jax.vmap(trainer.train_chunk)), jax.jit(jax.vmap(trainer.init))(jnp.stack(keys))
+    compiled = chunk.lower(runner).compile()
+    jax.block_until_ready(compiled(runner))
+    seconds = median_seconds(compiled, runner, repeats=repeats, warmup=False)
+    p = cfg.ppo
+    return seeds * cfg.updates_per_chunk * p.num_envs * p.num_steps / seconds
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="cartpole")
+    parser.add_argument("--models", nargs="+", default=["state", "naturecnn_e", "ceril"])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--updates", type=int, default=2, help="updates per timed chunk")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
+    args = parser.parse_args()
+    print(machine())
+    print(f"# env={args.env}, each model at its preset, {args.updates} updates per chunk, median of {args.repeats}")
+    print(f"| model | 1 seed (decisions/s) | {args.seeds} seeds vmapped (decisions/s, all seeds) | ratio |")
+    print("|---|---|---|---|")
+    for model in args.models:
+        cfg = C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides])
+        alone = decisions_per_s(cfg, 1, args.repeats)
+        together = decisions_per_s(cfg, args.seeds, args.repeats)
+        print(f"| {model} | {alone:,.0f} | {together:,.0f} | {together / alone:.2f}x |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
