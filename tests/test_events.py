@@ -350,3 +350,24 @@ def test_event_env_resets_the_simulator_with_the_env():
     assert float(state.obs.sum()) == 0.0 and state.obs.shape == (2, 16, 16, 2)
     with pytest.raises(ValueError, match="grey pixel"):
         ev.wrap(sim.make("pendulum", obs="state"))
+
+
+@pytest.mark.parametrize("c_pos,c_neg", [(0.2, 0.2), (0.1, 0.15), (0.05, 0.3)])
+def test_max_count_bounds_the_events_of_the_widest_swings(c_pos, c_neg):
+    """Frames that swing between black and white (and partway back) fire the most events
+    a pixel can: ESIM's own loop never counts more in an interval than `max_count`, which
+    is tight, and the simulator's counts stay within it (what lets the trainer keep event
+    counts as bytes)."""
+    rng = np.random.default_rng(0)
+    frames = np.stack([np.zeros((3, 4)), np.ones((3, 4)), rng.uniform(0, 1, (3, 4)), np.zeros((3, 4)), np.ones((3, 4))])
+    frames = frames.astype(np.float32)
+    times = np.arange(len(frames)) * 0.01
+    config = ev.EventConfig(threshold_pos=c_pos, threshold_neg=c_neg)
+    bound = ev.max_count(config)
+    events, _ = esim_reference(frames, times, c_pos, c_neg)
+    per_interval = np.zeros((len(frames) - 1, 3, 4), int)
+    for x, y, t, _ in events:
+        per_interval[min(int(np.ceil(t / 0.01 - 1e-9)) - 1, len(frames) - 2), y, x] += 1
+    assert bound - 3 <= per_interval.max() <= bound
+    assert float(jnp.max(_crossings(frames, times, config).count)) <= bound
+    assert ev.max_count(ev.EventConfig(threshold_noise=0.05)) is None  # noisy thresholds: unbounded

@@ -275,6 +275,10 @@ def test_sequence_projection_loss_matches_single_decisions():
     _, traj = jax.jit(single.rollout)(runner)
     assert np.asarray(traj.reset)[1:][np.arange(1, 60) % 4 != 0].any()  # an episode starts inside a sequence
     want = single.projection_loss(runner.params, traj)
+    # The rollout keeps the event counts as bytes: the encoder reads the same numbers.
+    assert traj.obs.dtype == jnp.uint8 and float(traj.obs.max()) > 1
+    as_float = single.projection_loss(runner.params, traj._replace(obs=traj.obs.astype(jnp.float32)))
+    np.testing.assert_array_equal(as_float, want)
     got = make_train(tiny(**steps, **{"ppo.proj_sequence": 4})).projection_loss(runner.params, traj)
     np.testing.assert_allclose(got, want, rtol=1e-5)
     shifted = traj._replace(physics=jnp.roll(traj.physics, 1, axis=0))

@@ -190,6 +190,18 @@ def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfi
     return state, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
 
 
+def max_count(config: EventConfig) -> int | None:
+    """The most events one pixel can fire between two frames with intensities in [0, 1]
+    (None where threshold noise, mismatch or leak leave it unbounded): the log intensity
+    moves by at most R = log((1 + eps) / eps), the reference starts within one threshold C
+    of it, so at most floor(R / C) + 1 crossings (one more for float32 rounding), and shot
+    noise adds at most one."""
+    if config.mismatch_sigma or config.threshold_noise or config.leak_rate:
+        return None
+    span = math.log((1.0 + config.log_eps) / config.log_eps)
+    return math.floor(span / min(config.threshold_pos, config.threshold_neg)) + 2 + (config.shot_noise_rate > 0)
+
+
 def step(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timestamp, config: EventConfig, capacity: int):
     """Streaming form: the events between two frames, as a fixed-capacity list.
 

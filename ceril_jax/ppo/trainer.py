@@ -189,6 +189,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     split_mode = model.module.separate_encoder_update
 
     optimisers = losses.optimisers(p)
+    obs_storage = storage_dtype(cfg, env)
     vstep = jax.vmap(env.step)
     vview = jax.vmap(env.view)
 
@@ -285,7 +286,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
             reward = running.scale(returns_stats, reward)
         ep_length = runner.stats.episode_length + delta
         transition = Transition(
-            obs=obs,
+            obs=obs if obs_storage is None else obs.astype(obs_storage),
             valid=valid,
             carry=runner.carry,
             reset=runner.reset,
@@ -448,6 +449,21 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         projection_loss=projection_loss,
         evaluate=evaluate,
     )
+
+
+def storage_dtype(cfg: TrainConfig, env: TrainEnv):
+    """The dtype the rollout keeps the model's inputs in: event counts are small integers,
+    kept as uint8 or uint16 where no pixel can fire more in a bin (a volume) or a decision
+    (an event frame), exactly (a quarter or half of float32's bytes to store and gather);
+    None (as computed) for other inputs, transformed ones, or noise that leaves counts
+    unbounded."""
+    if env.input not in ("volume", "event_frame") or env.transform is not None:
+        return None
+    bound = ev.max_count(ev.EventConfig(**dataclasses.asdict(cfg.events)))
+    if bound is None:
+        return None
+    bins = cfg.sim.substeps if env.input == "event_frame" else 1
+    return next((d for d in (jnp.uint8, jnp.uint16) if bound * bins <= jnp.iinfo(d).max), None)
 
 
 def episode_decisions(cfg: TrainConfig, max_steps: int) -> int:
