@@ -495,11 +495,6 @@ def start_processes(cfg: C.TrainConfig) -> None:
 def check_devices(cfg: C.TrainConfig) -> None:
     """The device count against this machine and the env batch, before anything compiles."""
     check(cfg.devices, cfg.ppo.num_envs)
-    if len(mesh_devices(cfg.devices)) > 1 and sim.is_bridged(cfg.env):
-        raise ValueError(
-            f"env={cfg.env!r} runs on the host through the gymnasium bridge, on one device of one process: "
-            "give devices=1 (and no distributed.coordinator)"
-        )
 
 
 def usage() -> str:

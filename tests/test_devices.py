@@ -1,4 +1,6 @@
-"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers (ceril: 1 and 4)."""
+"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers
+(ceril: 1 and 4; a host-bridged env: 1 and 2, each device's envs stepped by its own host
+vector)."""
 
 import json
 import os
@@ -27,6 +29,10 @@ TINY = [
     "tb_video_decisions=0",
 ]
 
+# The models and device counts (ceril's compile is the long part; "bridged": model=state
+# on gymnasium's CartPole through the host bridge, each device's envs a host vector).
+RUNS = (("state", (1, 2, 4)), ("ceril", (1, 4)), ("bridged", (1, 2)))
+
 # Trains each model for one chunk on 1, 2 and 4 devices (the trainer's own programs, as
 # the CLI runs them) and saves the parameters, and on how many devices the env batch lay.
 SCRIPT = """
@@ -37,13 +43,14 @@ from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.train import main
 
-out, tiny = Path(sys.argv[1]), json.loads(sys.argv[2])
+out, tiny, RUNS = Path(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[3])
 assert jax.device_count() == 4
 bad = main(tiny + ["model=state", "devices=4", "ppo.num_envs=6", f"out={out / 'bad'}"])
 report = {"bad": bad, "bad_folder": (out / "bad").exists()}
-for model, counts in (("state", (1, 2, 4)), ("ceril", (1, 4))):  # ceril's compile is the long part
+for model, counts in RUNS:
     for n in counts:
-        trainer = make_train(C.parse(tiny + [f"model={model}", f"devices={n}"]))
+        args = ["model=state", "env=gym:CartPole-v1"] if model == "bridged" else [f"model={model}"]
+        trainer = make_train(C.parse(tiny + args + [f"devices={n}"]))
         runner, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
         leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(runner.params))}
         np.savez(out / f"{model}{n}.npz", **leaves)
@@ -51,6 +58,7 @@ for model, counts in (("state", (1, 2, 4)), ("ceril", (1, 4))):  # ceril's compi
             "env_devices": len(runner.env_state.reward.sharding.device_set),
             "param_devices": len(jax.tree.leaves(runner.params)[0].sharding.device_set),
             "return": float(np.asarray(metrics["episode_return"]).sum()),
+            "host_envs": {str(i): len(h.envs) for i, h in getattr(trainer.env.base, "hosts", {}).items()},
         }
 print("REPORT " + json.dumps(report))
 """
@@ -61,7 +69,7 @@ def test_same_parameters_on_1_2_and_4_devices(tmp_path):
     start their own if this were split over several tests)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     done = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(tmp_path), json.dumps(TINY)],
+        [sys.executable, "-c", SCRIPT, str(tmp_path), json.dumps(TINY), json.dumps(RUNS)],
         env=env,
         capture_output=True,
         text=True,
@@ -72,7 +80,8 @@ def test_same_parameters_on_1_2_and_4_devices(tmp_path):
     # an env batch that does not divide over the devices: a named error, before any folder
     assert report["bad"] == 2 and not report["bad_folder"]
     assert "ppo.num_envs=6" in done.stderr and "divide by 4" in done.stderr
-    for model, counts in (("state", (1, 2, 4)), ("ceril", (1, 4))):
+    assert [report[f"bridged{n}"]["host_envs"] for n in (1, 2)] == [{"0": 8}, {"0": 4, "1": 4}]
+    for model, counts in RUNS:
         # the env batch split over the devices, the parameters on every one of them
         assert [report[f"{model}{n}"]["env_devices"] for n in counts] == list(counts)
         assert [report[f"{model}{n}"]["param_devices"] for n in counts] == list(counts)

@@ -46,8 +46,15 @@ trainer = make_train(cfg)
 ckpt = Checkpoints(Path(cfg.out), create=False)
 step, runner = ckpt.restore_latest_good(ckpt.latest, trainer.init(jax.random.PRNGKey(cfg.seed)), set_aside=False)
 local = b"".join(np.asarray(x.addressable_data(0)).tobytes() for x in jax.tree.leaves(runner.params))
+# A host-bridged env: one chunk of the trainer's program; each process keeps the host
+# envs of its own devices.
+bridged = make_train(C.parse(sys.argv[1:] + ["env=gym:CartPole-v1"]))
+trained, _ = bridged.train_chunk(bridged.init(jax.random.PRNGKey(0)))
+leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree.leaves(trained.params)]
+np.savez(Path(f"{cfg.out}_bridged{jax.process_index()}.npz"), *leaves)
+hosts = {str(i): len(h.envs) for i, h in bridged.env.base.hosts.items()}
 print("REPORT " + json.dumps({"code": code, "process": jax.process_index(), "count": jax.process_count(),
-      "step": step, "digest": hashlib.sha256(local).hexdigest()}))
+      "step": step, "digest": hashlib.sha256(local).hexdigest(), "hosts": hosts}))
 """
 
 
@@ -122,3 +129,12 @@ def test_two_processes_train_one_run(tmp_path):
     assert (
         hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(ref))).hexdigest() == single["digest"]
     )
+    # The bridged env: each process steps the 4 host envs of its one device, and trains
+    # the parameters one process does with all 8.
+    assert [r["hosts"] for r in sorted(results, key=lambda r: r["process"])] == [{"0": 4}, {"1": 4}]
+    assert single["hosts"] == {"0": 8}
+    one_b = np.load(f"{tmp_path / 'one'}_bridged0.npz")
+    for process in (0, 1):
+        two_b = np.load(f"{shared}_bridged{process}.npz")
+        for name in one_b.files:
+            np.testing.assert_allclose(two_b[name], one_b[name], rtol=1e-4, atol=1e-5)

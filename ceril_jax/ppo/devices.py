@@ -59,6 +59,14 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 
 
+def per_shard(f, mesh: Mesh):
+    """`f` over arguments batched along axis 0, run on each device's shard of the batch
+    separately (`shard_map`): a host-bridged env's host call then takes that device's
+    envs alone, from its own host vector."""
+    spec = PartitionSpec(DATA)
+    return jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+
 def runner_shardings(runner: Any, mesh: Mesh) -> Any:
     """The runner's shardings (a pytree of its structure): the env batch split over
     `data`, the rest replicated."""

@@ -23,7 +23,7 @@ from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
-from ceril_jax.ppo.devices import data_mesh, replicated, runner_shardings
+from ceril_jax.ppo.devices import DATA, data_mesh, per_shard, replicated, runner_shardings
 from ceril_jax.ppo.gae import continuous_gae, interval_reward, next_values
 from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_params, split_params
 
@@ -190,7 +190,15 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
 
     optimisers = losses.optimisers(p)
     obs_storage = storage_dtype(cfg, env)
-    vstep = jax.vmap(env.step)
+    # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
+    # replicated, in and out of every jitted program that carries the runner.
+    mesh = data_mesh(cfg.devices)
+    vstep, vreset = jax.vmap(env.step), jax.vmap(env.reset)
+    if env.base.host_backed and mesh.size > 1:
+        # Each device's shard of the env batch calls the host with its own envs, kept
+        # in a host vector of its own: each process steps the emulators of its share.
+        env.base.shard_axis = DATA
+        vstep, vreset = per_shard(vstep, mesh), per_shard(vreset, mesh)
     vview = jax.vmap(env.view)
 
     def init(key) -> Runner:
@@ -203,7 +211,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         if p.normalize_reward:
             params = {**params, running.RETURNS: running.init_stats(1)}
         heads, body = split_params(params)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
+        env_state = vreset(jax.random.split(k_env, E))
         return Runner(
             params=params,
             opt_state=(optimisers.heads.init(heads), optimisers.body.init(body)),
@@ -367,9 +375,6 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         )
         return runner, metrics
 
-    # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
-    # replicated, in and out of every jitted program that carries the runner.
-    mesh = data_mesh(cfg.devices)
     shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
 
     @partial(jax.jit, in_shardings=(shardings,), out_shardings=(shardings, replicated(mesh)))

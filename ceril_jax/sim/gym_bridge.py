@@ -16,7 +16,10 @@ by the last `reset` call, goes on, as in gymnasium's vector envs (same-step auto
 emulator's state cannot be copied or replayed, so a `State` must be stepped once.
 
 The host calls are `jax.pure_callback`s with `vmap_method="broadcast_all"`: one host call
-per batched step, with fixed result shapes. Each call returns a token that the next one
+per batched step, with fixed result shapes. Inside a `shard_map` over the mesh axis
+`shard_axis` (the trainer's data parallelism), each shard calls the host with its own
+envs and owns a host vector of its own (by its index on the axis; a process holds the
+vectors of its own devices), so each process steps the emulators of its share. Each call returns a token that the next one
 takes, so XLA runs them in order; their results are consumed, so none is dropped. A separate env object owns a separate host vector
 (the trainer's evaluation envs are their own object).
 """
@@ -62,6 +65,9 @@ class HostState:
     # dependency that orders the host calls inside a compiled program, and a check
     # that no state is stepped twice.
     token: jax.Array
+    # int32 the host vector the env lives in: its shard's index on the mesh axis
+    # `GymBridge.shard_axis` (0 without one).
+    vector: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +204,11 @@ def _physics(env) -> np.ndarray:
     return np.asarray(state, np.float32).ravel()
 
 
+def cropped_shape(spec: HostSpec, rows: slice, cols: slice) -> tuple[int, int]:
+    """The host frames' shape after the viewport's crop."""
+    return len(range(*rows.indices(spec.screen[0]))), len(range(*cols.indices(spec.screen[1])))
+
+
 class HostVector:
     """B gymnasium envs on the host, each stepped for its own number of frames."""
 
@@ -297,9 +308,7 @@ class HostVector:
 
     @property
     def _frame_shape(self):
-        rows = range(*self.rows.indices(self.spec.screen[0]))
-        cols = range(*self.cols.indices(self.spec.screen[1]))
-        return len(rows), len(cols)
+        return cropped_shape(self.spec, self.rows, self.cols)
 
     def close(self):
         for env in self.envs:
@@ -335,7 +344,8 @@ class GymBridge(FrameEnv):
         height, width = resolution if resolution is not None else spec.default_resolution
         sh, sw = spec.screen
         self.viewport = R.Viewport(int(height), int(width), (sw, sh), tuple(crop), rgb)
-        self.host = HostVector(name, spec, substeps, *self.viewport.screen_slices())
+        self.hosts: dict[int, HostVector] = {}  # per shard (see HostState.vector)
+        self.shard_axis: str | None = None  # set by a trainer that shards the env batch
         self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = spec.discrete, spec.num_actions
         self.max_steps = -(-spec.max_episode_steps // substeps)
@@ -366,16 +376,29 @@ class GymBridge(FrameEnv):
     def time_limit(self) -> float:
         return self.spec.max_episode_steps * self.substep_dt
 
+    def _vector(self, index) -> HostVector:
+        """The host vector of the shard `index` (the value of a host call's batch)."""
+        indices = np.unique(np.asarray(index))
+        if len(indices) != 1:
+            raise RuntimeError(f"env={self.name!r}: one host call for the envs of shards {indices.tolist()}")
+        i = int(indices[0])
+        if i not in self.hosts:
+            self.hosts[i] = HostVector(self.name, self.spec, self.substeps, *self.viewport.screen_slices())
+        return self.hosts[i]
+
+    def _shard(self) -> jax.Array:
+        return jnp.int32(0) if self.shard_axis is None else jax.lax.axis_index(self.shard_axis).astype(jnp.int32)
+
     @property
     def _raw_shape(self):
-        return self.host._frame_shape + (3,)
+        return cropped_shape(self.spec, *self.viewport.screen_slices()) + (3,)
 
     # ------------------------------------------------------------------ frames
     def _resize_matrices(self):
         """Row and column operators of `jax.image.resize(..., "linear", antialias=True)`,
         which is separable: resizing is two plain 2-D matmuls (fast on CPU, unlike
         XLA's gathers or a batched einsum); None where an axis keeps its size."""
-        (h, w), vp = self.host._frame_shape, self.viewport
+        (h, w), vp = self._raw_shape[:2], self.viewport
 
         def operator(n_in, n_out):
             if n_in == n_out:
@@ -407,15 +430,16 @@ class GymBridge(FrameEnv):
         return jnp.clip(image, 0.0, 1.0)
 
     # ------------------------------------------------------------------ host calls
-    def _host_reset(self, seed):
+    def _host_reset(self, seed, vector):
         shapes = HostReset(
             frame=jax.ShapeDtypeStruct(self._raw_shape, jnp.uint8),
             physics=jax.ShapeDtypeStruct((self.state_size,), jnp.float32),
             token=jax.ShapeDtypeStruct((), jnp.int32),
         )
-        return jax.pure_callback(self.host.reset, shapes, seed, vmap_method="broadcast_all")
+        reset = lambda seed, vector: self._vector(vector).reset(seed)  # noqa: E731
+        return jax.pure_callback(reset, shapes, seed, vector, vmap_method="broadcast_all")
 
-    def _host_step(self, action, counts, token):
+    def _host_step(self, action, counts, token, vector):
         n, p = self.substeps, self.state_size
         shapes = HostStep(
             frames=jax.ShapeDtypeStruct((n,) + self._raw_shape, jnp.uint8),
@@ -429,21 +453,24 @@ class GymBridge(FrameEnv):
             next_physics=jax.ShapeDtypeStruct((p,), jnp.float32),
             token=jax.ShapeDtypeStruct((), jnp.int32),
         )
-        return jax.pure_callback(self.host.step, shapes, action, counts, token, vmap_method="broadcast_all")
+        step = lambda action, counts, token, vector: self._vector(vector).step(action, counts, token)  # noqa: E731
+        return jax.pure_callback(step, shapes, action, counts, token, vector, vmap_method="broadcast_all")
 
     # ------------------------------------------------------------------ brax contract
     def reset(self, rng: jax.Array, params=None) -> State:
-        first = self._host_reset(host_seed(rng))
-        return self._start(first.frame, first.physics, first.token)
+        vector = self._shard()
+        first = self._host_reset(host_seed(rng), vector)
+        return self._start(first.frame, first.physics, first.token, vector)
 
     def restart(self, state: State, rng: jax.Array) -> State:
         """The first state of the episode that follows `state` (already reset on the host)."""
-        return self._start(state.info["next_rgb"], state.info["next_physics"], state.pipeline_state.token)
+        ps = state.pipeline_state
+        return self._start(state.info["next_rgb"], state.info["next_physics"], ps.token, ps.vector)
 
-    def _start(self, rgb, physics, token) -> State:
+    def _start(self, rgb, physics, token, vector) -> State:
         n = self.substeps
         frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
-        ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token)
+        ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token, vector=vector)
         info = self._info(
             ps,
             jnp.zeros(n),
@@ -470,11 +497,12 @@ class GymBridge(FrameEnv):
         action = jnp.asarray(action, jnp.int32 if self.discrete else jnp.float32)
         if not self.discrete:
             action = jnp.clip(action.reshape(self.spec.action_shape), self.spec.action_low, self.spec.action_high)
-        r = self._host_step(action, counts, state.pipeline_state.token)
+        r = self._host_step(action, counts, state.pipeline_state.token, state.pipeline_state.vector)
         ps = HostState(
             substep=state.pipeline_state.substep + jnp.sum(r.valid).astype(jnp.int32),
             terminated=r.terminated,
             token=r.token,
+            vector=state.pipeline_state.vector,
         )
         info = self._info(
             ps, r.rewards, r.valid, r.clock, r.truncated, r.physics, r.physics[-1], r.next_frame, r.next_physics
