@@ -392,6 +392,8 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
                     training.remove(i)
                     continue
                 record.log_chunk(mine, elapsed)
+            if not training:  # every run stopped on a NaN loss
+                break
             runner = new_runner
             chunk += 1
             due = [i for i in training if chunk % cfg.eval_every == 0 or not records[i].training]

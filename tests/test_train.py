@@ -10,6 +10,7 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -294,3 +295,25 @@ def _numbers(path: Path) -> dict:
 
     rows = list(csv.DictReader(open(path)))
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    from ceril_jax.ppo import trainer as T
+
+    real = T.make_train
+
+    def poisoned(cfg, *args, **kwargs):  # the loss of the third update onwards is NaN
+        trainer = real(cfg, *args, **kwargs)
+
+        def chunk(runner):
+            runner, metrics = trainer.train_chunk(runner)
+            return runner, {**metrics, "loss": jnp.where(runner.update >= 3, jnp.nan, metrics["loss"])}
+
+        return trainer._replace(train_chunk=chunk)
+
+    monkeypatch.setattr(T, "make_train", poisoned)
+    out = tmp_path / "nan"
+    assert main(TINY + ["model=state", "total_steps=256", "eval_every=100", f"out={out}"]) == 1
+    assert "NaN loss at update 3; the last good checkpoint (update 2) is kept" in capsys.readouterr().err
+    assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [1, 2]
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 2 and not (out / "eval.json").exists()
