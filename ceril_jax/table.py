@@ -9,9 +9,9 @@ env-step budget for every model of an env; `budget=` scales it, for a quick look
 finished at a smaller budget extended (resume with the larger `total_steps`) unless its
 learning rate was annealed over the smaller budget (the extension would not follow the
 larger budget's schedule: reported, kept as it is), and one whose settings differ from
-the current preset reported as stale and left untouched. The fresh seeds of a model
+the current preset reported as stale and left untouched. The fresh seeds of `state`
 train together, vmapped in one program (`python -m ceril_jax.train seeds=...`; pure-JAX
-envs), unless `vmap_seeds=false`.
+envs), unless `vmap_seeds=false`; the convolutional models train seed by seed.
 `train=false` only rebuilds the table and plots from the run folders. Pong is opt-in
 (`envs=pong`). Writes `out/table.md`, `out/table.csv` and `out/<env>.png`.
 """
@@ -30,6 +30,7 @@ import numpy as np
 
 from ceril_jax import config as C
 from ceril_jax import plots
+from ceril_jax.nets.registry import MODELS
 from ceril_jax.sim import is_bridged
 
 # The paper's Table 1 (best average reward), per env and model.
@@ -322,7 +323,11 @@ def main(argv: list[str]) -> int:
     for env, model in dict.fromkeys((c.env, c.model) for c in cells) if opts["train"] else ():
         todo = [c for c in cells if (c.env, c.model) == (env, model) and states[c] in ("new", "resume", "extend")]
         fresh = [c for c in todo if states[c] == "new"]
-        if opts["vmap_seeds"] and len(fresh) > 1 and not is_bridged(env):
+        # Seeds vmapped in one program pay for small programs (the MLP on the state: 1.18x
+        # here) and cost for convolutions, whose per-seed kernels XLA's CPU backend runs
+        # as grouped convolutions (docs/BENCHMARKS.md).
+        together = MODELS[model].encoder is None and not is_bridged(env)
+        if opts["vmap_seeds"] and together and len(fresh) > 1:
             if train_together(fresh) != 0:
                 failed.append((fresh, fresh[0].folder.parent / f"seeds{'_'.join(str(c.seed) for c in fresh)}.log"))
             todo = [c for c in todo if c not in fresh]
