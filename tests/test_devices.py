@@ -1,6 +1,4 @@
-"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers
-(ceril: 1 and 4; a host-bridged env: 1 and 2, each device's envs stepped by its own host
-vector)."""
+"""Data parallel over devices: 1, 2 and 4 forced host devices train the same numbers (ceril: 1 and 4)."""
 
 import json
 import os
@@ -29,9 +27,9 @@ TINY = [
     "tb_video_decisions=0",
 ]
 
-# The models and device counts (ceril's compile is the long part; "bridged": model=state
-# on gymnasium's CartPole through the host bridge, each device's envs a host vector).
-RUNS = (("state", (1, 2, 4)), ("ceril", (1, 4)), ("bridged", (1, 2)))
+# The models and device counts (ceril's compile is the long part; host-bridged envs over
+# several devices: tests/test_distributed.py, one device per process).
+RUNS = (("state", (1, 2, 4)), ("ceril", (1, 4)))
 
 # Trains each model for one chunk on 1, 2 and 4 devices (the trainer's own programs, as
 # the CLI runs them) and saves the parameters, and on how many devices the env batch lay.
@@ -49,8 +47,7 @@ bad = main(tiny + ["model=state", "devices=4", "ppo.num_envs=6", f"out={out / 'b
 report = {"bad": bad, "bad_folder": (out / "bad").exists()}
 for model, counts in RUNS:
     for n in counts:
-        args = ["model=state", "env=gym:CartPole-v1"] if model == "bridged" else [f"model={model}"]
-        trainer = make_train(C.parse(tiny + args + [f"devices={n}"]))
+        trainer = make_train(C.parse(tiny + [f"model={model}", f"devices={n}"]))
         runner, metrics = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))
         leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(runner.params))}
         np.savez(out / f"{model}{n}.npz", **leaves)
@@ -58,7 +55,6 @@ for model, counts in RUNS:
             "env_devices": len(runner.env_state.reward.sharding.device_set),
             "param_devices": len(jax.tree.leaves(runner.params)[0].sharding.device_set),
             "return": float(np.asarray(metrics["episode_return"]).sum()),
-            "host_envs": {str(i): len(h.envs) for i, h in getattr(trainer.env.base, "hosts", {}).items()},
         }
 print("REPORT " + json.dumps(report))
 """
@@ -80,7 +76,6 @@ def test_same_parameters_on_1_2_and_4_devices(tmp_path):
     # an env batch that does not divide over the devices: a named error, before any folder
     assert report["bad"] == 2 and not report["bad_folder"]
     assert "ppo.num_envs=6" in done.stderr and "divide by 4" in done.stderr
-    assert [report[f"bridged{n}"]["host_envs"] for n in (1, 2)] == [{"0": 8}, {"0": 4, "1": 4}]
     for model, counts in RUNS:
         # the env batch split over the devices, the parameters on every one of them
         assert [report[f"{model}{n}"]["env_devices"] for n in counts] == list(counts)

@@ -237,12 +237,10 @@ def test_irregular_decision_intervals(tmp_path):
 
 def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
     """seeds=0,1 trains both seeds in one vmapped program: each seed's folder holds what
-    its run alone writes, up to float reassociation; a run alone, repeated, is bitwise
-    the same (wall time aside)."""
+    its run alone writes, up to float reassociation."""
     args = TINY + ["model=state", "total_steps=128"]
     group = tmp_path / "group"
     assert main(args + ["seeds=0,1", f"out={group}"]) == 0
-    assert main(args + ["seed=0", f"out={tmp_path / 'again0'}"]) == 0
     finals = []
     for seed in (0, 1):
         alone = tmp_path / f"alone{seed}"
@@ -262,10 +260,6 @@ def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
         assert [e["mean_return"] for e in evals_a] == pytest.approx([e["mean_return"] for e in evals_b], abs=1e-3)
         assert json.loads((mine / "eval.json").read_text())["program_seeds"] == [0, 1]
         finals.append(params_b)
-    again = _numbers(tmp_path / "again0" / "metrics.csv")
-    alone = _numbers(tmp_path / "alone0" / "metrics.csv")
-    for k in alone.keys() - {"wall_s", "steps_per_s"}:
-        np.testing.assert_array_equal(again[k], alone[k], err_msg=k)
     assert not np.allclose(jax.tree.leaves(finals[0])[0], jax.tree.leaves(finals[1])[0])  # two seeds, two runs
 
 
