@@ -143,39 +143,36 @@ def status(cell: Cell, stale: dict) -> str:
     return "resume"
 
 
-def train_together(cells: list[Cell]) -> int:
+def train_together(cells: list[Cell]) -> tuple[int, Path]:
     """Fresh runs of one env and model, their seeds vmapped in one program (`seeds=`)."""
     first = cells[0]
     seeds = ",".join(str(c.seed) for c in cells)
     argv = [a for a in first.argv if not a.startswith(("seed=", "out="))]
     argv += [f"seeds={seeds}", f"out={first.folder.parent}"]
-    print(
-        f"[table] {first.env} / {first.model} / seeds {seeds}: new: python -m ceril_jax.train {' '.join(argv)}",
-        flush=True,
-    )
-    first.folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(first.folder.parent / f"seeds{seeds.replace(',', '_')}.log", "a") as log:
-        return subprocess.run(
-            [sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT
-        ).returncode
+    log = first.folder.parent / f"seeds{seeds.replace(',', '_')}.log"
+    return _launch(f"{first.env} / {first.model} / seeds {seeds}: new", argv, log), log
 
 
-def train(cell: Cell, state: str) -> int:
+def train(cell: Cell, state: str) -> tuple[int, Path]:
+    """One run: fresh, or a killed one resumed, or a finished one extended to the budget."""
     if state == "new":
         argv = list(cell.argv)
-    else:  # resume a killed run, or extend a finished one to the budget
+    else:
         argv = [
             f"resume={cell.folder}",
             f"total_steps={max(cell.total_steps, _saved_config(cell.folder)['total_steps'])}",
         ]
-    print(
-        f"[table] {cell.env} / {cell.model} / seed {cell.seed}: {state}: python -m ceril_jax.train {' '.join(argv)}",
-        flush=True,
-    )
-    cell.folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(cell.folder.parent / f"seed{cell.seed}.log", "a") as log:
+    log = cell.folder.parent / f"seed{cell.seed}.log"
+    return _launch(f"{cell.env} / {cell.model} / seed {cell.seed}: {state}", argv, log), log
+
+
+def _launch(what: str, argv: list[str], log: Path) -> int:
+    """`python -m ceril_jax.train ARGV`, announced, its output appended to `log`."""
+    print(f"[table] {what}: python -m ceril_jax.train {' '.join(argv)}", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as out:
         return subprocess.run(
-            [sys.executable, "-m", "ceril_jax.train", *argv], stdout=log, stderr=subprocess.STDOUT
+            [sys.executable, "-m", "ceril_jax.train", *argv], stdout=out, stderr=subprocess.STDOUT
         ).returncode
 
 
@@ -327,13 +324,12 @@ def main(argv: list[str]) -> int:
         # here) and cost for convolutions, whose per-seed kernels XLA's CPU backend runs
         # as grouped convolutions (docs/BENCHMARKS.md).
         together = MODELS[model].encoder is None and not is_bridged(env)
+        groups = []
         if opts["vmap_seeds"] and together and len(fresh) > 1:
-            if train_together(fresh) != 0:
-                failed.append((fresh, fresh[0].folder.parent / f"seeds{'_'.join(str(c.seed) for c in fresh)}.log"))
+            groups.append((fresh, train_together(fresh)))
             todo = [c for c in todo if c not in fresh]
-        for cell in todo:
-            if train(cell, states[cell]) != 0:
-                failed.append(([cell], cell.folder.parent / f"seed{cell.seed}.log"))
+        groups += [([cell], train(cell, states[cell])) for cell in todo]
+        failed += [(group, log) for group, (code, log) in groups if code != 0]
     from ceril_jax.run_folder import atomic_write
 
     out = opts["out"]
