@@ -400,12 +400,16 @@ def _to_dataclass(cls, values: dict):
     return cls(**kwargs)
 
 
-def _dotlist(argv: list[str]) -> list[str]:
+def _dotlist(argv: list[str], schema) -> list[str]:
     dotlist = []
     for arg in argv:
         if "=" not in arg:
             raise ValueError(f"argument {arg!r} is not key=value")
         key, value = arg.split("=", 1)
+        # A list option also takes `a,b` (as `seeds=` does), not only OmegaConf's `[a,b]`.
+        node = OmegaConf.select(schema, key, default=None)
+        if "," in value and value[:1] not in "[(" and OmegaConf.is_config(node) and not OmegaConf.is_dict(node):
+            value = f"[{value}]"
         dotlist.append(f"{key}={value}")
     return dotlist
 
@@ -413,8 +417,8 @@ def _dotlist(argv: list[str]) -> list[str]:
 def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError): on
     top of the env's preset, or of `base` (a saved run's config) when given."""
-    dotlist = _dotlist(argv)
     schema = _schema()
+    dotlist = _dotlist(argv, schema)
     try:
         cli = OmegaConf.from_dotlist(dotlist)
         env = cli.get("env", TrainConfig.env if base is None else base.env)

@@ -61,3 +61,13 @@ def test_config_files_written_with_the_old_net_name_still_load():
     saved = {("model_cfg" if k == "net" else k): v for k, v in C.to_dict(cfg).items()}
     assert "net" not in saved
     assert C.from_dict(saved) == cfg
+
+
+def test_list_options_take_comma_separated_values():
+    """`net.hidden=256,256` as `seeds=0,1,2` is written; the bracket form means the same."""
+    commas = C.parse(["env=mountaincar", "net.hidden=256,256", "sim.crop=0.1,0.9,0.2,0.8"])
+    brackets = C.parse(["env=mountaincar", "net.hidden=[256,256]", "sim.crop=[0.1,0.9,0.2,0.8]"])
+    assert commas.net.hidden == brackets.net.hidden == (256, 256)
+    assert commas.sim.crop == brackets.sim.crop == (0.1, 0.9, 0.2, 0.8)
+    with pytest.raises(ValueError, match="net.features"):
+        C.parse(["env=mountaincar", "net.features=128,64"])  # not a list option: still refused
