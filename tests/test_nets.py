@@ -109,19 +109,17 @@ def test_partial_convolution_renormalises_valid_taps():
     np.testing.assert_allclose(np.asarray(out)[0, 0, :, :, 0], [[4.0, 0.0], [0.0, 0.0]])
 
 
+def small_ceril(**options):
+    """A two-layer `ceril` on 3 bins of 20 x 20 x 2 events (CartPole's 2 actions, 4 state components)."""
+    small = dict(channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=16)
+    return nets.make_model(
+        "ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, **{**small, **options}
+    )
+
+
 @pytest.fixture(scope="module")
 def ceril_small():
-    spec = nets.make_model(
-        "ceril",
-        obs_shape=(3, 20, 20, 2),
-        action_size=2,
-        discrete=True,
-        state_size=4,
-        channels=(4, 8),
-        kernels=(4, 3),
-        strides=(2, 1),
-        features=16,
-    )
+    spec = small_ceril()
     return spec, spec.init(jax.random.PRNGKey(0), 3)
 
 
@@ -351,19 +349,7 @@ def test_heads_can_read_the_projection(head_input):
     """With net.head_input=projection (or both), actor and critic read the projection
     head's estimate of mu (or it after the features): checked against a NumPy forward
     pass of the heads from the features; still no gradient from them into the encoder."""
-    spec = nets.make_model(
-        "ceril",
-        obs_shape=(3, 20, 20, 2),
-        action_size=2,
-        discrete=True,
-        state_size=4,
-        channels=(4, 8),
-        kernels=(4, 3),
-        strides=(2, 1),
-        features=16,
-        hidden=(8, 8),
-        head_input=head_input,
-    )
+    spec = small_ceril(hidden=(8, 8), head_input=head_input)
     params = spec.init(jax.random.PRNGKey(0), 3)
     obs = jax.random.uniform(jax.random.PRNGKey(1), (3,) + spec.obs_shape)
     carry, reset = spec.initial_carry(3), jnp.zeros(3, bool)
@@ -381,7 +367,7 @@ def test_heads_can_read_the_projection(head_input):
         float(jnp.abs(g).sum()) == 0.0 for g in jax.tree.leaves(grad["encoder"]) + jax.tree.leaves(grad["projection"])
     )
     with pytest.raises(ValueError, match="head_input"):
-        nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_input="mu")
+        small_ceril(head_input="mu")
 
 
 def test_heads_can_read_the_last_few_projections():
@@ -389,20 +375,7 @@ def test_heads_can_read_the_last_few_projections():
     it in the same episode, oldest first; an episode's first decision repeats itself in
     the earlier places. Checked against projections collected one decision at a time
     and a NumPy forward pass of the heads."""
-    spec = nets.make_model(
-        "ceril",
-        obs_shape=(3, 20, 20, 2),
-        action_size=2,
-        discrete=True,
-        state_size=4,
-        channels=(4, 8),
-        kernels=(4, 3),
-        strides=(2, 1),
-        features=16,
-        hidden=(8, 8),
-        head_input="projection",
-        head_stack=3,
-    )
+    spec = small_ceril(hidden=(8, 8), head_input="projection", head_stack=3)
     params = spec.init(jax.random.PRNGKey(0), 2)
     p = jax.tree.map(np.asarray, params["params"])
     obs = jax.random.uniform(jax.random.PRNGKey(1), (6, 2) + spec.obs_shape)
@@ -422,7 +395,7 @@ def test_heads_can_read_the_last_few_projections():
         np.testing.assert_allclose(out.policy.logits, logits, atol=1e-5)
         np.testing.assert_allclose(out.value, value, atol=1e-5)
     with pytest.raises(ValueError, match="head_stack"):
-        nets.make_model("ceril", obs_shape=(3, 20, 20, 2), action_size=2, discrete=True, state_size=4, head_stack=2)
+        small_ceril(head_stack=2)
 
 
 def sparse_events(key, shape, blocks_per_image, block=4):

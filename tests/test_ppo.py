@@ -8,6 +8,8 @@ import pytest
 from ceril_jax import config as C
 from ceril_jax.ppo.gae import continuous_gae, interval_reward
 
+from tiny import TINY
+
 
 def numpy_continuous_gae(rewards, values, next_values, deltas, terminated, done, gamma, lam):
     T, E = rewards.shape
@@ -87,23 +89,8 @@ def test_interval_reward_integrates_with_continuous_discount():
 
 
 def tiny(**overrides):
-    args = [
-        "env=cartpole",
-        "sim.height=36",
-        "sim.width=36",
-        "sim.substeps=2",
-        "ppo.num_envs=4",
-        "ppo.num_steps=8",
-        "ppo.minibatch_size=16",
-        "ppo.epochs=1",
-        "updates_per_chunk=2",
-        "total_steps=64",
-        "eval_episodes=2",
-        "net.channels=[4,8,8]",
-        "net.features=16",
-        "net.hidden=[16,16]",
-    ]
-    args += [f"{k}={v}" for k, v in overrides.items()]
+    """The tests' small CartPole run (tests/tiny.py), two updates a chunk, as a config."""
+    args = TINY + ["updates_per_chunk=2"] + [f"{k}={v}" for k, v in overrides.items()]
     return C.parse(args)
 
 

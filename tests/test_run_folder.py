@@ -16,23 +16,12 @@ from ceril_jax import run_folder
 from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
+from tiny import TINY
+
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
 # A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
-TINY = [
-    "env=cartpole",
-    "model=state",
-    "ppo.num_envs=4",
-    "ppo.num_steps=8",
-    "ppo.minibatch_size=16",
-    "ppo.epochs=1",
-    "updates_per_chunk=1",
-    "eval_every=2",
-    "eval_episodes=2",
-    "net.hidden=[16,16]",
-    "total_steps=128",
-    "tb_video_decisions=0",
-]
+TINY = [*TINY, "model=state", "eval_every=2", "total_steps=128"]
 
 
 def tree_digest(folder: Path) -> dict[str, str]:

@@ -17,26 +17,9 @@ import pytest
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-pytestmark = pytest.mark.slow  # every test here trains through the CLI
+from tiny import TINY
 
-TINY = [
-    "env=cartpole",
-    "sim.height=36",
-    "sim.width=36",
-    "sim.substeps=2",
-    "ppo.num_envs=4",
-    "ppo.num_steps=8",
-    "ppo.minibatch_size=16",
-    "ppo.epochs=1",
-    "updates_per_chunk=1",
-    "eval_every=1",
-    "total_steps=64",
-    "eval_episodes=2",
-    "net.channels=[4,8,8]",
-    "net.features=16",
-    "net.hidden=[16,16]",
-    "tb_video_decisions=0",
-]
+pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
 
 @pytest.mark.parametrize(
