@@ -1,0 +1,99 @@
+"""Where a training run's time goes: one PPO update split into its rollout and its learning, and the evaluation.
+
+    python benchmarks/update_breakdown.py [--env cartpole] [--models ceril state] [--repeats 5] [key=value ...]
+
+At each model's preset (with the overrides given), after compilation, medians of
+`--repeats` timings of:
+
+- the update: the trainer's jitted chunk of one PPO update (rollout, GAE, every epoch);
+- the rollout alone (`Trainer.rollout`, jitted: physics, rendering, events and the
+  encoder's forward pass, decision by decision);
+- one evaluation decision of the `eval_episodes` greedy envs (`Trainer.eval_step`, 100
+  of them in a `lax.scan`), from which the cost of an evaluation whose episodes all run
+  to the env's step limit follows.
+
+Learning (GAE and the epochs) is the update less its rollout. The last columns put one
+evaluation of full-length episodes against the `eval_every` updates between two
+evaluations, which is what a run at that preset adds on top of its updates.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+
+from ceril_jax import config as C
+from ceril_jax.ppo.trainer import make_train
+from ceril_jax.timing import machine, median_seconds
+
+EVAL_DECISIONS = 100
+
+
+def breakdown(cfg: C.TrainConfig, repeats: int) -> dict:
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    chunk = trainer.train_chunk.lower(runner).compile()
+    runner, _ = jax.block_until_ready(chunk(runner))  # time from a state past init
+    update_s = median_seconds(chunk, runner, repeats=repeats)
+    rollout = jax.jit(trainer.rollout)
+    rollout_s = median_seconds(rollout, runner, repeats=repeats)
+
+    n = cfg.eval_episodes
+    env, model = trainer.eval_env, trainer.model
+
+    @jax.jit
+    def eval_decisions(params, key):
+        k_reset, k_run = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def body(c, k):
+            state, carry, reset = c
+            state, out, _ = trainer.eval_step(params, state, carry, reset, k)
+            return (state, out.carry, jax.numpy.zeros(n, bool)), None
+
+        init = (state, model.initial_carry(n), jax.numpy.ones(n, bool))
+        return jax.lax.scan(body, init, jax.random.split(k_run, EVAL_DECISIONS))[0][0].reward
+
+    eval_s = median_seconds(eval_decisions, runner.params, jax.random.PRNGKey(1), repeats=repeats) / EVAL_DECISIONS
+    full_eval_s = eval_s * trainer.max_decisions
+    decisions = cfg.ppo.num_envs * cfg.ppo.num_steps
+    return dict(
+        decisions_per_s=decisions / update_s,
+        update_s=update_s,
+        rollout_s=rollout_s,
+        learn_s=update_s - rollout_s,
+        eval_decision_ms=1e3 * eval_s,
+        full_eval_s=full_eval_s,
+        between_evals_s=cfg.eval_every * update_s,
+    )
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="cartpole")
+    parser.add_argument("--models", nargs="+", default=["ceril", "state"])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
+    args = parser.parse_args()
+    print(machine())
+    print(f"# env={args.env}, each model at its preset {' '.join(args.overrides)}, medians of {args.repeats}")
+    print(
+        "| model | decisions/s | update s | rollout s (share) | learning s (share) | eval decision ms "
+        "| full-length evaluation s | eval_every updates s |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for name in args.models:
+        cfg = C.parse([f"env={args.env}", f"model={name}", "updates_per_chunk=1", *args.overrides])
+        r = breakdown(cfg, args.repeats)
+        u = r["update_s"]
+        print(
+            f"| {name} | {r['decisions_per_s']:,.0f} | {u:.3f} | {r['rollout_s']:.3f} ({r['rollout_s'] / u:.0%}) "
+            f"| {r['learn_s']:.3f} ({r['learn_s'] / u:.0%}) | {r['eval_decision_ms']:.2f} "
+            f"| {r['full_eval_s']:.1f} | {r['between_evals_s']:.1f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
