@@ -15,11 +15,11 @@ from __future__ import annotations
 import argparse
 
 import jax
-import jax.numpy as jnp
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.timing import machine, median_seconds
+from ceril_jax.train import init_seeds
 
 
 def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
@@ -28,7 +28,7 @@ def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
     if seeds == 1:
         chunk, runner = trainer.train_chunk, trainer.init(keys[0])
     else:
-        chunk, runner = jax.jit(jax.vmap(trainer.train_chunk)), jax.jit(jax.vmap(trainer.init))(jnp.stack(keys))
+        chunk, runner = jax.jit(jax.vmap(trainer.train_chunk)), init_seeds(trainer, keys)
     compiled = chunk.lower(runner).compile()
     jax.block_until_ready(compiled(runner))
     seconds = median_seconds(compiled, runner, repeats=repeats, warmup=False)

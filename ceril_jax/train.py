@@ -290,6 +290,15 @@ def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -
     return run_seeds([cfg], progress, observation_transform)[0]
 
 
+def init_seeds(trainer, keys):
+    """The seeds' initial runners, each made alone and stacked on a leading seed axis.
+    Not `vmap(init)`: batched over seeds, the orthogonal initialisers' QR factorisations
+    run as LAPACK calls that split their batch over XLA's CPU thread pool, and two of
+    them at once can each wait for pool threads the other holds (seen as a hang at the
+    first chunk on 2 cores)."""
+    return jax.tree.map(lambda *leaves: jax.numpy.stack(leaves), *(trainer.init(k) for k in keys))
+
+
 def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_transform=None) -> list[dict]:
     """Train runs that differ only in `seed` and `out` in one program, `jax.vmap`ped over
     the seeds (as PureJaxRL trains seeds), each into its own folder as `run` writes one;
@@ -321,10 +330,8 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
     trainer = make_train(cfg, observation_transform)
     keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
     if vmapped:
-        init, train_chunk, evaluate = (
-            jax.jit(jax.vmap(f)) for f in (trainer.init, trainer.train_chunk, trainer.evaluate)
-        )
-        runner = init(jax.numpy.stack(keys))
+        train_chunk, evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
+        runner = init_seeds(trainer, keys)
 
         def pick(tree, i):
             return jax.tree.map(lambda x: x[i], tree)
