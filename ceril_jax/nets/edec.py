@@ -116,9 +116,33 @@ class EDeC(nn.Module):
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
-    def __call__(self, x, carry, valid=None, starts=None):
-        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
-        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid, starts)
+    def spatial_with_integral(self, x, h0, decay, valid=None, starts=None):
+        """`spatial` of x with one more input channel, I_t = decay * I_(t-1) + x_t[0] - x_t[1]
+        from I_(-1) = h0 [B, H, W, 1] (EDeNN's `integrate`), without forming I.
+
+        The convolution is linear, so conv(I_t) = decay * conv(I_(t-1)) + conv(x_t, [w_I, -w_I]):
+        the integral's part is the same recurrence run on the convolved events, from the
+        convolution of h0 alone. The events are sparse (the block-sparse path applies to
+        them, with twice the output channels); I is not (it holds every edge that moved
+        since the episode began), and is convolved once per call instead of once per bin.
+        The same sums as the explicit channel, in another order."""
+        w = self.conv.weights(x.shape[-1] + 1)
+        w_events, w_integral = w[..., :-1, :], w[..., -1:, :]
+        others = [jnp.zeros_like(w_integral)] * (x.shape[-1] - 2)
+        w_signed = jnp.concatenate([w_integral, -w_integral, *others], axis=2)
+        both = self.conv(x, jnp.concatenate([w_events, w_signed], axis=-1))
+        z_events, z_signed = both[..., : self.features], both[..., self.features :]
+        z_h0 = conv2d(h0, w_integral, self.stride, self.padding)
+        return z_events + decay_recurrence(z_signed, z_h0, decay, self.recurrence, valid, starts)
+
+    def __call__(self, x, carry, valid=None, starts=None, integral=None):
+        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry).
+        `integral` = (h0, decay): x has the implicit integral channel of `spatial_with_integral`."""
+        if integral is None:
+            z = self.spatial(x)
+        else:
+            z = self.spatial_with_integral(x, *integral, valid, starts)
+        y = decay_recurrence(z, carry, self.decay(), self.recurrence, valid, starts)
         return y + self.bias, y[:, -1]
 
     def step(self, x_t, carry):
@@ -187,19 +211,21 @@ class EDeNN(nn.Module):
         sequence) in place of the last bin's.
         """
         carry = reset_carry(carry, reset)
-        h, new_carry = x, []
+        h, new_carry, implicit = x, [], None
         if self.integrate:
-            integral = decay_recurrence(
-                x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts
-            )
-            h = jnp.concatenate([x, integral], axis=-1)
+            decay = jnp.full((1,), self.integrate)
+            integral = decay_recurrence(x[..., :1] - x[..., 1:2], carry[0], decay, self.recurrence, valid, starts)
+            if self.partial:  # the partial convolution's mask needs the channel itself
+                h = jnp.concatenate([x, integral], axis=-1)
+            else:
+                implicit = (carry[0], decay)  # EDeC.spatial_with_integral
             new_carry.append(integral[:, -1])
             carry = carry[1:]
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
             sparse = self.sparse_blocks if i == 0 else 0  # later layers' inputs are dense
             y, c_new = EDeC(
                 c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}"
-            )(h, carry[i], valid, starts)
+            )(h, carry[i], valid, starts, implicit if i == 0 else None)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

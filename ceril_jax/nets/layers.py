@@ -161,8 +161,13 @@ class Conv(nn.Module):
     sparse_blocks: int = 0
 
     @nn.compact
-    def __call__(self, x):
-        w = self.param("kernel", relu_init, (self.kernel, self.kernel, x.shape[-1], self.features))
+    def weights(self, in_channels: int):
+        """The kernel [k, k, in_channels, features] (for callers that apply it in parts)."""
+        return self.param("kernel", relu_init, (self.kernel, self.kernel, in_channels, self.features))
+
+    def __call__(self, x, weights=None):
+        """x convolved with the layer's kernel, or with `weights` (derived from it by the caller)."""
+        w = self.weights(x.shape[-1]) if weights is None else weights
         if self.sparse_blocks:
             return block_sparse_conv2d(x, w, self.stride, self.sparse_blocks, self.padding)
         return conv2d(x, w, self.stride, self.padding)
