@@ -318,7 +318,8 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides
     (positive - negative) from the carried integral, reset at episode start. The encoder
     never forms that channel (its convolution is carried instead); checked by feeding a
     NumPy loop's integral as an explicit third channel to the same weights: features,
-    carry, and the gradients of every parameter."""
+    carry, and the gradients of every parameter, with a bin past the decision interval and an
+    episode starting inside the sequence."""
     lam, n, (height, width) = 0.9, 4, size
     shape = (3, n, height, width, 2)
     if events == "dense":
@@ -329,21 +330,29 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides
     enc = nets.EDeNN(integrate=lam, **opts)
     carry = jax.tree.map(lambda c: c + 0.5, enc.initial_carry(3, height, width))
     reset = jnp.array([False, True, False])
+    # env 0: its last bin past the decision interval; env 2: an episode starts at bin 2
+    valid = np.ones((3, n), bool)
+    valid[0, -1] = False
+    starts = np.zeros((3, n), bool)
+    starts[2, 2] = True
     params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
     signed, h = np.asarray(x[..., 0] - x[..., 1]), np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
     integral = np.zeros((3, n, height, width))
     for t in range(n):
-        h = lam * h + signed[:, t]
+        for b in range(3):
+            if valid[b, t]:
+                h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
         integral[:, t] = h
     explicit = jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1)
     plain = nets.EDeNN(**opts)
+    masks = (jnp.asarray(valid), jnp.asarray(starts))
 
     def implicit_loss(p):
-        features, new_carry = enc.apply(p, x, carry, reset)
+        features, new_carry = enc.apply(p, x, carry, reset, *masks)
         return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
 
     def explicit_loss(p):
-        features, new_carry = plain.apply(p, explicit, carry[1:], reset)
+        features, new_carry = plain.apply(p, explicit, carry[1:], reset, *masks)
         return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
 
     grad, (features, new_carry) = jax.grad(implicit_loss, has_aux=True)(params)
