@@ -3,12 +3,14 @@ model: state
 preset: best
 seed: 1
 total_steps: 1000000
-out: results/runs/mountaincar/state/seed1
+out: /work/main/results/variants/mountaincar_state_epochs10_anneal_lr/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
 eval_episodes: 20
 eval_deterministic: true
+tb_video_decisions: 50
+devices: 0
 sim:
   substeps: 5
   height: 40
@@ -63,10 +65,10 @@ ppo:
   num_steps: 16
   lr: 0.0003
   encoder_lr: null
-  anneal_lr: false
+  anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 4
+  epochs: 10
   proj_epochs: 1
   warmup_updates: 0
   proj_sequence: 1
@@ -82,3 +84,7 @@ ppo:
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
+distributed:
+  coordinator: ''
+  num_processes: 0
+  process_id: -1
