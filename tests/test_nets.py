@@ -309,19 +309,17 @@ def test_sequence_projection_equals_streaming_decisions():
 @pytest.mark.parametrize(
     "size,kernels,strides,events",
     [
-        ((20, 20), (3, 3), (2, 1), "dense"),  # k % s != 0: plain convolutions, the explicit channel
+        ((20, 20), (3, 3), (2, 1), "dense"),  # k % s != 0: plain convolutions
         ((24, 48), (8, 4), (4, 2), "sparse"),  # block-sparse first layer, events in a few blocks
         ((24, 48), (8, 4), (4, 2), "dense"),  # block-sparse first layer, bins too full: its dense branch
     ],
 )
 def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides, events):
     """net.integrate: the encoder reads a third channel, sum over bins of decay^age *
-    (positive - negative) from the carried integral, reset at episode start. The encoder
-    never forms that channel for a block-sparse first layer (its convolution is carried
-    instead, on either branch of that layer); checked by feeding a
-    NumPy loop's integral as an explicit third channel to the same weights: features,
-    carry, and the gradients of every parameter, with a bin past the decision interval and an
-    episode starting inside the sequence."""
+    (positive - negative) from the carried integral, reset at episode start, unchanged in
+    a bin past the decision interval; checked by feeding a NumPy loop's integral as an
+    explicit third channel to the same weights: features, carry, and the gradients of
+    every parameter, through plain and block-sparse first layers (both branches)."""
     lam, n, (height, width) = 0.9, 4, size
     shape = (3, n, height, width, 2)
     if events == "dense":

@@ -21,15 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ceril_jax.nets.layers import (
-    SPARSE_BLOCKS,
-    Conv,
-    block_sparse_applies,
-    conv2d,
-    conv_output_size,
-    relu_init,
-    time_major_mask,
-)
+from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, conv2d, conv_output_size, relu_init, time_major_mask
 
 RECURRENCES = ("auto", "unroll", "associative", "scan")
 UNROLL_LIMIT = 16  # "auto" unrolls sequences of up to this many bins, else associative
@@ -124,43 +116,9 @@ class EDeC(nn.Module):
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
-    def spatial_with_integral(self, x, h0, decay, valid=None, starts=None):
-        """`spatial` of x with one more input channel, I_t = decay * I_(t-1) + x_t[0] - x_t[1]
-        from I_(-1) = h0 [B, H, W, 1] (EDeNN's `integrate`), for a block-sparse layer.
-
-        The convolution is linear, so conv(I_t) = decay * conv(I_(t-1)) + conv(x_t, [w_I, -w_I]):
-        the integral's part is the same recurrence run on the convolved events, from the
-        convolution of h0 alone. The events are sparse (the block-sparse path applies to
-        them, with twice the output channels); I is not (it holds every edge that moved
-        since the episode began), and is convolved once per call instead of once per bin.
-        The same sums as the explicit channel, in another order."""
-        w = self.conv.weights(x.shape[-1] + 1)
-        w_events, w_integral = w[..., :-1, :], w[..., -1:, :]
-        others = [jnp.zeros_like(w_integral)] * (x.shape[-1] - 2)
-        w_signed = jnp.concatenate([w_integral, -w_integral, *others], axis=2)
-
-        def dense(images):  # a bin too full for the sparse path: the signed events as one channel
-            signed = images[..., :1] - images[..., 1:2]
-            return jnp.concatenate(
-                [conv2d(images, w_events, self.stride), conv2d(signed, w_integral, self.stride)], axis=-1
-            )
-
-        both = self.conv(x, jnp.concatenate([w_events, w_signed], axis=-1), dense)
-        z_events, z_signed = both[..., : self.features], both[..., self.features :]
-        z_h0 = conv2d(h0, w_integral, self.stride, self.padding)
-        return z_events + decay_recurrence(z_signed, z_h0, decay, self.recurrence, valid, starts)
-
-    def __call__(self, x, carry, valid=None, starts=None, integral=None):
-        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry).
-        `integral` = (I [B, T, H, W, 1], h0, decay): one more input channel, EDeNN's
-        `integrate`; a block-sparse layer reads it through `spatial_with_integral`."""
-        if integral is None:
-            z = self.spatial(x)
-        elif self.partial or not block_sparse_applies(self.kernel, self.stride, self.sparse_blocks):
-            z = self.spatial(jnp.concatenate([x, integral[0]], axis=-1))
-        else:
-            z = self.spatial_with_integral(x, *integral[1:], valid, starts)
-        y = decay_recurrence(z, carry, self.decay(), self.recurrence, valid, starts)
+    def __call__(self, x, carry, valid=None, starts=None):
+        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
+        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid, starts)
         return y + self.bias, y[:, -1]
 
     def step(self, x_t, carry):
@@ -229,18 +187,19 @@ class EDeNN(nn.Module):
         sequence) in place of the last bin's.
         """
         carry = reset_carry(carry, reset)
-        h, new_carry, extra = x, [], None
+        h, new_carry = x, []
         if self.integrate:
-            decay = jnp.full((1,), self.integrate)
-            integral = decay_recurrence(x[..., :1] - x[..., 1:2], carry[0], decay, self.recurrence, valid, starts)
-            extra = (integral, carry[0], decay)  # the first layer's extra channel (EDeC.__call__)
+            integral = decay_recurrence(
+                x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts
+            )
+            h = jnp.concatenate([x, integral], axis=-1)
             new_carry.append(integral[:, -1])
             carry = carry[1:]
         for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
             sparse = self.sparse_blocks if i == 0 else 0  # later layers' inputs are dense
             y, c_new = EDeC(
                 c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}"
-            )(h, carry[i], valid, starts, extra if i == 0 else None)
+            )(h, carry[i], valid, starts)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -96,12 +96,7 @@ def conv2d(x, kernel_weights, stride: int, padding: str = "valid"):
     return out
 
 
-def block_sparse_applies(kernel: int, stride: int, capacity: int) -> bool:
-    """Whether `block_sparse_conv2d` gathers blocks for this geometry (else it is `conv2d`)."""
-    return capacity > 0 and stride > 1 and kernel % stride == 0
-
-
-def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: str = "valid", dense=None):
+def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: str = "valid"):
     """`conv2d` for inputs that are mostly zeros, such as event counts.
 
     With k % s == 0 every output reads whole s x s blocks of the input (m = k / s per
@@ -110,17 +105,13 @@ def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: 
     kernel once ([s s C] x [m m F]) and added into the outputs they reach: the products of
     conv2d less the zero blocks', summed in another order. When some image of the batch
     has more occupied blocks than `capacity`, the dense `conv2d` runs instead (one
-    `lax.cond` for the batch), so the result is exact either way. `dense`, a function of
-    the (padded) images [n, H, W, C], replaces that dense convolution by an equal but
-    cheaper one where the caller has one.
+    `lax.cond` for the batch), so the result is exact either way.
     """
     k, _, cin, cout = kernel_weights.shape
     if padding == "same":
         x = same_padding(x, k, stride)
-    if dense is None:
-        dense = lambda images: conv2d(images, kernel_weights, stride)
-    if not block_sparse_applies(k, stride, capacity):
-        return dense(x)
+    if capacity <= 0 or stride == 1 or k % stride:
+        return conv2d(x, kernel_weights, stride)
     s, m = stride, k // stride
     ho, wo = conv_output_size(x.shape[-3], k, s), conv_output_size(x.shape[-2], k, s)
     bh, bw = ho + m - 1, wo + m - 1  # the block rows and columns the outputs read
@@ -153,7 +144,9 @@ def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: 
         out = jnp.zeros((n, ho, wo, cout), products.dtype)
         return out.at[rows[:, :, None, None], oy[:, :, :, None], ox[:, :, None, :]].add(products, mode="drop")
 
-    out = jax.lax.cond(jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: dense(images))
+    out = jax.lax.cond(
+        jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: conv2d(images, kernel_weights, s)
+    )
     return out.reshape(lead + out.shape[1:])
 
 
@@ -168,16 +161,10 @@ class Conv(nn.Module):
     sparse_blocks: int = 0
 
     @nn.compact
-    def weights(self, in_channels: int):
-        """The kernel [k, k, in_channels, features] (for callers that apply it in parts)."""
-        return self.param("kernel", relu_init, (self.kernel, self.kernel, in_channels, self.features))
-
-    def __call__(self, x, weights=None, dense=None):
-        """x convolved with the layer's kernel, or with `weights` (derived from it by the
-        caller; `dense`: see `block_sparse_conv2d`)."""
-        w = self.weights(x.shape[-1]) if weights is None else weights
+    def __call__(self, x):
+        w = self.param("kernel", relu_init, (self.kernel, self.kernel, x.shape[-1], self.features))
         if self.sparse_blocks:
-            return block_sparse_conv2d(x, w, self.stride, self.sparse_blocks, self.padding, dense)
+            return block_sparse_conv2d(x, w, self.stride, self.sparse_blocks, self.padding)
         return conv2d(x, w, self.stride, self.padding)
 
 
