@@ -13,8 +13,9 @@ At each model's preset (with the overrides given), after compilation, medians of
   to the env's step limit follows.
 
 Learning (GAE and the epochs) is the update less its rollout. The last columns put one
-evaluation of full-length episodes against the `eval_every` updates between two
-evaluations, which is what a run at that preset adds on top of its updates.
+evaluation of full-length episodes against the updates between two evaluations
+(`eval_every` chunks of `updates_per_chunk`), which is what a run at that preset adds on
+top of its updates.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ceril_jax.timing import machine, median_seconds
 EVAL_DECISIONS = 100
 
 
-def breakdown(cfg: C.TrainConfig, repeats: int) -> dict:
+def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> dict:
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
     chunk = trainer.train_chunk.lower(runner).compile()
@@ -65,7 +66,7 @@ def breakdown(cfg: C.TrainConfig, repeats: int) -> dict:
         learn_s=update_s - rollout_s,
         eval_decision_ms=1e3 * eval_s,
         full_eval_s=full_eval_s,
-        between_evals_s=cfg.eval_every * update_s,
+        between_evals_s=updates_between_evals * update_s,
     )
 
 
@@ -80,12 +81,13 @@ def main():
     print(f"# env={args.env}, each model at its preset {' '.join(args.overrides)}, medians of {args.repeats}")
     print(
         "| model | decisions/s | update s | rollout s (share) | learning s (share) | eval decision ms "
-        "| full-length evaluation s | eval_every updates s |"
+        "| full-length evaluation s | updates between evaluations s |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for name in args.models:
-        cfg = C.parse([f"env={args.env}", f"model={name}", "updates_per_chunk=1", *args.overrides])
-        r = breakdown(cfg, args.repeats)
+        preset = C.parse([f"env={args.env}", f"model={name}", *args.overrides])
+        cfg = C.parse([f"env={args.env}", f"model={name}", *args.overrides, "updates_per_chunk=1"])
+        r = breakdown(cfg, args.repeats, preset.eval_every * preset.updates_per_chunk)
         u = r["update_s"]
         print(
             f"| {name} | {r['decisions_per_s']:,.0f} | {u:.3f} | {r['rollout_s']:.3f} ({r['rollout_s'] / u:.0%}) "
