@@ -201,6 +201,8 @@ def collect(cells: list[Cell], stale: dict) -> list[dict]:
                     best_mean=float(best.mean()) if results else None,
                     env_steps=float(np.mean([r["env_steps"] for r in results])) if results else None,
                     wall_s=float(np.mean([r["wall_s"] for r in results])) if results else None,
+                    # seeds trained in one program each report the program's wall time
+                    program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
                     paper=PAPER_TABLE.get(env, {}).get(model),
                 )
             )
@@ -223,6 +225,8 @@ def markdown(rows: list[dict]) -> str:
             else f" ({r['seeds']} of {r['of']} seeds)"
         )
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
+        if r["program_seeds"] > 1:
+            wall += f" ({r['program_seeds']} seeds in one program)"
         lines.append(
             f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {plots.format_steps(r['env_steps']) if r['env_steps'] else '-'} "
             f"| {wall} | {f(r['paper'])} |"

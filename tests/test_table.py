@@ -65,7 +65,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
         line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("| cartpole | state |")
     )
     mean = sum(s["mean_return"] for s in summaries) / 2
-    assert f"{mean:,.1f} +-" in row
+    assert f"{mean:,.1f} +-" in row and "(2 seeds in one program)" in row
     assert (tmp_path / "table.csv").read_text().startswith("env,model,seeds")
     assert (tmp_path / "cartpole.png").stat().st_size > 10_000
     # Again: nothing to train; a run whose settings no longer match the preset is left alone.
