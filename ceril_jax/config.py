@@ -272,10 +272,12 @@ BEST: dict[Any, dict[str, Any]] = {
         }
     },
     # The heads read the encoder's estimate of mu in units of mu's running statistics;
-    # both learning rates annealed to 0 (the policy at the end of the budget is the best).
+    # both learning rates annealed to 0 (the policy at the end of the budget is the best);
+    # the event-integral channel keeps the pendulum visible where it barely moves (the
+    # worst seed of three went from -459.5 to -178.8 with it).
     ("pendulum", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 3e-3, "anneal_lr": True},
-        "net": {"head_input": "projection", "head_stack": 2},
+        "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
     },
     # rl-baselines3-zoo's MountainCar-v0 PPO: observations normalised, lambda 0.98.
     "mountaincar": {

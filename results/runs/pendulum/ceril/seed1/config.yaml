@@ -3,12 +3,14 @@ model: ceril
 preset: best
 seed: 1
 total_steps: 400000
-out: results/runs/pendulum/ceril/seed1
+out: /work/main/results/variants/pendulum_ceril_integrate/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
 eval_episodes: 20
 eval_deterministic: true
+tb_video_decisions: 50
+devices: 0
 sim:
   substeps: 5
   height: 64
@@ -53,7 +55,7 @@ net:
   - -1.0
   - 1.0
   padding: valid
-  integrate: 0.0
+  integrate: 1.0
   sparse_blocks: 32
   detach_encoder: null
   head_input: projection
@@ -82,3 +84,7 @@ ppo:
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
+distributed:
+  coordinator: ''
+  num_processes: 0
+  process_id: -1
