@@ -291,8 +291,8 @@ BEST: dict[Any, dict[str, Any]] = {
             "minibatch_size": 64,
         }
     },
-    # Ten epochs and both learning rates annealed to 0: the final policy holds below -110
-    # on every seed (with the zoo's four epochs it swung between -100 and -120).
+    # Ten epochs and both learning rates annealed to 0: the final policy holds at -110 or
+    # better on every seed (with the zoo's four epochs it swung between -100 and -120).
     ("mountaincar", "state"): {"ppo": {"normalize_obs": True, "epochs": 10, "anneal_lr": True}},
     ("mountaincar", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 1e-3},
