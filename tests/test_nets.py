@@ -347,7 +347,7 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides
     plain = nets.EDeNN(**opts)
     masks = (jnp.asarray(valid), jnp.asarray(starts))
 
-    def implicit_loss(p):
+    def integrated_loss(p):  # the encoder forms the channel itself
         features, new_carry = enc.apply(p, x, carry, reset, *masks)
         return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
 
@@ -355,7 +355,7 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides
         features, new_carry = plain.apply(p, explicit, carry[1:], reset, *masks)
         return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
 
-    grad, (features, new_carry) = jax.grad(implicit_loss, has_aux=True)(params)
+    grad, (features, new_carry) = jax.grad(integrated_loss, has_aux=True)(params)
     want_grad, (want, want_carry) = jax.grad(explicit_loss, has_aux=True)(params)
     np.testing.assert_allclose(features, want, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-4)
