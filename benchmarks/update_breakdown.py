@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 
 import jax
+import jax.numpy as jnp
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
@@ -51,9 +52,9 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> d
         def body(c, k):
             state, carry, reset = c
             state, out, _ = trainer.eval_step(params, state, carry, reset, k)
-            return (state, out.carry, jax.numpy.zeros(n, bool)), None
+            return (state, out.carry, jnp.zeros(n, bool)), None
 
-        init = (state, model.initial_carry(n), jax.numpy.ones(n, bool))
+        init = (state, model.initial_carry(n), jnp.ones(n, bool))
         return jax.lax.scan(body, init, jax.random.split(k_run, EVAL_DECISIONS))[0][0].reward
 
     eval_s = median_seconds(eval_decisions, runner.params, jax.random.PRNGKey(1), repeats=repeats) / EVAL_DECISIONS

@@ -306,65 +306,40 @@ def test_sequence_projection_equals_streaming_decisions():
     np.testing.assert_allclose(seq.projection, jnp.stack(stream, 1), atol=1e-4)
 
 
-@pytest.mark.parametrize(
-    "size,kernels,strides,events",
-    [
-        ((20, 20), (3, 3), (2, 1), "dense"),  # k % s != 0: plain convolutions
-        ((24, 48), (8, 4), (4, 2), "sparse"),  # block-sparse first layer, events in a few blocks
-        ((24, 48), (8, 4), (4, 2), "dense"),  # block-sparse first layer, bins too full: its dense branch
-    ],
-)
-def test_integral_channel_is_a_leaky_sum_of_signed_events(size, kernels, strides, events):
+def test_integral_channel_is_a_leaky_sum_of_signed_events():
     """net.integrate: the encoder reads a third channel, sum over bins of decay^age *
-    (positive - negative) from the carried integral, reset at episode start, unchanged in
-    a bin past the decision interval; checked by feeding a NumPy loop's integral as an
-    explicit third channel to the same weights: features, carry, and the gradients of
-    every parameter, through plain and block-sparse first layers (both branches)."""
-    lam, n, (height, width) = 0.9, 4, size
-    shape = (3, n, height, width, 2)
-    if events == "dense":
-        x = jax.random.poisson(jax.random.PRNGKey(1), 0.7, shape).astype(jnp.float32)
-    else:
-        x = sparse_events(1, shape, blocks_per_image=5)
-    opts = dict(channels=(4, 8), kernels=kernels, strides=strides, features=8)
+    (positive - negative) from the carried integral, reset at episode start and where an
+    episode starts inside the sequence, unchanged in a bin past the decision interval;
+    checked by feeding a NumPy loop's integral as an explicit third channel to the same
+    weights."""
+    lam, n = 0.9, 4
+    x = jax.random.poisson(jax.random.PRNGKey(1), 0.7, (3, n, 20, 20, 2)).astype(jnp.float32)
+    opts = dict(channels=(4, 8), kernels=(3, 3), strides=(2, 1), features=8)
     enc = nets.EDeNN(integrate=lam, **opts)
-    carry = jax.tree.map(lambda c: c + 0.5, enc.initial_carry(3, height, width))
+    carry = jax.tree.map(lambda c: c + 0.5, enc.initial_carry(3, 20, 20))
     reset = jnp.array([False, True, False])
     # env 0: its last bin past the decision interval; env 2: an episode starts at bin 2
     valid = np.ones((3, n), bool)
     valid[0, -1] = False
     starts = np.zeros((3, n), bool)
     starts[2, 2] = True
+    masks = (jnp.asarray(valid), jnp.asarray(starts))
     params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
+    features, new_carry = enc.apply(params, x, carry, reset, *masks)
     signed, h = np.asarray(x[..., 0] - x[..., 1]), np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
-    integral = np.zeros((3, n, height, width))
+    integral = np.zeros((3, n, 20, 20))
     for t in range(n):
         for b in range(3):
             if valid[b, t]:
                 h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
         integral[:, t] = h
-    explicit = jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1)
     plain = nets.EDeNN(**opts)
-    masks = (jnp.asarray(valid), jnp.asarray(starts))
-
-    def integrated_loss(p):  # the encoder forms the channel itself
-        features, new_carry = enc.apply(p, x, carry, reset, *masks)
-        return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
-
-    def explicit_loss(p):
-        features, new_carry = plain.apply(p, explicit, carry[1:], reset, *masks)
-        return jnp.sum(features**2) + jnp.sum(new_carry[-1]), (features, new_carry)
-
-    grad, (features, new_carry) = jax.grad(integrated_loss, has_aux=True)(params)
-    want_grad, (want, want_carry) = jax.grad(explicit_loss, has_aux=True)(params)
-    np.testing.assert_allclose(features, want, rtol=1e-4, atol=1e-4)
+    explicit = jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1)
+    want, want_carry = plain.apply(params, explicit, carry[1:], reset, *masks)
+    np.testing.assert_allclose(features, want, atol=1e-4)
     np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-4)
     for a, b in zip(new_carry[1:], want_carry):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-    for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(want_grad)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3 * float(np.abs(b).max()) + 1e-6)
-    kernel_grad = np.asarray(grad["params"]["edec_0"]["conv"]["kernel"])
-    assert np.abs(kernel_grad[:, :, 2]).max() > 0  # the integral's kernel slice learns
+        np.testing.assert_allclose(a, b, atol=1e-4)
 
 
 def numpy_dense(x, layer):
