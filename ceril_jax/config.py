@@ -120,6 +120,10 @@ class PPOConfig:
     """PPO epochs over each rollout"""
     proj_epochs: int = 1
     """detached encoder: epochs of the projection loss over each rollout"""
+    proj_fraction: float = 1.0
+    """detached encoder: the share of each rollout's decisions a projection epoch trains on, a fresh random subset each epoch (fewer encoder passes per decision)"""
+    proj_minibatch_size: int = 0
+    """detached encoder: decisions per projection minibatch (0: `minibatch_size`)"""
     warmup_updates: int = 0
     """detached encoder: first updates in which only the encoder learns (heads frozen at init)"""
     proj_sequence: int = 1
@@ -148,6 +152,12 @@ class PPOConfig:
     """`mse`, or `l1` (paper eq. 6)"""
     normalize_advantages: bool = True
     """advantages normalised per minibatch"""
+
+    def projection_minibatches(self) -> tuple[int, int]:
+        """A projection epoch's (minibatches, decisions in each): `proj_fraction` of the
+        rollout in minibatches of `proj_minibatch_size`."""
+        size = self.proj_minibatch_size or self.minibatch_size
+        return round(self.proj_fraction * self.num_envs * self.num_steps / size), size
 
 
 @dataclass(frozen=True)
@@ -499,6 +509,22 @@ def validate(cfg: TrainConfig) -> None:
         p.minibatch_size,
         f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}",
     )
+    _check(
+        p.proj_minibatch_size >= 0 and p.proj_minibatch_size % p.proj_sequence == 0,
+        "ppo.proj_minibatch_size",
+        p.proj_minibatch_size,
+        f"0 (ppo.minibatch_size) or a multiple of ppo.proj_sequence = {p.proj_sequence}",
+    )
+    count, size = p.projection_minibatches()
+    _check(
+        0 < p.proj_fraction <= 1
+        and count >= 1
+        and math.isclose(count * size, p.proj_fraction * p.num_envs * p.num_steps),
+        "ppo.proj_fraction",
+        p.proj_fraction,
+        f"in (0, 1], with ppo.proj_fraction * ppo.num_envs * ppo.num_steps a multiple of the projection "
+        f"minibatch ({size} decisions)",
+    )
     for name in ("lr", "clip", "max_grad_norm") + (("encoder_lr",) if p.encoder_lr is not None else ()):
         v = getattr(p, name)
         _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
@@ -555,6 +581,13 @@ def validate(cfg: TrainConfig) -> None:
         p.warmup_updates,
         "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)",
     )
+    for name, default in (("proj_fraction", 1.0), ("proj_minibatch_size", 0)):
+        _check(
+            getattr(p, name) == default or (detached and info.encoder is not None),
+            f"ppo.{name}",
+            getattr(p, name),
+            f"{default} unless the encoder is detached (model=ceril, or net.detach_encoder=true)",
+        )
     _check(
         p.proj_sequence == 1 or (detached and info.sequences),
         "ppo.proj_sequence",

@@ -94,6 +94,30 @@ def test_epochs_visit_every_item_once_per_epoch():
     assert float(metrics["size"]) == 3.0 and float(metrics["sum"]) == 66.0 / 4  # minibatches of 3
 
 
+def test_epochs_on_a_subset_visit_a_fresh_random_subset_each_epoch():
+    items, count, size, n_epochs = 32, 2, 4, 5
+    flat = jnp.arange(items)
+
+    def step(visits, mb):  # visits [epoch, item]: how often each epoch's minibatches held the item
+        epoch = jnp.argmax(jnp.sum(visits, axis=1) < count * size)  # the first epoch not yet full
+        return visits.at[epoch, mb].add(1), {"size": jnp.float32(mb.shape[0])}
+
+    start = jnp.zeros((n_epochs, items), jnp.int32)
+    visits, metrics = losses.epochs(n_epochs, count, step, start, flat, jax.random.PRNGKey(0), minibatch_size=size)
+    visits = np.asarray(visits)
+    assert float(metrics["size"]) == size
+    np.testing.assert_array_equal(visits.sum(axis=1), count * size)  # 8 of the 32 items per epoch
+    assert visits.max() == 1  # no item twice within an epoch
+    assert len({tuple(np.flatnonzero(v)) for v in visits}) == n_epochs  # a new subset each epoch
+
+
+def test_projection_minibatches_follow_the_fraction():
+    rollout = dict(num_envs=64, num_steps=32, minibatch_size=512)  # 2,048 decisions
+    assert PPOConfig(**rollout).projection_minibatches() == (4, 512)
+    assert PPOConfig(**rollout, proj_fraction=0.5).projection_minibatches() == (2, 512)
+    assert PPOConfig(**rollout, proj_fraction=0.25, proj_minibatch_size=128).projection_minibatches() == (4, 128)
+
+
 class Rollout(NamedTuple):
     obs: jax.Array
     valid: jax.Array

@@ -272,18 +272,27 @@ def test_sequence_projection_loss_matches_single_decisions():
     assert abs(float(single.projection_loss(runner.params, shifted)) - float(want)) > 1e-3
 
 
-def test_encoder_lr_moves_only_the_body():
-    """ppo.encoder_lr is the body's own learning rate: with a detached encoder the heads'
-    update is unchanged and the body's differs."""
+def test_encoder_lr_and_proj_fraction_move_only_the_body():
+    """ppo.encoder_lr is the body's own learning rate, and ppo.proj_fraction the share of
+    the rollout its projection epoch steps on: with a detached encoder the heads' update
+    is unchanged by either, and the body's differs (half the rollout: one Adam step of
+    the body instead of two)."""
+    import optax
+
     from ceril_jax.ppo.trainer import make_train, split_params
 
-    runs = []
-    for extra in ({}, {"ppo.encoder_lr": 1e-2}):  # NatureCNN-e detached: the same split, a cheaper compile
+    runs, body_steps = [], []
+    for extra in ({}, {"ppo.encoder_lr": 1e-2}, {"ppo.proj_fraction": 0.5}):
+        # NatureCNN-e detached: the same split as ceril, a cheaper compile
         trainer = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **{"net.detach_encoder": True, **extra}))
-        runs.append(split_params(trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0].params))
-    (heads_a, body_a), (heads_b, body_b) = runs
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(heads_a), jax.tree.leaves(heads_b)))
-    assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body_a), jax.tree.leaves(body_b)))
+        runner = trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0]
+        runs.append(split_params(runner.params))
+        body_steps.append(int(optax.tree_utils.tree_get(runner.opt_state[1], "count")))
+    (heads, body), *others = runs
+    for other_heads, other_body in others:
+        assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(heads), jax.tree.leaves(other_heads)))
+        assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(body), jax.tree.leaves(other_body)))
+    assert body_steps == [2, 2, 1]  # TINY: 32 decisions in minibatches of 16
 
 
 def test_heads_train_on_the_cached_projection():

@@ -36,6 +36,10 @@ pytestmark = pytest.mark.slow  # every test here trains through the CLI
         ("ppo.minibatch_size=7", "ppo.minibatch_size"),
         ("ppo.proj_sequence=3", "ppo.proj_sequence"),  # does not divide the preset's 32 steps
         ("model=state ppo.proj_sequence=2", "ppo.proj_sequence"),  # no encoder to train on sequences
+        ("ppo.proj_fraction=0.3", "ppo.proj_fraction"),  # 0.3 of the preset's 2,048 decisions: no whole minibatch
+        ("ppo.proj_fraction=0", "ppo.proj_fraction"),
+        ("ppo.proj_minibatch_size=-8", "ppo.proj_minibatch_size"),
+        ("model=naturecnn_e ppo.proj_fraction=0.5", "ppo.proj_fraction"),  # trained end to end: no projection epochs
         ("net.head_input=mu", "net.head_input"),
         ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read
         ("net.head_input=features net.head_stack=2", "net.head_stack"),  # stacks projections only

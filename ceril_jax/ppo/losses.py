@@ -135,11 +135,14 @@ def apply_grads(grads, state, tree, optimizer):
     return optax.apply_updates(tree, updates), state
 
 
-def epochs(n_epochs: int, num_minibatches: int, step_fn, carry, flat, key):
+def epochs(n_epochs: int, num_minibatches: int, step_fn, carry, flat, key, minibatch_size: int | None = None):
     """`n_epochs` passes over `num_minibatches` shuffled minibatches of `flat` (items
     along the leading axis), through `step_fn(carry, minibatch) -> (carry, metrics)`;
-    the metrics averaged over all of them."""
+    the metrics averaged over all of them. Minibatches hold `minibatch_size` items
+    (default: all items split evenly); fewer items than `flat` has make each pass a
+    fresh random subset of it."""
     items = jax.tree.leaves(flat)[0].shape[0]
+    size = minibatch_size or items // num_minibatches
 
     def minibatch_step(carry, indices):
         # Gather each minibatch where it is used: a shuffled copy of the whole batch
@@ -149,7 +152,7 @@ def epochs(n_epochs: int, num_minibatches: int, step_fn, carry, flat, key):
     def epoch(state, _):
         carry, key = state
         key, k_perm = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, items).reshape(num_minibatches, items // num_minibatches)
+        perm = jax.random.permutation(k_perm, items)[: num_minibatches * size].reshape(num_minibatches, size)
         carry, metrics = jax.lax.scan(minibatch_step, carry, perm)
         return (carry, key), metrics
 
@@ -221,7 +224,8 @@ def detached_update(
     """Detached encoder: the PPO epochs train the heads on the features the rollout
     already computed (the encoder gets no gradient from them), then the encoder and
     projection head learn from `p.proj_epochs` passes of the projection loss over the
-    rollout `traj`'s decision sequences. While `warm` (the first `p.warmup_updates`)
+    rollout `traj`'s decision sequences (each pass over `p.proj_fraction` of them, in
+    minibatches of `p.proj_minibatch_size` decisions). While `warm` (the first `p.warmup_updates`)
     the heads keep their parameters, so that they do not chase features still forming.
     -> (heads, body, (heads' state, body's state), metrics)."""
     heads_state, body_state = states
@@ -243,7 +247,9 @@ def detached_update(
     trained, metrics = epochs(p.epochs, num_minibatches, heads_step, (heads, heads_state), flat, k_heads)
     heads, heads_state = jax.tree.map(lambda old, new: jnp.where(warm, old, new), (heads, heads_state), trained)
     sequences = decision_sequences(traj, p.proj_sequence)
+    proj_minibatches, proj_decisions = p.projection_minibatches()
     (body, body_state), body_metrics = epochs(
-        p.proj_epochs, num_minibatches, body_step, (body, body_state), sequences, k_body
-    )
+        p.proj_epochs, proj_minibatches, body_step, (body, body_state), sequences, k_body,
+        minibatch_size=proj_decisions // p.proj_sequence,
+    )  # fmt: skip
     return heads, body, (heads_state, body_state), {**metrics, **body_metrics}
