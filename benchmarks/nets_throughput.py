@@ -31,7 +31,7 @@ def obs_shape(name, bins, res):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", nargs="+", default=sorted(nets.MODEL_INPUTS))
+    parser.add_argument("--models", nargs="+", default=sorted(nets.MODEL_INPUTS), choices=sorted(nets.MODEL_INPUTS))
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--minibatches", type=int, default=4, help="scanned gradient steps per timed call")
     parser.add_argument("--resolution", type=int, default=64)

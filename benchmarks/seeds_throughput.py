@@ -39,7 +39,13 @@ def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="cartpole")
-    parser.add_argument("--models", nargs="+", default=["state", "naturecnn_e", "ceril"])
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=["state", "naturecnn_e", "ceril"],
+        choices=list(C.MODELS),
+        help="models to time (key=value overrides go before --models: it takes every word after it)",
+    )
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--updates", type=int, default=2, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)

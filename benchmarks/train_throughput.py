@@ -219,7 +219,13 @@ def settings(cfg: C.TrainConfig, split: bool) -> str:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="cartpole")
-    parser.add_argument("--models", nargs="+", default=list(C.MODELS))
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=list(C.MODELS),
+        choices=list(C.MODELS),
+        help="models to time (key=value overrides go before --models: it takes every word after it)",
+    )
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(

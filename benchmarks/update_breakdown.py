@@ -74,7 +74,13 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> d
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="cartpole")
-    parser.add_argument("--models", nargs="+", default=["ceril", "state"])
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=["ceril", "state"],
+        choices=list(C.MODELS),
+        help="models to time (key=value overrides go before --models: it takes every word after it)",
+    )
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
     args = parser.parse_args()
