@@ -188,31 +188,20 @@ def numpy_lif(current, v0, leak, threshold, valid):
     return np.stack(spikes, 1), np.stack(potentials, 1), v_prev
 
 
-@pytest.mark.parametrize("bins", [5, 17])  # unrolled (up to UNROLL_LIMIT bins), scanned
-def test_lif_matches_numpy_loop_and_its_paths_agree(bins, monkeypatch):
-    from ceril_jax.nets import baselines
+def test_lif_matches_numpy_loop():
+    from ceril_jax.nets.baselines import lif
 
     rng = np.random.default_rng(0)
-    current = rng.normal(0.4, 0.8, (3, bins, 2, 2, 4)).astype(np.float32)
+    current = rng.normal(0.4, 0.8, (3, 5, 2, 2, 4)).astype(np.float32)
     v0 = rng.normal(0.0, 0.5, (3, 2, 2, 4)).astype(np.float32)
-    valid = np.ones((3, bins), bool)
+    valid = np.ones((3, 5), bool)
     valid[1, 3:] = False  # an interval that ended early
     valid[2, 2] = False
+    out = lif(jnp.asarray(current), jnp.asarray(v0), 0.9, 1.0, jnp.asarray(valid))
     expected = numpy_lif(current.astype(np.float64), v0.astype(np.float64), 0.9, 1.0, valid)
-    weights = [jnp.asarray(rng.normal(size=current.shape), jnp.float32) for _ in range(2)]
-
-    def run(limit):
-        monkeypatch.setattr(baselines, "UNROLL_LIMIT", limit)
-        out = baselines.lif(jnp.asarray(current), jnp.asarray(v0), 0.9, 1.0, jnp.asarray(valid))
-        loss = lambda i, v: sum(jnp.sum(w * o) for w, o in zip(weights, baselines.lif(i, v, 0.9, 1.0, valid)))
-        return out, jax.grad(loss, argnums=(0, 1))(jnp.asarray(current), jnp.asarray(v0))
-
-    (out, grads), (out_other, grads_other) = run(16), run(0 if bins <= 16 else 32)
     assert np.asarray(out[0]).any() and not np.asarray(out[0]).all()  # some spikes, not all
-    for got, want in zip(out, expected):
+    for got, want in zip(out, expected, strict=True):
         np.testing.assert_allclose(got, want, atol=1e-5)
-    for a, b in zip(jax.tree.leaves((out, grads)), jax.tree.leaves((out_other, grads_other))):
-        np.testing.assert_allclose(a, b, atol=1e-5)  # the unrolled and the scanned form
 
 
 def test_distributions_against_closed_forms():

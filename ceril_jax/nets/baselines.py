@@ -9,7 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ceril_jax.nets.edec import UNROLL_LIMIT, reset_carry, zero_carry
+from ceril_jax.nets.edec import reset_carry, zero_carry
 from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, relu_init, time_major_mask
 
 
@@ -52,36 +52,19 @@ def lif(current, v0, leak: float, threshold: float, valid=None):
 
     v_t = leak * v_(t-1) + I_t, s_t = H(v_t - threshold), then v_t -= s_t * threshold.
     Returns spikes [B, T, ...], membrane potentials before reset [B, T, ...], and v_T.
-    Invalid bins (`valid` [B, T] false) leave the neurons untouched and silent. Up to
-    UNROLL_LIMIT bins the steps are unrolled on the batch-major arrays (as EDeC's
-    recurrence: no transposes to time-major and back), longer sequences are scanned.
+    Invalid bins (`valid` [B, T] false) leave the neurons untouched and silent.
     """
-
-    def step(v_prev, i_t, m_t):
-        v = leak * v_prev + i_t
-        s = spike(v - threshold)
-        if m_t is None:
-            return v - s * threshold, s, v
-        s = s * m_t
-        return jnp.where(m_t, v - s * threshold, v_prev), s, jnp.where(m_t, v, v_prev)
-
-    bins = current.shape[1]
-    if bins <= UNROLL_LIMIT:
-        v_last, spikes, potentials = v0, [], []
-        for t in range(bins):
-            m_t = None if valid is None else valid[:, t].reshape((-1,) + (1,) * (current.ndim - 2))
-            v_last, s, v = step(v_last, current[:, t], m_t)
-            spikes.append(s)
-            potentials.append(v)
-        return jnp.stack(spikes, axis=1), jnp.stack(potentials, axis=1), v_last
     if valid is None:
         valid = jnp.ones(current.shape[:2], bool)
+    mask = time_major_mask(valid, current.ndim)
 
     def body(v_prev, x):
-        v_next, s, v = step(v_prev, *x)
-        return v_next, (s, v)
+        i_t, m_t = x
+        v = leak * v_prev + i_t
+        s = spike(v - threshold) * m_t
+        return jnp.where(m_t, v - s * threshold, v_prev), (s, jnp.where(m_t, v, v_prev))
 
-    v_last, (s, v) = jax.lax.scan(body, v0, (jnp.moveaxis(current, 1, 0), time_major_mask(valid, current.ndim)))
+    v_last, (s, v) = jax.lax.scan(body, v0, (jnp.moveaxis(current, 1, 0), mask))
     return jnp.moveaxis(s, 0, 1), jnp.moveaxis(v, 0, 1), v_last
 
 
