@@ -1,6 +1,6 @@
 """End-to-end training throughput (decisions/s) of every model on CartPole at defaults (or with overrides).
 
-    python benchmarks/train_throughput.py [--models ceril state] [--updates 4] [--sb3 auto|off] [--dense] [key=value ...]
+    python benchmarks/train_throughput.py [key=value ...] [--models ceril state] [--updates 4] [--sb3 auto|off] [--dense]
 
 Times jitted chunks of PPO updates (rollout with physics, rendering, events and the
 encoder; GAE; all epochs) after compilation, and prints beside them the FLOP rate the

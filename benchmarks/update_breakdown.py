@@ -1,6 +1,6 @@
 """Where a training run's time goes: one PPO update split into its rollout and its learning, and the evaluation.
 
-    python benchmarks/update_breakdown.py [--env cartpole] [--models ceril state] [--repeats 5] [key=value ...]
+    python benchmarks/update_breakdown.py [key=value ...] [--env cartpole] [--models ceril state] [--repeats 5]
 
 At each model's preset (with the overrides given), after compilation, medians of
 `--repeats` timings of:
