@@ -509,17 +509,22 @@ def validate(cfg: TrainConfig) -> None:
         p.minibatch_size,
         f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}",
     )
+    batch = p.num_envs * p.num_steps
     _check(
-        p.proj_minibatch_size >= 0 and p.proj_minibatch_size % p.proj_sequence == 0,
+        p.proj_minibatch_size == 0
+        or (
+            p.proj_minibatch_size > 0
+            and batch % p.proj_minibatch_size == 0
+            and p.proj_minibatch_size % p.proj_sequence == 0
+        ),
         "ppo.proj_minibatch_size",
         p.proj_minibatch_size,
-        f"0 (ppo.minibatch_size) or a multiple of ppo.proj_sequence = {p.proj_sequence}",
+        f"0 (ppo.minibatch_size), or a divisor of ppo.num_envs * ppo.num_steps = {batch} that is a multiple of "
+        f"ppo.proj_sequence = {p.proj_sequence}",
     )
     count, size = p.projection_minibatches()
     _check(
-        0 < p.proj_fraction <= 1
-        and count >= 1
-        and math.isclose(count * size, p.proj_fraction * p.num_envs * p.num_steps),
+        0 < p.proj_fraction <= 1 and count >= 1 and math.isclose(count * size, p.proj_fraction * batch),
         "ppo.proj_fraction",
         p.proj_fraction,
         f"in (0, 1], with ppo.proj_fraction * ppo.num_envs * ppo.num_steps a multiple of the projection "

@@ -39,6 +39,7 @@ pytestmark = pytest.mark.slow  # every test here trains through the CLI
         ("ppo.proj_fraction=0.3", "ppo.proj_fraction"),  # 0.3 of the preset's 2,048 decisions: no whole minibatch
         ("ppo.proj_fraction=0", "ppo.proj_fraction"),
         ("ppo.proj_minibatch_size=-8", "ppo.proj_minibatch_size"),
+        ("ppo.proj_minibatch_size=100", "ppo.proj_minibatch_size"),  # does not divide the 2,048 decisions
         ("model=naturecnn_e ppo.proj_fraction=0.5", "ppo.proj_fraction"),  # trained end to end: no projection epochs
         ("net.head_input=mu", "net.head_input"),
         ("model=state net.head_input=projection", "net.head_input"),  # no projection head to read

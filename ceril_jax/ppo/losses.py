@@ -225,8 +225,9 @@ def detached_update(
     already computed (the encoder gets no gradient from them), then the encoder and
     projection head learn from `p.proj_epochs` passes of the projection loss over the
     rollout `traj`'s decision sequences (each pass over `p.proj_fraction` of them, in
-    minibatches of `p.proj_minibatch_size` decisions). While `warm` (the first `p.warmup_updates`)
-    the heads keep their parameters, so that they do not chase features still forming.
+    minibatches of `p.proj_minibatch_size` decisions). While `warm` (the first
+    `p.warmup_updates`) the heads keep their parameters, so that they do not chase
+    features still forming.
     -> (heads, body, (heads' state, body's state), metrics)."""
     heads_state, body_state = states
     k_heads, k_body = keys
