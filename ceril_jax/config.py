@@ -264,8 +264,10 @@ BEST: dict[Any, dict[str, Any]] = {
         },
     },
     # Both learning rates annealed to 0: the final policy holds (without, it swung from
-    # 500 to 335 in the last evaluations of one seed in three).
+    # 500 to 335 in the last evaluations of one seed in three). Three sub-steps (frames,
+    # event bins) per decision instead of five: as good a final policy, in less wall time.
     ("cartpole", "ceril"): {
+        "sim": {"substeps": 3},
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
         "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
     },

@@ -3,6 +3,12 @@ import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# Most of the suite's time is XLA compiling small programs, and most of that is LLVM
+# optimising them. The tests check numbers, not speed: compile without LLVM's
+# optimisations (IEEE semantics are kept either way; no fast-math). Subprocesses inherit it.
+_NO_LLVM_OPT = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_NO_LLVM_OPT}".strip()
+
 # One persistent compilation cache for this pytest run, shared by both xdist workers and
 # every subprocess they start (the CLI tests compile the same trainer several times: a
 # run, its resume, the uninterrupted reference). Keyed by the run's id, so that a run

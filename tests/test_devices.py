@@ -63,7 +63,8 @@ print("REPORT " + json.dumps(report))
 def test_same_parameters_on_1_2_and_4_devices(tmp_path):
     """One subprocess (one compile per model and device count; xdist workers would each
     start their own if this were split over several tests)."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
     done = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(tmp_path), json.dumps(TINY), json.dumps(RUNS)],
         env=env,

@@ -84,8 +84,9 @@ def params_of(folder):
 
 
 def test_two_processes_train_one_run(tmp_path):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
+    # one device per process, compiled as this process compiles (conftest's flags)
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": " ".join(flags)}
     shared = tmp_path / "two"
     address = f"localhost:{free_port()}"
     processes = [

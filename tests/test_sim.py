@@ -87,8 +87,11 @@ def test_parity_free_running(env_and_rollouts):
         obs, reward, term, trunc = run(
             jnp.asarray(r["q"][0], jnp.float32), jnp.asarray(np.concatenate([r["action"][:steps], pad]))
         )
-        np.testing.assert_allclose(obs[:steps], r["obs"][:steps], atol=1e-3)
-        np.testing.assert_allclose(reward[:steps], r["reward"][:steps], atol=1e-3)
+        # float32 against gymnasium's float64: rounding grows along a free-running swing (to
+        # ~2e-3 by step 170 of a Pendulum episode, depending on how XLA compiled it); a
+        # wrong carry or reset would differ by O(1). Each step alone: the test above, at 1e-5.
+        np.testing.assert_allclose(obs[:steps], r["obs"][:steps], atol=1e-2)
+        np.testing.assert_allclose(reward[:steps], r["reward"][:steps], atol=1e-2)
         np.testing.assert_array_equal(term[:steps], r["terminated"][:steps])
         np.testing.assert_array_equal(trunc[:steps], r["truncated"][:steps])
         ended.append(bool(r["terminated"][:steps].any() or r["truncated"][:steps].any()))

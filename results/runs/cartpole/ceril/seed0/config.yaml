@@ -12,7 +12,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 sim:
-  substeps: 5
+  substeps: 3
   height: 40
   width: 80
   crop:
@@ -70,6 +70,8 @@ ppo:
   gae_lambda: 0.95
   epochs: 10
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 512

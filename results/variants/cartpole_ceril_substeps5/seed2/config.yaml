@@ -1,9 +1,9 @@
 env: cartpole
 model: ceril
 preset: best
-seed: 0
+seed: 2
 total_steps: 720000
-out: /work/main/results/variants/cartpole_ceril_substeps3/seed0
+out: results/variants/cartpole_ceril_substeps5/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -12,7 +12,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 sim:
-  substeps: 3
+  substeps: 5
   height: 40
   width: 80
   crop:
@@ -70,8 +70,6 @@ ppo:
   gae_lambda: 0.95
   epochs: 10
   proj_epochs: 1
-  proj_fraction: 1.0
-  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 512
