@@ -12,13 +12,11 @@ by side in one run. A ratio above 1 is time saved on a table of seeds.
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds
+from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
 from ceril_jax.train import init_seeds
 
 
@@ -37,26 +35,16 @@ def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="cartpole")
-    parser.add_argument(
-        "--models",
-        nargs="+",
-        default=["state", "naturecnn_e", "ceril"],
-        choices=list(C.MODELS),
-        help="models to time (key=value overrides go before --models: it takes every word after it)",
-    )
+    parser = trainer_parser(__doc__, ["state", "naturecnn_e", "ceril"])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--updates", type=int, default=2, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
     args = parser.parse_args()
     print(machine())
     print(f"# env={args.env}, each model at its preset, {args.updates} updates per chunk, median of {args.repeats}")
     print(f"| model | 1 seed (decisions/s) | {args.seeds} seeds vmapped (decisions/s, all seeds) | ratio |")
     print("|---|---|---|---|")
-    for model in args.models:
-        cfg = C.parse([f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides])
+    for model, cfg in trainer_configs(parser, args, f"updates_per_chunk={args.updates}").items():
         alone = decisions_per_s(cfg, 1, args.repeats)
         together = decisions_per_s(cfg, args.seeds, args.repeats)
         print(f"| {model} | {alone:,.0f} | {together:,.0f} | {together / alone:.2f}x |", flush=True)

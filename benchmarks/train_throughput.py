@@ -23,7 +23,6 @@ ratios are printed.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import os
 import time
@@ -40,7 +39,7 @@ from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
-from ceril_jax.timing import machine, median_seconds
+from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
@@ -217,15 +216,7 @@ def settings(cfg: C.TrainConfig, split: bool) -> str:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="cartpole")
-    parser.add_argument(
-        "--models",
-        nargs="+",
-        default=list(C.MODELS),
-        choices=list(C.MODELS),
-        help="models to time (key=value overrides go before --models: it takes every word after it)",
-    )
+    parser = trainer_parser(__doc__.splitlines()[0], list(C.MODELS), raw=False)
     parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(
@@ -239,20 +230,11 @@ def main():
         action="store_true",
         help="also time each event model with a dense first layer (net.sparse_blocks=0), side by side",
     )
-    parser.add_argument(
-        "overrides", nargs="*", help="config overrides (key=value) for every model, as the trainer's CLI"
-    )
     args = parser.parse_intermixed_args()
     parse = lambda model, *extra: C.parse(
         [f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra]
     )
-    overrides_as_models = [m for m in args.models if "=" in m]
-    if overrides_as_models:
-        parser.error(f"--models got {overrides_as_models}: give key=value overrides before --models, or after --")
-    try:  # every override is checked before anything is timed
-        configs = {model: parse(model) for model in args.models}
-    except ValueError as e:
-        parser.error(str(e))
+    configs = trainer_configs(parser, args, f"updates_per_chunk={args.updates}")
     sb3 = args.sb3 == "auto" and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
     print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")

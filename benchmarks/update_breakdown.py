@@ -20,14 +20,14 @@ top of its updates.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds
+from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
 
 EVAL_DECISIONS = 100
 
@@ -72,17 +72,8 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> d
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="cartpole")
-    parser.add_argument(
-        "--models",
-        nargs="+",
-        default=["ceril", "state"],
-        choices=list(C.MODELS),
-        help="models to time (key=value overrides go before --models: it takes every word after it)",
-    )
+    parser = trainer_parser(__doc__, ["ceril", "state"])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
     args = parser.parse_args()
     print(machine())
     print(f"# env={args.env}, each model at its preset {' '.join(args.overrides)}, medians of {args.repeats}")
@@ -91,9 +82,9 @@ def main():
         "| full-length evaluation s | updates between evaluations s |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    for name in args.models:
-        preset = C.parse([f"env={args.env}", f"model={name}", *args.overrides])
-        cfg = C.parse([f"env={args.env}", f"model={name}", *args.overrides, "updates_per_chunk=1"])
+    presets = trainer_configs(parser, args)
+    for name, preset in presets.items():
+        cfg = dataclasses.replace(preset, updates_per_chunk=1)
         r = breakdown(cfg, args.repeats, preset.eval_every * preset.updates_per_chunk)
         u = r["update_s"]
         print(

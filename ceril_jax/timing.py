@@ -1,8 +1,10 @@
 """Timing helpers of the benchmark scripts (`benchmarks/`): the machine line their
-output starts with, and a median wall time."""
+output starts with, a median wall time, and the options of the scripts that time the
+trainer."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import time
@@ -25,3 +27,33 @@ def median_seconds(fn, *args, repeats: int, warmup: bool = True) -> float:
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def trainer_parser(description: str, models: list[str], raw: bool = True) -> argparse.ArgumentParser:
+    """A benchmark's parser with the options every trainer benchmark takes: `--env`,
+    `--models` (checked against the model names) and trailing `key=value` overrides."""
+    from ceril_jax.config import MODELS
+
+    formatter = argparse.RawDescriptionHelpFormatter if raw else argparse.HelpFormatter
+    parser = argparse.ArgumentParser(description=description, formatter_class=formatter)
+    parser.add_argument("--env", default="cartpole")
+    parser.add_argument(
+        "--models",
+        nargs="+",
+        default=models,
+        choices=list(MODELS),
+        help="models to time (key=value overrides go before --models: it takes every word after it)",
+    )
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
+    return parser
+
+
+def trainer_configs(parser: argparse.ArgumentParser, args, *fixed: str) -> dict:
+    """Every model's config (`--env`, `--models`, then `fixed` keys, then the overrides),
+    all parsed before anything is timed: a bad override is the parser's error, naming it."""
+    from ceril_jax.config import parse
+
+    try:
+        return {m: parse([f"env={args.env}", f"model={m}", *fixed, *args.overrides]) for m in args.models}
+    except ValueError as e:
+        parser.error(str(e))
