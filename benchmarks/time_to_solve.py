@@ -1,6 +1,7 @@
 """Time to a solved agent: wall time and env steps until CartPole's greedy evaluation first reaches 475.
 
     python benchmarks/time_to_solve.py [--seeds 0 1 2] [--out results] [--train true|false] [--sb3 auto|off]
+                                       [--sb3-seeds 0]
 
 Trains `model=ceril` and `model=state` on CartPole at the preset for each seed, through
 the table's run folders (`python -m ceril_jax.table`: a finished run at the current
@@ -33,8 +34,9 @@ def first_solved(evals: list[dict]) -> dict | None:
 
 
 def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[float, float]:
-    """SB3 PPO + NatureCNN on event frames at the CartPole preset's PPO settings, trained
-    for `seconds` of wall time with a greedy evaluation every 10 updates: (best
+    """SB3 PPO + NatureCNN on event frames at the CartPole preset's PPO settings and the
+    ceril preset's sub-steps, trained for `seconds` of wall time (its evaluations
+    included, as the ceril runs' are) with a greedy evaluation after every update: (best
     evaluation, env steps trained)."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
@@ -42,13 +44,14 @@ def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[floa
 
     from ceril_jax import config as C
 
-    cfg = C.parse(["env=cartpole", "model=naturecnn_e", f"seed={seed}"])
+    substeps = C.parse(["env=cartpole", "model=ceril"]).sim.substeps
+    cfg = C.parse(["env=cartpole", "model=naturecnn_e", f"seed={seed}", f"sim.substeps={substeps}"])
     p = cfg.ppo
     model, _ = sb3_ppo(cfg)  # the same SB3 setup train_throughput.py times
     eval_env = make_vec_env(GymEventFrames, n_envs=1, seed=seed + 1000, env_kwargs=dict(cfg=cfg))
     best, start = -np.inf, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        model.learn(10 * p.num_envs * p.num_steps, reset_num_timesteps=False)
+        model.learn(p.num_envs * p.num_steps, reset_num_timesteps=False)
         mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=episodes, deterministic=True)
         best = max(best, float(mean))
     return best, float(model.num_timesteps)
@@ -60,6 +63,9 @@ def main() -> None:
     default = Path(__file__).resolve().parent.parent / "results"  # the repository's, wherever this runs from
     parser.add_argument("--out", default=str(default), help="the table's folder (run folders under out/runs/)")
     parser.add_argument("--sb3", choices=["auto", "off"], default="auto")
+    parser.add_argument(
+        "--sb3-seeds", nargs="+", type=int, help="the seeds SB3 trains (default: --seeds), each for the budget"
+    )
     parser.add_argument(
         "--train", choices=["true", "false"], default="true", help="false: report the finished runs only"
     )
@@ -95,7 +101,7 @@ def main() -> None:
         print("stable-baselines3: not installed (pip install '.[bench]'), skipped")
         return
     budget = float(np.median(solve_times.get("ceril", [0.0]))) or 600.0
-    for seed in args.seeds:
+    for seed in args.sb3_seeds if args.sb3_seeds is not None else args.seeds:
         best, steps = sb3_best_within(budget, seed)
         print(
             f"sb3 PPO + NatureCNN (event frames), seed {seed}: best evaluation {best:.1f} within {budget:.0f} s ({steps / 1e3:.0f}k env steps)"

@@ -240,14 +240,14 @@ def main():
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
     print("| model | decisions/s | compile s | encoder GFLOP/s (dense-equivalent) | settings |")
     print("|---|---|---|---|---|")
-    rates, dense_ratios = {}, {}
+    rates, dense_ratios, timed = {}, {}, {}
     for model, cfg in configs.items():
         variants = [(model, cfg)]
         if args.dense and "sparse_blocks" in ENCODER_OPTIONS[model] and cfg.net.sparse_blocks:
             variants.append((f"{model} (dense first layer)", parse(model, "net.sparse_blocks=0")))
         for name, variant in variants:
             result = time_ceril_jax(variant, args.repeats)
-            trainer, rates[name] = result["trainer"], result["decisions_per_s"]
+            trainer, rates[name], timed[name] = result["trainer"], result["decisions_per_s"], variant
             split = trainer.model.module.separate_encoder_update
             passes = 1 + 3 * (variant.ppo.proj_epochs if split else variant.ppo.epochs)
             gflops = passes * encoder_flops(variant, trainer.model) * rates[name] / 1e9
@@ -273,9 +273,11 @@ def main():
         )
         return
     wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
-    cfg = parse("naturecnn_e", f"net.channels=[{wide}]")
+    # SB3 renders as many sub-steps per decision as the ceril preset (the ratio asked for)
+    substeps = (configs.get("ceril") or parse("ceril")).sim.substeps
+    cfg = parse("naturecnn_e", f"net.channels=[{wide}]", f"sim.substeps={substeps}")
     wide_result = time_ceril_jax(cfg, args.repeats)
-    rates["naturecnn_e (32-64-64)"] = wide_result["decisions_per_s"]
+    rates["naturecnn_e (32-64-64)"], timed["naturecnn_e (32-64-64)"] = wide_result["decisions_per_s"], cfg
     print(
         f"| naturecnn_e (32-64-64) | {rates['naturecnn_e (32-64-64)']:,.0f} | | | {settings(cfg, False)}, SB3's NatureCNN widths |",
         flush=True,
@@ -295,7 +297,9 @@ def main():
         f"ceril_jax {wide_result['events_per_frame']:.1f} (naturecnn_e's rollouts, the chunk before the timed ones)"
     )
     for name, rate in rates.items():
-        print(f"# {name} / SB3: {rate / sb3_rate:.1f}x")
+        n = timed[name].sim.substeps
+        other = "" if n == substeps else f" (N = {n} against SB3's {substeps}: not the same frames per decision)"
+        print(f"# {name} / SB3: {rate / sb3_rate:.1f}x{other}")
 
 
 if __name__ == "__main__":
