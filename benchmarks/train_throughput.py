@@ -16,9 +16,10 @@ When stable-baselines3 is installed (`pip install .[bench]`), the same run is ti
 beside it: SB3's PPO with its stock NatureCNN on event frames that a conventional CPU
 pipeline makes from gymnasium's own CartPole-v1 (`GymEventFrames`: N sub-steps of tau / N,
 each rendered by pygame, cropped, greyed and resized with PIL, ESIM event counts in
-NumPy), with the same envs, rollout length, epochs, minibatch, heads and PPO constants.
-ceril_jax's `naturecnn_e` is timed again at SB3's NatureCNN widths (32-64-64), and the
-ratios are printed.
+NumPy), with the same envs, rollout length, epochs, minibatch, heads and PPO constants,
+and N of the ceril preset. ceril_jax's `naturecnn_e` is timed again at SB3's NatureCNN
+widths (32-64-64) and that N, and the ratios are printed (marked where a model's N
+differs).
 """
 
 from __future__ import annotations
