@@ -40,12 +40,11 @@ def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[floa
     evaluation, env steps trained)."""
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.evaluation import evaluate_policy
-    from train_throughput import GymEventFrames, sb3_ppo
+    from train_throughput import GymEventFrames, sb3_config, sb3_ppo
 
     from ceril_jax import config as C
 
-    substeps = C.parse(["env=cartpole", "model=ceril"]).sim.substeps
-    cfg = C.parse(["env=cartpole", "model=naturecnn_e", f"seed={seed}", f"sim.substeps={substeps}"])
+    cfg = sb3_config(C.parse(["env=cartpole", "model=ceril"]), f"seed={seed}")
     p = cfg.ppo
     model, _ = sb3_ppo(cfg)  # the same SB3 setup train_throughput.py times
     eval_env = make_vec_env(GymEventFrames, n_envs=1, seed=seed + 1000, env_kwargs=dict(cfg=cfg))

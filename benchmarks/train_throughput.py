@@ -143,6 +143,13 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
     )
 
 
+def sb3_config(ceril: C.TrainConfig, *overrides: str) -> C.TrainConfig:
+    """The settings of the SB3 comparison: CartPole's `naturecnn_e` preset (PPO constants,
+    frames) at the `ceril` config's sub-steps per decision, so that both pipelines render
+    the same frames per decision; then `overrides`."""
+    return C.parse(["env=cartpole", "model=naturecnn_e", f"sim.substeps={ceril.sim.substeps}", *overrides])
+
+
 def sb3_ppo(cfg: C.TrainConfig):
     """SB3's PPO with its NatureCNN on `GymEventFrames`, at `cfg`'s envs, rollout length,
     epochs, minibatch, heads and PPO constants: (model, its vectorised envs)."""
@@ -274,9 +281,13 @@ def main():
         )
         return
     wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
-    # SB3 renders as many sub-steps per decision as the ceril preset (the ratio asked for)
-    substeps = (configs.get("ceril") or parse("ceril")).sim.substeps
-    cfg = parse("naturecnn_e", f"net.channels=[{wide}]", f"sim.substeps={substeps}")
+    cfg = sb3_config(
+        configs.get("ceril") or parse("ceril"),
+        f"updates_per_chunk={args.updates}",
+        *args.overrides,
+        f"net.channels=[{wide}]",
+    )
+    substeps = cfg.sim.substeps
     wide_result = time_ceril_jax(cfg, args.repeats)
     rates["naturecnn_e (32-64-64)"], timed["naturecnn_e (32-64-64)"] = wide_result["decisions_per_s"], cfg
     print(
