@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from ceril_jax.evaluate import load_run
+from ceril_jax.ppo import normalize as running
 
 
 def main():
@@ -30,6 +31,7 @@ def main():
     trainer, runner = load_run(args.run, args.checkpoint)
     rollout = jax.jit(trainer.rollout)
     agent = trainer.model.module
+    target_stats = runner.params.get(running.TARGETS)
 
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])
@@ -41,7 +43,10 @@ def main():
             runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
         )
         mu = np.asarray(flat(traj.physics))
-        estimate = np.asarray(out.projection)
+        estimate = out.projection
+        if target_stats is not None:  # the head predicts mu in its running units
+            estimate = running.denormalize(target_stats, estimate)
+        estimate = np.asarray(estimate)
         errors.append(np.abs(estimate - mu))
         targets.append(mu)
         estimates.append(estimate)

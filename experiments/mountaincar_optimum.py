@@ -1,0 +1,105 @@
+"""What return can a MountainCar-v0 policy reach? The minimum-time policy by value iteration.
+
+    python experiments/mountaincar_optimum.py [--grid 900] [--episodes 200] [--seed 0]
+
+MountainCar's reward is -1 per step until the flag, so the best policy is the one that
+reaches it in the fewest steps from each start. Value iteration on a position x velocity
+grid over gymnasium's dynamics (bilinear interpolation between grid points) gives the
+minimum number of steps to the goal; its greedy policy then drives gymnasium's own
+`MountainCar-v0` for `--episodes` seeded episodes (the env's start distribution: position
+uniform in [-0.6, -0.4], velocity 0). Prints the mean return and its spread: the
+reference against which a learned policy's return (and the solved threshold -110) reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+# gymnasium's MountainCar-v0 (gymnasium/envs/classic_control/mountain_car.py)
+MIN_X, MAX_X, MAX_SPEED, GOAL_X, FORCE, GRAVITY = -1.2, 0.6, 0.07, 0.5, 0.001, 0.0025
+
+
+def step(x, v, action):
+    v = np.clip(v + (action - 1) * FORCE + np.cos(3 * x) * (-GRAVITY), -MAX_SPEED, MAX_SPEED)
+    x = np.clip(x + v, MIN_X, MAX_X)
+    v = np.where((x == MIN_X) & (v < 0), 0.0, v)
+    return x, v, (x >= GOAL_X) & (v >= 0)
+
+
+class Grid:
+    def __init__(self, n: int):
+        self.n = n
+        self.steps_to_goal = np.zeros((n, n))
+
+    def value(self, x, v):
+        """Bilinear interpolation of the steps-to-goal table at (x, v)."""
+        fx = (x - MIN_X) / (MAX_X - MIN_X) * (self.n - 1)
+        fv = (v + MAX_SPEED) / (2 * MAX_SPEED) * (self.n - 1)
+        i = np.clip(np.floor(fx).astype(int), 0, self.n - 2)
+        j = np.clip(np.floor(fv).astype(int), 0, self.n - 2)
+        a, b = fx - i, fv - j
+        t = self.steps_to_goal
+        return (
+            (1 - a) * (1 - b) * t[i, j]
+            + a * (1 - b) * t[i + 1, j]
+            + (1 - a) * b * t[i, j + 1]
+            + a * b * t[i + 1, j + 1]
+        )
+
+    def action_values(self, x, v):
+        """Steps to the goal after each of the three actions at (x, v): [3, ...]."""
+        out = []
+        for action in range(3):
+            x2, v2, goal = step(x, v, action)
+            out.append(1.0 + np.where(goal, 0.0, self.value(x2, v2)))
+        return np.stack(out)
+
+    def solve(self, tol: float = 1e-6, max_iters: int = 2000) -> int:
+        xs = np.linspace(MIN_X, MAX_X, self.n)
+        vs = np.linspace(-MAX_SPEED, MAX_SPEED, self.n)
+        x, v = np.meshgrid(xs, vs, indexing="ij")
+        for it in range(max_iters):
+            new = self.action_values(x, v).min(0)
+            change = np.max(np.abs(new - self.steps_to_goal))
+            self.steps_to_goal = new
+            if change < tol:
+                return it + 1
+        raise RuntimeError(f"value iteration did not converge in {max_iters} iterations (last change {change})")
+
+    def act(self, x, v) -> int:
+        return int(np.argmin(self.action_values(np.float64(x), np.float64(v))))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grid", type=int, default=900, help="grid points per axis")
+    parser.add_argument("--episodes", type=int, default=200, help="gymnasium episodes of the greedy policy")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    import gymnasium as gym
+
+    grid = Grid(args.grid)
+    iterations = grid.solve()
+    env = gym.make("MountainCar-v0")
+    returns = []
+    for episode in range(args.episodes):
+        obs, _ = env.reset(seed=args.seed + episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(grid.act(*obs))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    returns = np.array(returns)
+    print(f"# MountainCar-v0, value iteration on a {args.grid} x {args.grid} grid ({iterations} iterations)")
+    print(
+        f"greedy policy over {args.episodes} gymnasium episodes (seeds {args.seed}-{args.seed + args.episodes - 1}): "
+        f"return {returns.mean():.1f} +- {returns.std():.1f} (min {returns.min():.0f}, max {returns.max():.0f}), "
+        f"{np.mean(returns <= -200):.0%} at the 200-step limit"
+    )
+
+
+if __name__ == "__main__":
+    main()
