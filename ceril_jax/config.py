@@ -303,9 +303,10 @@ BEST: dict[Any, dict[str, Any]] = {
             "minibatch_size": 64,
         }
     },
-    # Ten epochs and both learning rates annealed to 0: the final policy holds at -110 or
-    # better on every seed (with the zoo's four epochs it swung between -100 and -120).
-    ("mountaincar", "state"): {"ppo": {"normalize_obs": True, "epochs": 10, "anneal_lr": True}},
+    # Twenty epochs and the learning rate annealed to 0: final policies within 10 steps an
+    # episode of the minimum-time policy's on every seed (with the zoo's four epochs they
+    # swung between -100 and -120; with ten they ended at -108 to -110).
+    ("mountaincar", "state"): {"ppo": {"normalize_obs": True, "epochs": 20, "anneal_lr": True}},
     ("mountaincar", "ceril"): {
         "ppo": {"normalize_targets": True, "encoder_lr": 1e-3},
         "net": {"head_input": "projection", "head_stack": 2},

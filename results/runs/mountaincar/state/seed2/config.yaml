@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 2
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_state_epochs10_anneal_lr/seed2
+out: /work/main/results/runs/mountaincar/state/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -68,8 +68,10 @@ ppo:
   anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 10
+  epochs: 20
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 64
