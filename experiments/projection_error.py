@@ -31,7 +31,6 @@ def main():
     trainer, runner = load_run(args.run, args.checkpoint)
     rollout = jax.jit(trainer.rollout)
     agent = trainer.model.module
-    target_stats = runner.params.get(running.TARGETS)
 
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])
@@ -44,6 +43,7 @@ def main():
         )
         mu = np.asarray(flat(traj.physics))
         estimate = out.projection
+        target_stats = runner.params.get(running.TARGETS)
         if target_stats is not None:  # the head predicts mu in its running units
             estimate = running.denormalize(target_stats, estimate)
         estimate = np.asarray(estimate)
