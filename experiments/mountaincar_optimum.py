@@ -4,10 +4,11 @@
 
 MountainCar's reward is -1 per step until the flag, so the best policy is the one that
 reaches it in the fewest steps from each start. Value iteration on a position x velocity
-grid over gymnasium's dynamics (bilinear interpolation between grid points) gives the
-minimum number of steps to the goal; its greedy policy then drives gymnasium's own
-`MountainCar-v0` for `--episodes` seeded episodes (the env's start distribution: position
-uniform in [-0.6, -0.4], velocity 0). Prints the mean return and its spread: the
+grid over `ceril_jax.sim`'s MountainCar at one sub-step (gymnasium's dynamics, tested
+against gymnasium; bilinear interpolation between grid points) gives the minimum number
+of steps to the goal; its greedy policy then drives gymnasium's own `MountainCar-v0` for
+`--episodes` seeded episodes (the env's start distribution: position uniform in [-0.6,
+-0.4], velocity 0). Prints the mean return and its spread: the
 reference against which a learned policy's return (and the solved threshold -110) reads.
 """
 
@@ -15,17 +16,26 @@ from __future__ import annotations
 
 import argparse
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-# gymnasium's MountainCar-v0 (gymnasium/envs/classic_control/mountain_car.py)
-MIN_X, MAX_X, MAX_SPEED, GOAL_X, FORCE, GRAVITY = -1.2, 0.6, 0.07, 0.5, 0.001, 0.0025
+from ceril_jax import sim
+
+# One gymnasium step of the package's MountainCar (tested equal to gymnasium's at substeps=1).
+ENV = sim.make("mountaincar", substeps=1, obs="state")
+P = ENV.params
 
 
-def step(x, v, action):
-    v = np.clip(v + (action - 1) * FORCE + np.cos(3 * x) * (-GRAVITY), -MAX_SPEED, MAX_SPEED)
-    x = np.clip(x + v, MIN_X, MAX_X)
-    v = np.where((x == MIN_X) & (v < 0), 0.0, v)
-    return x, v, (x >= GOAL_X) & (v >= 0)
+@jax.jit
+def successors(x, v):
+    """Position, velocity and goal reached after each of the three actions: [3, ...] each."""
+
+    def after(action):
+        q = ENV.advance(jnp.stack([x, v]), action, P, 1.0)
+        return q[0], q[1], ENV.is_terminal(q, P)
+
+    return jax.vmap(after)(jnp.arange(3))
 
 
 class Grid:
@@ -35,8 +45,8 @@ class Grid:
 
     def value(self, x, v):
         """Bilinear interpolation of the steps-to-goal table at (x, v)."""
-        fx = (x - MIN_X) / (MAX_X - MIN_X) * (self.n - 1)
-        fv = (v + MAX_SPEED) / (2 * MAX_SPEED) * (self.n - 1)
+        fx = (x - P.min_position) / (P.max_position - P.min_position) * (self.n - 1)
+        fv = (v + P.max_speed) / (2 * P.max_speed) * (self.n - 1)
         i = np.clip(np.floor(fx).astype(int), 0, self.n - 2)
         j = np.clip(np.floor(fv).astype(int), 0, self.n - 2)
         a, b = fx - i, fv - j
@@ -48,20 +58,17 @@ class Grid:
             + a * b * t[i + 1, j + 1]
         )
 
-    def action_values(self, x, v):
-        """Steps to the goal after each of the three actions at (x, v): [3, ...]."""
-        out = []
-        for action in range(3):
-            x2, v2, goal = step(x, v, action)
-            out.append(1.0 + np.where(goal, 0.0, self.value(x2, v2)))
-        return np.stack(out)
+    def action_values(self, after):
+        """Steps to the goal after each of the three actions, from `successors`' output."""
+        x2, v2, goal = (np.asarray(a, np.float64) for a in after)
+        return 1.0 + np.where(goal, 0.0, self.value(x2, v2))
 
     def solve(self, tol: float = 1e-6, max_iters: int = 2000) -> int:
-        xs = np.linspace(MIN_X, MAX_X, self.n)
-        vs = np.linspace(-MAX_SPEED, MAX_SPEED, self.n)
-        x, v = np.meshgrid(xs, vs, indexing="ij")
+        xs = np.linspace(P.min_position, P.max_position, self.n, dtype=np.float32)
+        vs = np.linspace(-P.max_speed, P.max_speed, self.n, dtype=np.float32)
+        after = successors(*np.meshgrid(xs, vs, indexing="ij"))  # the same every iteration
         for it in range(max_iters):
-            new = self.action_values(x, v).min(0)
+            new = self.action_values(after).min(0)
             change = np.max(np.abs(new - self.steps_to_goal))
             self.steps_to_goal = new
             if change < tol:
@@ -69,7 +76,7 @@ class Grid:
         raise RuntimeError(f"value iteration did not converge in {max_iters} iterations (last change {change})")
 
     def act(self, x, v) -> int:
-        return int(np.argmin(self.action_values(np.float64(x), np.float64(v))))
+        return int(np.argmin(self.action_values(successors(jnp.float32(x), jnp.float32(v)))))
 
 
 def main():
