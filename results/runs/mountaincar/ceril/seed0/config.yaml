@@ -9,6 +9,8 @@ updates_per_chunk: 10
 eval_every: 2
 eval_episodes: 20
 eval_deterministic: true
+tb_video_decisions: 50
+devices: 0
 sim:
   substeps: 5
   height: 40
@@ -63,11 +65,13 @@ ppo:
   num_steps: 16
   lr: 0.0003
   encoder_lr: 0.001
-  anneal_lr: false
+  anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 4
+  epochs: 20
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 64
@@ -78,6 +82,11 @@ ppo:
   proj_normalize: false
   normalize_obs: false
   normalize_targets: true
+  normalize_reward: false
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
+distributed:
+  coordinator: ''
+  num_processes: 0
+  process_id: -1

@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 1
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/ceril/seed1
+out: results/runs/mountaincar/ceril/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -65,11 +65,13 @@ ppo:
   num_steps: 16
   lr: 0.0003
   encoder_lr: 0.001
-  anneal_lr: false
+  anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 4
+  epochs: 20
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 64

@@ -1,9 +1,9 @@
 env: mountaincar
 model: ceril
 preset: best
-seed: 1
+seed: 2
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_ceril_e20_anneal_lr/seed1
+out: results/variants/mountaincar_ceril_zoo4/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -65,13 +65,11 @@ ppo:
   num_steps: 16
   lr: 0.0003
   encoder_lr: 0.001
-  anneal_lr: true
+  anneal_lr: false
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 20
+  epochs: 4
   proj_epochs: 1
-  proj_fraction: 1.0
-  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 64

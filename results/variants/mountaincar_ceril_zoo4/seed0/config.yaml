@@ -1,16 +1,14 @@
 env: mountaincar
 model: ceril
 preset: best
-seed: 2
+seed: 0
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_ceril_e20_anneal_lr/seed2
+out: results/variants/mountaincar_ceril_zoo4/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
 eval_episodes: 20
 eval_deterministic: true
-tb_video_decisions: 50
-devices: 0
 sim:
   substeps: 5
   height: 40
@@ -65,13 +63,11 @@ ppo:
   num_steps: 16
   lr: 0.0003
   encoder_lr: 0.001
-  anneal_lr: true
+  anneal_lr: false
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 20
+  epochs: 4
   proj_epochs: 1
-  proj_fraction: 1.0
-  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 64
@@ -82,11 +78,6 @@ ppo:
   proj_normalize: false
   normalize_obs: false
   normalize_targets: true
-  normalize_reward: false
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
-distributed:
-  coordinator: ''
-  num_processes: 0
-  process_id: -1
