@@ -307,11 +307,11 @@ BEST: dict[Any, dict[str, Any]] = {
     # episode of the minimum-time policy's on every seed (with the zoo's four epochs they
     # swung between -100 and -120; with ten they ended at -108 to -110).
     ("mountaincar", "state"): {"ppo": {"normalize_obs": True, "epochs": 20, "anneal_lr": True}},
-    # Twenty epochs and both learning rates annealed, as for `state` (the heads read four
-    # numbers, so their epochs cost little): finals -107.3 / -109.8 / -112.5 against the
-    # zoo's four unannealed epochs' -112.8 / -126.5 / -118.1.
+    # Forty epochs and both learning rates annealed (the heads read four numbers, so their
+    # epochs cost little beside the encoder's pass): finals -104.1 / -99.4 / -101.5; twenty
+    # gave -107.3 / -109.8 / -112.5, the zoo's four unannealed -112.8 / -126.5 / -118.1.
     ("mountaincar", "ceril"): {
-        "ppo": {"normalize_targets": True, "encoder_lr": 1e-3, "epochs": 20, "anneal_lr": True},
+        "ppo": {"normalize_targets": True, "encoder_lr": 1e-3, "epochs": 40, "anneal_lr": True},
         "net": {"head_input": "projection", "head_stack": 2},
     },
     "pong": {"ppo": PAPER_PPO["pong"]},

@@ -68,7 +68,7 @@ ppo:
   anneal_lr: true
   gamma: 0.99
   gae_lambda: 0.98
-  epochs: 20
+  epochs: 40
   proj_epochs: 1
   proj_fraction: 1.0
   proj_minibatch_size: 0
