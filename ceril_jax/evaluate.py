@@ -83,14 +83,11 @@ def make_film(trainer, max_decisions=None):
 
     def film(params, key):
         k_reset, key = jax.random.split(key)
-        target_stats = params.get(running.TARGETS)
 
         def body(carry, k):
             state, enc, reset = carry
             nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
-            estimate = out.projection[0]
-            if target_stats is not None:
-                estimate = running.denormalize(target_stats, estimate)
+            estimate = running.projection_in_mu_units(params, out.projection[0])
             frames = {
                 "frames": jax.vmap(lambda s: _frames(env, s))(nxt)[0],
                 "valid": nxt.info["frame_valid"][0],

@@ -42,11 +42,7 @@ def main():
             runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
         )
         mu = np.asarray(flat(traj.physics))
-        estimate = out.projection
-        target_stats = runner.params.get(running.TARGETS)
-        if target_stats is not None:  # the head predicts mu in its running units
-            estimate = running.denormalize(target_stats, estimate)
-        estimate = np.asarray(estimate)
+        estimate = np.asarray(running.projection_in_mu_units(runner.params, out.projection))
         errors.append(np.abs(estimate - mu))
         targets.append(mu)
         estimates.append(estimate)

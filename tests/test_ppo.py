@@ -408,7 +408,9 @@ def test_annealed_rate_follows_env_steps_not_decisions():
 def test_projection_targets_in_units_of_their_running_statistics():
     """ppo.normalize_targets: the rollout merges mu into the target statistics and the
     projection loss compares the head with mu in those units (NumPy, from the rollout's
-    own targets); without it, with mu in plain units."""
+    own targets), and evaluation reads the estimate back in mu's units; without it, mu in
+    plain units throughout."""
+    from ceril_jax.ppo import normalize as N
     from ceril_jax.ppo.trainer import make_train
 
     overrides = {"model": "ceril", "ppo.proj_normalize": False, "ppo.num_steps": 32}
@@ -433,6 +435,10 @@ def test_projection_targets_in_units_of_their_running_statistics():
     plain = make_train(tiny(**overrides))
     plain_params = {"params": after.params["params"]}
     np.testing.assert_allclose(plain.projection_loss(plain_params, traj), np.abs(projection - mu).mean(), rtol=1e-5)
+    # What evaluation films and the diagnostics read: the estimate back in mu's units.
+    in_mu = N.projection_in_mu_units(after.params, projection)
+    np.testing.assert_allclose(in_mu, projection * np.sqrt(stats["var"] + 1e-8) + stats["mean"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(N.projection_in_mu_units(plain_params, projection), projection)
 
 
 def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():

@@ -48,6 +48,13 @@ def denormalize(stats: dict, z: jax.Array) -> jax.Array:
     return z * jnp.sqrt(stats["var"] + EPSILON) + stats["mean"]
 
 
+def projection_in_mu_units(variables, projection: jax.Array) -> jax.Array:
+    """The projection head's estimate of mu in mu's own units: denormalised by the target
+    statistics where the run has them (`ppo.normalize_targets`), else as it is."""
+    stats = variables.get(TARGETS)
+    return projection if stats is None else denormalize(stats, projection)
+
+
 def scale(stats: dict, x: jax.Array) -> jax.Array:
     """`x` in units of the statistics' std, not centred (SB3's reward normalisation)."""
     return jnp.clip(x / jnp.sqrt(stats["var"] + EPSILON), -CLIP, CLIP)
