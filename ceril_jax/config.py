@@ -90,8 +90,8 @@ class ModelConfig:
     """`ceril`: `valid` (NatureCNN's) or `same` convolutions"""
     integrate: float = 0.0
     """`ceril`: > 0 adds an input channel, a leaky integral of the signed events with this decay per bin (a log-intensity change image), carried with the encoder's state"""
-    sparse_blocks: int = 32
-    """`ceril`, `naturecnn_e`, `snn`: the first convolution gathers at most this many occupied stride x stride blocks of each bin, dense for a batch that holds a fuller bin (the same sums either way); 0: always dense"""
+    sparse_blocks: int = 16
+    """`ceril`, `naturecnn_e`, `snn`: the first convolution gathers a batch's occupied stride x stride blocks, up to this many per bin on average, dense for a batch that holds more (the same sums either way); 0: always dense"""
     detach_encoder: bool | None = None
     """whether the encoder learns from the projection loss alone (null: true for `ceril`, as in the paper; false for the baselines)"""
     head_input: str = "features"

@@ -69,6 +69,7 @@ NOT_COMPARED = (
     "coordinator",
     "num_processes",
     "process_id",
+    "sparse_blocks",  # the block-sparse first layer's budget: the same sums either way (tests/test_nets.py)
 )
 
 

@@ -372,6 +372,57 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events():
         np.testing.assert_allclose(a, b, atol=1e-4)
 
 
+@pytest.mark.parametrize("capacity", [30, 1])
+def test_integral_channel_through_the_first_layers_linearity(monkeypatch, capacity):
+    """With a block-sparse first layer the integral channel is never formed as an image:
+    its convolution is carried through the layer's linearity (EDeC.spatial_with_integral).
+    Features, carries and every parameter gradient equal those of a dense encoder fed a
+    NumPy loop's integral as an explicit third channel, with the same weights; the counts
+    go in as uint8. Capacity 30 fits (the dense fallback replaced by NaNs shows the sparse
+    branch ran), 1 falls back to the dense branch."""
+    lam, n = 0.9, 3
+    x = np.asarray(sparse_events(5, (3, n, 24, 24, 2), blocks_per_image=4, block=2), np.uint8)
+    opts = dict(channels=(4, 8), kernels=(4, 3), strides=(2, 1), features=8)
+    enc = nets.EDeNN(integrate=lam, sparse_blocks=capacity, **opts)
+    carry = jax.tree.map(lambda c: c + 0.5, enc.initial_carry(3, 24, 24))
+    carry = (sparse_events(6, (3, 24, 24, 1), blocks_per_image=5, block=2),) + carry[1:]
+    reset = jnp.array([False, True, False])
+    valid, starts = np.ones((3, n), bool), np.zeros((3, n), bool)
+    valid[0, -1], starts[2, 1] = False, True
+    masks = (jnp.asarray(valid), jnp.asarray(starts))
+    params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
+    signed = x[..., 0].astype(np.float64) - x[..., 1]
+    h = np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
+    integral = np.zeros((3, n, 24, 24))
+    for t in range(n):
+        for b in range(3):
+            if valid[b, t]:
+                h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
+        integral[:, t] = h
+    explicit = jnp.concatenate([jnp.asarray(x, jnp.float32), jnp.asarray(integral, jnp.float32)[..., None]], -1)
+    cot = jax.random.normal(jax.random.PRNGKey(3), (3, 8))
+
+    def run(module, inputs, carry):
+        def loss(p):
+            features, new_carry = module.apply(p, inputs, carry, reset, *masks)
+            return jnp.sum(features * cot), (features, new_carry)
+
+        return jax.grad(loss, has_aux=True)(params)
+
+    want_grad, (want, want_carry) = run(nets.EDeNN(sparse_blocks=0, **opts), explicit, carry[1:])
+    if capacity == 30:  # the first layer's dense fallback (only) gives NaNs
+        monkeypatch.setattr(layers, "_dense", lambda images, w, s: conv2d(images.astype(w.dtype), w, s) * jnp.nan)
+    grad, (features, new_carry) = run(enc, x, carry)
+    np.testing.assert_allclose(features, want, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(new_carry[0][..., 0], integral[:, -1], atol=1e-5)
+    for a, b in zip(new_carry[1:], want_carry):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(want_grad)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    integral_weights = grad["params"]["edec_0"]["conv"]["kernel"][:, :, 2]
+    assert np.abs(np.asarray(integral_weights)).max() > 0  # the gradient reaches the integral's weights
+
+
 def numpy_dense(x, layer):
     return x @ layer["kernel"] + layer["bias"]
 
@@ -491,6 +542,23 @@ def test_block_sparse_conv2d_matches_lax_conv(monkeypatch, kernel, stride, paddi
     np.testing.assert_allclose(block_sparse_conv2d(x, w, stride, 20, padding), want, atol=1e-4)
     np.testing.assert_allclose(grad(20), want_grad, rtol=1e-4, atol=1e-3)
     assert np.all(np.isnan(np.asarray(block_sparse_conv2d(x, w, stride, 3, padding))))
+
+
+def test_block_sparse_capacity_is_a_budget_for_the_batch(monkeypatch):
+    """`capacity` blocks per image on average: one image with 12 occupied blocks and three
+    with 2 (18 in all) fit capacity 5 (a budget of 20) on the sparse path, uint8 counts
+    as they are, with lax.conv's output and weight gradient; capacity 4 (16) does not."""
+    full, few = sparse_events(7, (1, 24, 40, 2), blocks_per_image=12), sparse_events(8, (3, 24, 40, 2), 2)
+    x = np.asarray(jnp.concatenate([full, few]), np.uint8)
+    w = jax.random.normal(jax.random.PRNGKey(1), (8, 8, 2, 5))
+    want = lax_conv(jnp.asarray(x, jnp.float32), w, 4, "valid")
+    cot = jax.random.normal(jax.random.PRNGKey(2), want.shape)
+    want_grad = jax.grad(lambda w: jnp.sum(lax_conv(jnp.asarray(x, jnp.float32), w, 4, "valid") * cot))(w)
+    monkeypatch.setattr(layers, "conv2d", lambda x, w, s, padding="valid": conv2d(x, w, s, padding) * jnp.nan)
+    grad = jax.grad(lambda w: jnp.sum(block_sparse_conv2d(x, w, 4, 5) * cot))(w)
+    np.testing.assert_allclose(block_sparse_conv2d(x, w, 4, 5), want, atol=1e-4)
+    np.testing.assert_allclose(grad, want_grad, rtol=1e-4, atol=1e-3)
+    assert np.all(np.isnan(np.asarray(block_sparse_conv2d(x, w, 4, 4))))
 
 
 @pytest.mark.parametrize("name", ["ceril", "naturecnn_e", "snn"])

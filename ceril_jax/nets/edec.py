@@ -16,12 +16,22 @@ the carry h kept between decisions.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, conv2d, conv_output_size, relu_init, time_major_mask
+from ceril_jax.nets.layers import (
+    SPARSE_BLOCKS,
+    Conv,
+    block_sparse_applies,
+    block_sparse_conv2d,
+    conv2d,
+    conv_output_size,
+    relu_init,
+    time_major_mask,
+)
 
 RECURRENCES = ("auto", "unroll", "associative", "scan")
 UNROLL_LIMIT = 16  # "auto" unrolls sequences of up to this many bins, else associative
@@ -116,9 +126,39 @@ class EDeC(nn.Module):
             z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
         return z
 
-    def __call__(self, x, carry, valid=None, starts=None):
-        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry)."""
-        y = decay_recurrence(self.spatial(x), carry, self.decay(), self.recurrence, valid, starts)
+    @property
+    def block_sparse(self) -> bool:
+        """Whether the convolution gathers occupied blocks (layers.block_sparse_conv2d)."""
+        return block_sparse_applies(self.kernel, self.stride, self.sparse_blocks) and not self.partial
+
+    def spatial_with_integral(self, x, h0, decay, valid=None, starts=None):
+        """`spatial` of [x, I], I_t = decay * I_(t-1) + x_t[0] - x_t[1] from I_(-1) = h0
+        [B, H, W, 1] (EDeNN's `integrate`), without forming I: the convolution is linear,
+        so conv(I_t) = decay * conv(I_(t-1)) + conv(x_t, [w_I, -w_I]), the same recurrence
+        run on the convolved events from conv(h0). The events are sparse, I is not (it
+        holds every edge that moved since the episode began): the events go through the
+        block-sparse path with twice the output channels, and only h0 is convolved, once
+        per call instead of once per bin. The same sums as the explicit channel, in
+        another order; the kernel is the explicit channel's, [k, k, C + 1, F]."""
+        cin, f = x.shape[-1], self.features
+        w = self.conv.kernel_weights(cin + 1)
+        w_integral = w[..., cin:, :]
+        w_signed = jnp.concatenate([w_integral, -w_integral] + [jnp.zeros_like(w_integral)] * (cin - 2), axis=2)
+        both = block_sparse_conv2d(
+            x, jnp.concatenate([w[..., :cin, :], w_signed], -1), self.stride, self.sparse_blocks, self.padding
+        )
+        z_h0 = block_sparse_conv2d(h0, w_integral, self.stride, self.sparse_blocks, self.padding)
+        return both[..., :f] + decay_recurrence(both[..., f:], z_h0, decay, self.recurrence, valid, starts)
+
+    def __call__(self, x, carry, valid=None, starts=None, integral=None):
+        """x [B, T, H, W, C], carry [B, Ho, Wo, F] -> (out [B, T, Ho, Wo, F], new carry).
+        `integral` = (h0, decay): x's event integral as one more input channel (EDeNN's
+        `integrate`), read through `spatial_with_integral` (a block-sparse layer only)."""
+        if integral is None:
+            z = self.spatial(x if self.block_sparse else x.astype(jnp.float32))
+        else:
+            z = self.spatial_with_integral(x, *integral, valid, starts)
+        y = decay_recurrence(z, carry, self.decay(), self.recurrence, valid, starts)
         return y + self.bias, y[:, -1]
 
     def step(self, x_t, carry):
@@ -147,6 +187,10 @@ def reset_carry(carry, reset):
 
 class EDeNN(nn.Module):
     """Stacked EDeC + ReLU; the last bin flattened, Dense -> features, ReLU."""
+
+    # Integer event counts are read as they are: a block-sparse first layer finds and
+    # gathers their blocks in the compact dtype, everything else converts them.
+    reads_counts: ClassVar[bool] = True
 
     channels: Sequence[int] = (32, 64, 64)
     kernels: Sequence[int] = (8, 4, 3)
@@ -187,19 +231,26 @@ class EDeNN(nn.Module):
         sequence) in place of the last bin's.
         """
         carry = reset_carry(carry, reset)
-        h, new_carry = x, []
-        if self.integrate:
-            integral = decay_recurrence(
-                x[..., :1] - x[..., 1:2], carry[0], jnp.full((1,), self.integrate), self.recurrence, valid, starts
+        sparse = [self.sparse_blocks] + [0] * (len(self.channels) - 1)  # later layers' inputs are dense
+        layers = [
+            EDeC(c, k, s, self.partial, self.recurrence, tuple(init), self.padding, b, name=f"edec_{i}")
+            for i, (c, k, s, init, b) in enumerate(
+                zip(self.channels, self.kernels, self.strides, self.decay_ranges(), sparse)
             )
-            h = jnp.concatenate([x, integral], axis=-1)
+        ]
+        h, new_carry, first_integral = x, [], None
+        if self.integrate:
+            decay = jnp.full((1,), self.integrate)
+            signed = x[..., :1].astype(jnp.float32) - x[..., 1:2]
+            integral = decay_recurrence(signed, carry[0], decay, self.recurrence, valid, starts)
             new_carry.append(integral[:, -1])
+            if layers[0].block_sparse:  # through the first layer's linearity (EDeC.spatial_with_integral)
+                first_integral = (carry[0], decay)
+            else:
+                h = jnp.concatenate([x.astype(jnp.float32), integral], axis=-1)
             carry = carry[1:]
-        for i, (c, k, s, init) in enumerate(zip(self.channels, self.kernels, self.strides, self.decay_ranges())):
-            sparse = self.sparse_blocks if i == 0 else 0  # later layers' inputs are dense
-            y, c_new = EDeC(
-                c, k, s, self.partial, self.recurrence, tuple(init), self.padding, sparse, name=f"edec_{i}"
-            )(h, carry[i], valid, starts)
+        for i, layer in enumerate(layers):
+            y, c_new = layer(h, carry[i], valid, starts, first_integral if i == 0 else None)
             h = nn.relu(y)
             new_carry.append(c_new)
         dense = nn.Dense(self.features, kernel_init=relu_init, name="dense")

@@ -11,10 +11,13 @@ All convolutions of the package go through `conv2d`.
 from __future__ import annotations
 
 import math
+from functools import partial
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Orthogonal initialisation, as stable-baselines3 and PureJaxRL use for PPO networks.
 relu_init = nn.initializers.orthogonal(math.sqrt(2))
@@ -23,9 +26,10 @@ value_init = nn.initializers.orthogonal(1.0)
 
 
 PADDINGS = ("valid", "same")
-# Block capacity per image of the event models' first convolution (block_sparse_conv2d):
-# a CartPole bin at 40 x 80 occupies 3-5 of its 200 4 x 4 blocks on average, 15 at most.
-SPARSE_BLOCKS = 32
+# Block budget of the event models' first convolution (block_sparse_conv2d), per image on
+# average over the batch: a CartPole bin at 40 x 80 occupies about 6 of its 200 4 x 4
+# blocks on average (16 at most), a decision's event frame 8, the integral channel 11.
+SPARSE_BLOCKS = 16
 
 
 def conv_output_size(size: int, kernel: int, stride: int, padding: str = "valid") -> int:
@@ -96,58 +100,126 @@ def conv2d(x, kernel_weights, stride: int, padding: str = "valid"):
     return out
 
 
+def block_sparse_applies(kernel: int, stride: int, capacity: int) -> bool:
+    """Whether `block_sparse_conv2d` gathers blocks for this geometry (else it is `conv2d`)."""
+    return capacity > 0 and stride > 1 and kernel % stride == 0
+
+
 def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: str = "valid"):
     """`conv2d` for inputs that are mostly zeros, such as event counts.
 
     With k % s == 0 every output reads whole s x s blocks of the input (m = k / s per
-    axis), and each block feeds the m x m outputs around it. So each image's occupied
-    blocks (at most `capacity`, found in raster order) are gathered, multiplied by the
-    kernel once ([s s C] x [m m F]) and added into the outputs they reach: the products of
-    conv2d less the zero blocks', summed in another order. When some image of the batch
-    has more occupied blocks than `capacity`, the dense `conv2d` runs instead (one
-    `lax.cond` for the batch), so the result is exact either way.
+    axis), and each block feeds the m x m outputs around it. So the batch's occupied
+    blocks (a budget of `capacity` per image on average, found in raster order) are
+    gathered, multiplied by the kernel once ([s s C] x [m m F]) and added into the outputs
+    they reach: the products of conv2d less the zero blocks', summed in another order.
+    When the batch holds more occupied blocks than its budget, the dense `conv2d` runs
+    instead (one `lax.cond` for the batch), so the result is exact either way.
+
+    x may be an integer array (event counts kept compact): blocks are found and gathered
+    in its own dtype and converted after the gather, and x gets no gradient then.
     """
-    k, _, cin, cout = kernel_weights.shape
+    k, x = kernel_weights.shape[0], jnp.asarray(x)
     if padding == "same":
         x = same_padding(x, k, stride)
-    if capacity <= 0 or stride == 1 or k % stride:
-        return conv2d(x, kernel_weights, stride)
-    s, m = stride, k // stride
-    ho, wo = conv_output_size(x.shape[-3], k, s), conv_output_size(x.shape[-2], k, s)
-    bh, bw = ho + m - 1, wo + m - 1  # the block rows and columns the outputs read
-    lead = x.shape[:-3]
-    images = x.reshape((-1,) + x.shape[-3:])[:, : bh * s, : bw * s]
-    n = images.shape[0]
-    blocks = images.reshape(n, bh, s, bw, s * cin)  # a pure reshape: [image, row, y in block, column, (x in block, c)]
-    occupied = jnp.any(blocks != 0, axis=(2, 4)).reshape(n, bh * bw)
+    if not block_sparse_applies(k, stride, capacity):
+        return conv2d(x.astype(kernel_weights.dtype), kernel_weights, stride)
+    images = x.reshape((-1,) + x.shape[-3:])
+    out = _block_sparse(images, kernel_weights, stride, capacity)
+    return out.reshape(x.shape[:-3] + out.shape[1:])
 
-    def sparse():
-        rows = jnp.arange(n)[:, None]
-        # Block ids in slots 0..capacity-1; a free slot holds the id bh * bw, a zero block.
-        slot = jnp.where(occupied, jnp.cumsum(occupied, axis=1) - 1, capacity)
-        ids = (
-            jnp.full((n, capacity + 1), bh * bw, jnp.int32)
-            .at[rows, slot]
-            .set(jnp.arange(bh * bw, dtype=jnp.int32)[None])
-        )
-        by, bx = ids[:, :capacity] // bw, ids[:, :capacity] % bw
-        padded = jnp.pad(blocks, ((0, 0), (0, 1), (0, 0), (0, 0), (0, 0)))  # block row bh: zeros
-        gathered = padded[rows, by, :, bx, :].reshape(n, capacity, s * s * cin)  # (y, x, c) in block
-        # kernel [(i, y), (j, x), c, F] -> [(y, x, c), (i, j, F)]: tap (i, j) of block (by, bx) is output (by - i, bx - j)
-        w = kernel_weights.reshape(m, s, m, s, cin, cout).transpose(1, 3, 4, 0, 2, 5).reshape(s * s * cin, m * m * cout)
-        products = (gathered @ w).reshape(n, capacity, m, m, cout)
-        taps = jnp.arange(m)
-        # Targets outside the output (edge blocks, free slots) are dropped; negative ones
-        # are moved past the end first (indexing would wrap them around).
-        oy, ox = by[:, :, None] - taps, bx[:, :, None] - taps
-        oy, ox = jnp.where(oy < 0, ho, oy), jnp.where(ox < 0, wo, ox)
-        out = jnp.zeros((n, ho, wo, cout), products.dtype)
-        return out.at[rows[:, :, None, None], oy[:, :, :, None], ox[:, :, None, :]].add(products, mode="drop")
 
+class _BlockPlan(NamedTuple):
+    """Where a batch's occupied blocks are: `fits` (their number within the budget), and
+    for each slot of the budget the block's image, row and column (a free slot: image n,
+    out of range, so it gathers zeros and its products are dropped)."""
+
+    fits: jax.Array
+    image: jax.Array
+    by: jax.Array
+    bx: jax.Array
+
+
+def _block_grid(images, k: int, s: int):
+    """images [n, H, W, C] -> the s x s blocks the outputs read, [n, bh, s, bw, s * C] (a
+    reshape), and the output size (ho, wo)."""
+    m = k // s
+    ho, wo = conv_output_size(images.shape[1], k, s), conv_output_size(images.shape[2], k, s)
+    bh, bw = ho + m - 1, wo + m - 1
+    n, cin = images.shape[0], images.shape[-1]
+    return images[:, : bh * s, : bw * s].reshape(n, bh, s, bw, s * cin), (ho, wo)
+
+
+def _block_plan(blocks, capacity: int) -> _BlockPlan:
+    """The occupied blocks of the whole batch in raster order, `capacity` per image on
+    average: a budget for the batch, not for each image (a few fuller images fit)."""
+    n, bh, _, bw, _ = blocks.shape
+    occupied = jnp.any(blocks != 0, axis=(2, 4)).reshape(-1)
+    budget = n * capacity
+    ids = jnp.nonzero(occupied, size=budget, fill_value=n * bh * bw)[0].astype(jnp.int32)
+    block = ids % (bh * bw)
+    return _BlockPlan(jnp.sum(occupied) <= budget, ids // (bh * bw), block // bw, block % bw)
+
+
+def _sparse_products(blocks, plan: _BlockPlan, kernel_weights, out_size):
+    """The gathered blocks times the kernel, added into the outputs they reach."""
+    n, _, s, _, _ = blocks.shape
+    k, _, cin, cout = kernel_weights.shape
+    m, (ho, wo) = k // s, out_size
+    gathered = blocks.at[plan.image, plan.by, :, plan.bx, :].get(mode="fill", fill_value=0)
+    gathered = gathered.reshape(-1, s * s * cin).astype(kernel_weights.dtype)  # (y, x, c) in block
+    # kernel [(i, y), (j, x), c, F] -> [(y, x, c), (i, j, F)]: tap (i, j) of block (by, bx) is output (by - i, bx - j)
+    w = kernel_weights.reshape(m, s, m, s, cin, cout).transpose(1, 3, 4, 0, 2, 5).reshape(s * s * cin, m * m * cout)
+    products = (gathered @ w).reshape(-1, m, m, cout)
+    taps = jnp.arange(m)
+    # Targets outside the output (edge blocks, free slots) are dropped; negative ones
+    # are moved past the end first (indexing would wrap them around).
+    oy, ox = plan.by[:, None] - taps, plan.bx[:, None] - taps
+    oy, ox = jnp.where(oy < 0, ho, oy), jnp.where(ox < 0, wo, ox)
+    out = jnp.zeros((n, ho, wo, cout), products.dtype)
+    return out.at[plan.image[:, None, None], oy[:, :, None], ox[:, None, :]].add(products, mode="drop")
+
+
+def _dense(images, kernel_weights, s: int):
+    return conv2d(images.astype(kernel_weights.dtype), kernel_weights, s)
+
+
+# A custom VJP, so that differentiating the `lax.cond` does not make both branches keep
+# (and the untaken one zero-fill) their residuals: the backward pass takes its own branch
+# from the input and the plan, and recomputes the cheap gather.
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _block_sparse(images, kernel_weights, s: int, capacity: int):
+    return _block_sparse_fwd(images, kernel_weights, s, capacity)[0]
+
+
+def _block_sparse_fwd(images, kernel_weights, s, capacity):
+    blocks, out_size = _block_grid(images, kernel_weights.shape[0], s)
+    plan = _block_plan(blocks, capacity)
     out = jax.lax.cond(
-        jnp.max(jnp.sum(occupied, axis=1)) <= capacity, sparse, lambda: conv2d(images, kernel_weights, s)
+        plan.fits,
+        lambda: _sparse_products(blocks, plan, kernel_weights, out_size),
+        lambda: _dense(images, kernel_weights, s),
     )
-    return out.reshape(lead + out.shape[1:])
+    return out, (images, kernel_weights, plan)
+
+
+def _block_sparse_bwd(s, capacity, residuals, cotangent):
+    images, kernel_weights, plan = residuals
+    blocks, out_size = _block_grid(images, kernel_weights.shape[0], s)
+    weight_grad = lambda f: jax.vjp(f, kernel_weights)[1](cotangent)[0]  # noqa: E731
+    grad_w = jax.lax.cond(
+        plan.fits,
+        lambda: weight_grad(lambda w: _sparse_products(blocks, plan, w, out_size)),
+        lambda: weight_grad(lambda w: _dense(images, w, s)),
+    )
+    if jnp.issubdtype(images.dtype, jnp.inexact):  # dense either way (XLA drops it where unused)
+        grad_x = jax.vjp(lambda x: _dense(x, kernel_weights, s), images)[1](cotangent)[0]
+    else:
+        grad_x = np.zeros(images.shape, jax.dtypes.float0)
+    return grad_x, grad_w
+
+
+_block_sparse.defvjp(_block_sparse_fwd, _block_sparse_bwd)
 
 
 class Conv(nn.Module):
@@ -161,11 +233,15 @@ class Conv(nn.Module):
     sparse_blocks: int = 0
 
     @nn.compact
+    def kernel_weights(self, in_channels: int):
+        """The kernel [k, k, in_channels, features] (for callers that apply it in parts)."""
+        return self.param("kernel", relu_init, (self.kernel, self.kernel, in_channels, self.features))
+
     def __call__(self, x):
-        w = self.param("kernel", relu_init, (self.kernel, self.kernel, x.shape[-1], self.features))
+        w = self.kernel_weights(x.shape[-1])
         if self.sparse_blocks:
             return block_sparse_conv2d(x, w, self.stride, self.sparse_blocks, self.padding)
-        return conv2d(x, w, self.stride, self.padding)
+        return conv2d(x.astype(w.dtype), w, self.stride, self.padding)
 
 
 def time_major_mask(valid, ndim: int):
