@@ -561,6 +561,25 @@ def test_block_sparse_capacity_is_a_budget_for_the_batch(monkeypatch):
     assert np.all(np.isnan(np.asarray(block_sparse_conv2d(x, w, 4, 4))))
 
 
+def test_block_sparse_vmapped_members_share_one_branch(monkeypatch):
+    """vmapped (seeds in one program, each its own kernel) the layer still branches: the
+    sparse path for all when every member fits (the dense one replaced by NaNs shows it
+    did not run), with each member's lax.conv output and weight gradient; the dense path
+    for all when one member does not fit."""
+    x = jnp.stack([sparse_events(9 + i, (2, 24, 40, 2), blocks_per_image=3) for i in range(3)])
+    w = jax.random.normal(jax.random.PRNGKey(1), (3, 8, 8, 2, 5))
+    want = jax.vmap(lambda x, w: lax_conv(x, w, 4, "valid"))(x, w)
+    cot = jax.random.normal(jax.random.PRNGKey(2), want.shape)
+    loss = lambda conv: lambda w, x, c: jnp.sum(conv(x, w) * c)  # noqa: E731
+    want_grad = jax.vmap(jax.grad(loss(lambda x, w: lax_conv(x, w, 4, "valid"))))(w, x, cot)
+    monkeypatch.setattr(layers, "conv2d", lambda x, w, s, padding="valid": conv2d(x, w, s, padding) * jnp.nan)
+    sparse = lambda capacity: lambda x, w: block_sparse_conv2d(x, w, 4, capacity)  # noqa: E731
+    np.testing.assert_allclose(jax.vmap(sparse(3))(x, w), want, atol=1e-4)
+    np.testing.assert_allclose(jax.vmap(jax.grad(loss(sparse(3))))(w, x, cot), want_grad, rtol=1e-4, atol=1e-3)
+    fuller = x.at[1, 0].set(sparse_events(12, (24, 40, 2), blocks_per_image=12))  # member 1: 15 blocks > 2 x 3
+    assert np.all(np.isnan(np.asarray(jax.vmap(sparse(3))(fuller, w))))
+
+
 @pytest.mark.parametrize("name", ["ceril", "naturecnn_e", "snn"])
 def test_event_models_sparse_first_layer_equals_dense(name):
     """The models that read events take the block-sparse first layer by default: outputs

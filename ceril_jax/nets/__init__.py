@@ -68,8 +68,9 @@ class Agent(nn.Module):
         decisions of N bins each, `starts` marking episode starts: then only the
         projection at the end of each decision [B, K, state_size] is computed, with
         gradients through the recurrence across the sequence's decisions."""
-        if jnp.issubdtype(obs.dtype, jnp.integer) and not getattr(self.encoder, "reads_counts", False):
-            obs = obs.astype(jnp.float32)  # event counts kept compact (the trainer's rollouts)
+        # Event counts kept compact (the trainer's rollouts) go in as they are: every
+        # encoder's first layer is a `Conv`, which gathers their blocks in that dtype or
+        # converts them.
         history = None
         if self.head_stack > 1:
             carry, history = carry

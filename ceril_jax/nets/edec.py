@@ -16,7 +16,6 @@ the carry h kept between decisions.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import ClassVar
 
 import flax.linen as nn
 import jax
@@ -119,12 +118,12 @@ class EDeC(nn.Module):
         return w / (1.0 + jnp.abs(w))
 
     def spatial(self, x):
-        z = self.conv(x)
-        if self.partial:
-            mask = jnp.any(x != 0, axis=-1, keepdims=True).astype(x.dtype)
-            taps = conv2d(mask, jnp.ones((self.kernel, self.kernel, 1, 1), x.dtype), self.stride, self.padding)
-            z = jnp.where(taps > 0, z * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
-        return z
+        if not self.partial:
+            return self.conv(x)
+        x = x.astype(jnp.float32)
+        mask = jnp.any(x != 0, axis=-1, keepdims=True).astype(x.dtype)
+        taps = conv2d(mask, jnp.ones((self.kernel, self.kernel, 1, 1), x.dtype), self.stride, self.padding)
+        return jnp.where(taps > 0, self.conv(x) * (self.kernel**2 / jnp.maximum(taps, 1.0)), 0.0)
 
     @property
     def block_sparse(self) -> bool:
@@ -155,7 +154,7 @@ class EDeC(nn.Module):
         `integral` = (h0, decay): x's event integral as one more input channel (EDeNN's
         `integrate`), read through `spatial_with_integral` (a block-sparse layer only)."""
         if integral is None:
-            z = self.spatial(x if self.block_sparse else x.astype(jnp.float32))
+            z = self.spatial(x)
         else:
             z = self.spatial_with_integral(x, *integral, valid, starts)
         y = decay_recurrence(z, carry, self.decay(), self.recurrence, valid, starts)
@@ -187,10 +186,6 @@ def reset_carry(carry, reset):
 
 class EDeNN(nn.Module):
     """Stacked EDeC + ReLU; the last bin flattened, Dense -> features, ReLU."""
-
-    # Integer event counts are read as they are: a block-sparse first layer finds and
-    # gathers their blocks in the compact dtype, everything else converts them.
-    reads_counts: ClassVar[bool] = True
 
     channels: Sequence[int] = (32, 64, 64)
     kernels: Sequence[int] = (8, 4, 3)

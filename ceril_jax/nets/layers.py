@@ -158,7 +158,7 @@ def _block_plan(blocks, capacity: int) -> _BlockPlan:
     budget = n * capacity
     ids = jnp.nonzero(occupied, size=budget, fill_value=n * bh * bw)[0].astype(jnp.int32)
     block = ids % (bh * bw)
-    return _BlockPlan(jnp.sum(occupied) <= budget, ids // (bh * bw), block // bw, block % bw)
+    return _BlockPlan(_whole_batch(jnp.sum(occupied) <= budget), ids // (bh * bw), block // bw, block % bw)
 
 
 def _sparse_products(blocks, plan: _BlockPlan, kernel_weights, out_size):
@@ -178,6 +178,18 @@ def _sparse_products(blocks, plan: _BlockPlan, kernel_weights, out_size):
     oy, ox = jnp.where(oy < 0, ho, oy), jnp.where(ox < 0, wo, ox)
     out = jnp.zeros((n, ho, wo, cout), products.dtype)
     return out.at[plan.image[:, None, None], oy[:, :, None], ox[:, None, :]].add(products, mode="drop")
+
+
+@jax.custom_batching.custom_vmap
+def _whole_batch(fits):
+    """`fits` as the branch of a `lax.cond`; vmapped (seeds in one program), true only
+    where every member fits, so the cond stays a branch instead of running both."""
+    return fits
+
+
+@_whole_batch.def_vmap
+def _whole_batch_vmap(axis_size, in_batched, fits):
+    return jnp.all(fits), False
 
 
 def _dense(images, kernel_weights, s: int):

@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 0
 total_steps: 720000
-out: /work/main/results/time_to_solve/runs/cartpole/ceril/seed0
+out: results/time_to_solve/runs/cartpole/ceril/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -56,7 +56,7 @@ net:
   - 1.0
   padding: valid
   integrate: 1.0
-  sparse_blocks: 32
+  sparse_blocks: 16
   detach_encoder: null
   head_input: projection
   head_stack: 2

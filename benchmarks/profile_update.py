@@ -1,0 +1,118 @@
+"""Where one PPO update's time goes, op by op: a `jax.profiler` trace of the trainer's chunk.
+
+    python benchmarks/profile_update.py [key=value ...] [--env cartpole] [--models ceril] [--repeats 2] [--top 25]
+
+At each model's preset (with the overrides given), one update per chunk is compiled and
+run twice, then traced `--repeats` times. Each XLA op's self time (its span less the ops
+nested in it, summed over threads) is attributed from the optimized HLO's `op_name` to a
+pass (`rollout`: the rollout and GAE; `forward` / `backward`: the training passes, from
+JAX's `jvp` / `transpose` names) and a part (the encoder layer `edec_i` / `conv_i`, the
+heads, the projection head, or else the last name of the op: `log`, `sqrt`, ... are the
+camera and the renderer). Printed: the update's median wall time, the self time by pass,
+the largest (pass, part) groups and the largest single ops.
+"""
+
+from __future__ import annotations
+
+import collections
+import gzip
+import json
+import re
+import tempfile
+from pathlib import Path
+
+import jax
+
+from ceril_jax import config as C
+from ceril_jax.ppo.trainer import make_train
+from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
+
+PARTS = (r"edec_\d+", r"conv_\d+", r"encoder/dense", r"projection", r"heads", r"encoder")
+
+
+def hlo_names(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """op -> (its shape, its JAX op_name) from optimized HLO text."""
+    names = {}
+    for line in hlo_text.splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (\S+) [\w-]+\(", line)
+        if m:
+            op_name = re.search(r'op_name="([^"]+)"', line)
+            names[m.group(1)] = (m.group(2), op_name.group(1) if op_name else "")
+    return names
+
+
+def self_times(trace_file: Path) -> collections.Counter:
+    """Microseconds of each HLO op less the ops nested inside it (a cond in its branches)."""
+    events = json.load(gzip.open(trace_file))["traceEvents"]
+    by_thread = collections.defaultdict(list)
+    for e in events:
+        if e.get("ph") == "X" and e.get("args", {}).get("hlo_op"):
+            by_thread[e["tid"]].append(e)
+    times = collections.Counter()
+    for ops in by_thread.values():
+        ops.sort(key=lambda e: (e["ts"], -e["dur"]))
+        open_ops = []
+        for e in ops:
+            while open_ops and open_ops[-1]["ts"] + open_ops[-1]["dur"] <= e["ts"]:
+                open_ops.pop()
+            if open_ops:
+                times[open_ops[-1]["name"]] -= e["dur"]
+            times[e["name"]] += e["dur"]
+            open_ops.append(e)
+    return times
+
+
+def group(op_name: str) -> tuple[str, str]:
+    """(pass, part) of an op from its JAX name."""
+    phase = "backward" if "transpose(jvp" in op_name else "forward" if "jvp(" in op_name else "rollout"
+    last = op_name.rsplit("/", 1)[-1] or "?"
+    for pattern in PARTS:
+        m = re.search(pattern, op_name)
+        if m:
+            return phase, m.group(0) + ("" if pattern in (r"encoder/dense", r"projection", r"heads") else f"/{last}")
+    return phase, last
+
+
+def profile(cfg: C.TrainConfig, repeats: int, top: int) -> None:
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    chunk = trainer.train_chunk.lower(runner).compile()
+    names = hlo_names(chunk.as_text())
+    runner, _ = jax.block_until_ready(chunk(runner))  # from a state past init
+    print(f"update: {median_seconds(chunk, runner, repeats=3):.3f} s (median of 3)")
+    with tempfile.TemporaryDirectory() as folder:
+        with jax.profiler.trace(folder, create_perfetto_trace=True):
+            for _ in range(repeats):
+                runner, _ = jax.block_until_ready(chunk(runner))
+        times = self_times(next(Path(folder).rglob("*.trace.json.gz")))
+    ms = {op: t / repeats / 1e3 for op, t in times.items()}
+    total = sum(ms.values())
+    groups, phases = collections.Counter(), collections.Counter()
+    for op, t in ms.items():
+        phase, part = group(names.get(op, ("", ""))[1])
+        groups[(phase, part)] += t
+        phases[phase] += t
+    print(f"traced ops: {total:.0f} ms an update; " + ", ".join(f"{p} {t:.0f} ms" for p, t in phases.most_common()))
+    print("| pass | part | ms | share |\n|---|---|---|---|")
+    for (phase, part), t in groups.most_common(top):
+        print(f"| {phase} | {part} | {t:.1f} | {100 * t / total:.1f}% |")
+    print(f"\nlargest ops:\n{'ms':>7}  {'op':<34} {'shape':<36} JAX name")
+    for op, t in sorted(ms.items(), key=lambda kv: -kv[1])[:top]:
+        shape, op_name = names.get(op, ("?", ""))
+        print(f"{t:7.1f}  {op[:34]:<34} {shape[:36]:<36} {op_name[-80:]}")
+
+
+def main():
+    parser = trainer_parser(__doc__, ["ceril"])
+    parser.add_argument("--repeats", type=int, default=2, help="traced updates")
+    parser.add_argument("--top", type=int, default=25, help="groups and ops printed")
+    args = parser.parse_args()
+    configs = trainer_configs(parser, args, "updates_per_chunk=1")
+    print(machine())
+    for model, cfg in configs.items():
+        print(f"\n# {args.env} / {model} at its preset {' '.join(args.overrides)}")
+        profile(cfg, args.repeats, args.top)
+
+
+if __name__ == "__main__":
+    main()
