@@ -56,7 +56,7 @@ net:
   - 1.0
   padding: valid
   integrate: 1.0
-  sparse_blocks: 32
+  sparse_blocks: 16
   detach_encoder: null
   head_input: projection
   head_stack: 2
