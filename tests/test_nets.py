@@ -336,6 +336,21 @@ def test_sequence_projection_equals_streaming_decisions():
     np.testing.assert_allclose(seq.projection, jnp.stack(stream, 1), atol=1e-4)
 
 
+def numpy_integral(x, h0, reset, valid, starts, lam):
+    """The event integral [B, T, H, W], bin by bin in NumPy: lam * I + (positive -
+    negative) from the carried h0 [B, H, W, 1] (zero where `reset`), restarted where an
+    episode starts, unchanged in a bin outside the decision interval."""
+    signed = np.asarray(x, np.float64)[..., 0] - np.asarray(x, np.float64)[..., 1]
+    h = np.asarray(h0[..., 0], np.float64) * (1 - np.asarray(reset))[:, None, None]
+    integral = np.zeros(signed.shape)
+    for t in range(signed.shape[1]):
+        for b in range(signed.shape[0]):
+            if valid[b, t]:
+                h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
+        integral[:, t] = h
+    return integral
+
+
 def test_integral_channel_is_a_leaky_sum_of_signed_events():
     """net.integrate: the encoder reads a third channel, sum over bins of decay^age *
     (positive - negative) from the carried integral, reset at episode start and where an
@@ -356,13 +371,7 @@ def test_integral_channel_is_a_leaky_sum_of_signed_events():
     masks = (jnp.asarray(valid), jnp.asarray(starts))
     params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
     features, new_carry = enc.apply(params, x, carry, reset, *masks)
-    signed, h = np.asarray(x[..., 0] - x[..., 1]), np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
-    integral = np.zeros((3, n, 20, 20))
-    for t in range(n):
-        for b in range(3):
-            if valid[b, t]:
-                h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
-        integral[:, t] = h
+    integral = numpy_integral(x, carry[0], reset, valid, starts, lam)
     plain = nets.EDeNN(**opts)
     explicit = jnp.concatenate([x, jnp.asarray(integral, jnp.float32)[..., None]], -1)
     want, want_carry = plain.apply(params, explicit, carry[1:], reset, *masks)
@@ -391,14 +400,7 @@ def test_integral_channel_through_the_first_layers_linearity(monkeypatch, capaci
     valid[0, -1], starts[2, 1] = False, True
     masks = (jnp.asarray(valid), jnp.asarray(starts))
     params = enc.init(jax.random.PRNGKey(0), x, carry, reset)
-    signed = x[..., 0].astype(np.float64) - x[..., 1]
-    h = np.asarray(carry[0][..., 0]) * (1 - np.asarray(reset))[:, None, None]
-    integral = np.zeros((3, n, 24, 24))
-    for t in range(n):
-        for b in range(3):
-            if valid[b, t]:
-                h[b] = (0.0 if starts[b, t] else lam) * h[b] + signed[b, t]
-        integral[:, t] = h
+    integral = numpy_integral(x, carry[0], reset, valid, starts, lam)
     explicit = jnp.concatenate([jnp.asarray(x, jnp.float32), jnp.asarray(integral, jnp.float32)[..., None]], -1)
     cot = jax.random.normal(jax.random.PRNGKey(3), (3, 8))
 

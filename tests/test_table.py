@@ -72,9 +72,14 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     config = tmp_path / "runs/cartpole/state/seed1/config.yaml"
     config.write_text(config.read_text().replace("gae_lambda: 0.95", "gae_lambda: 0.5"))
     before = config.read_text()
+    # A key that does not change the sums (the block-sparse budget) leaves a run current.
+    speed_only = tmp_path / "runs/cartpole/state/seed0/config.yaml"
+    assert "sparse_blocks: 16" in speed_only.read_text()
+    speed_only.write_text(speed_only.read_text().replace("sparse_blocks: 16", "sparse_blocks: 32"))
     assert table.main(grid + ["models=state"]) == 0
     printed = capsys.readouterr().out
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
+    assert "seed0: trained with other settings" not in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
     assert "(1 of 2 seeds)" in (tmp_path / "table.md").read_text()
     # A larger budget: the state preset anneals its rate over the budget, so the finished

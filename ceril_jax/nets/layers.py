@@ -28,7 +28,8 @@ value_init = nn.initializers.orthogonal(1.0)
 PADDINGS = ("valid", "same")
 # Block budget of the event models' first convolution (block_sparse_conv2d), per image on
 # average over the batch: a CartPole bin at 40 x 80 occupies about 6 of its 200 4 x 4
-# blocks on average (16 at most), a decision's event frame 8, the integral channel 11.
+# blocks on average (16 at most), a decision's event frame 8, the carried integral 11
+# (Pendulum's 36 of 256: convolved densely then, once a decision).
 SPARSE_BLOCKS = 16
 
 

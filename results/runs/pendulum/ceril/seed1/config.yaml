@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 1
 total_steps: 400000
-out: /work/main/results/variants/pendulum_ceril_integrate/seed1
+out: results/runs/pendulum/ceril/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
@@ -56,7 +56,7 @@ net:
   - 1.0
   padding: valid
   integrate: 1.0
-  sparse_blocks: 32
+  sparse_blocks: 16
   detach_encoder: null
   head_input: projection
   head_stack: 2
@@ -70,6 +70,8 @@ ppo:
   gae_lambda: 0.95
   epochs: 10
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 256
