@@ -56,7 +56,7 @@ net:
   - 1.0
   padding: valid
   integrate: 0.0
-  sparse_blocks: 32
+  sparse_blocks: 16
   detach_encoder: null
   head_input: features
   head_stack: 1
@@ -70,6 +70,8 @@ ppo:
   gae_lambda: 0.95
   epochs: 4
   proj_epochs: 1
+  proj_fraction: 1.0
+  proj_minibatch_size: 0
   warmup_updates: 0
   proj_sequence: 1
   minibatch_size: 512
