@@ -5,10 +5,11 @@
 At each model's preset (with the overrides given), one update per chunk is compiled and
 run twice, then traced `--repeats` times. Each XLA op's self time (its span less the ops
 nested in it, summed over threads) is attributed from the optimized HLO's `op_name` to a
-pass (`rollout`: the rollout and GAE; `forward` / `backward`: the training passes, from
-JAX's `jvp` / `transpose` names) and a part (the encoder layer `edec_i` / `conv_i`, the
-heads, the projection head, or else the last name of the op: `log`, `sqrt`, ... are the
-camera and the renderer). Printed: the update's median wall time, the self time by pass,
+pass (`forward` / `backward`: the training passes, from JAX's `jvp` / `transpose`
+names; `rollout`: everything outside autodiff, which is the rollout, GAE and the
+optimiser steps) and a part (the encoder layer `edec_i` / `conv_i` with the op's last
+name, the heads, the projection head, or else the op's last name alone: `log`, `sqrt`,
+... are the camera and the renderer). Printed: the update's median wall time, the self time by pass,
 the largest (pass, part) groups and the largest single ops.
 """
 
@@ -27,7 +28,15 @@ from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
 
-PARTS = (r"edec_\d+", r"conv_\d+", r"encoder/dense", r"projection", r"heads", r"encoder")
+# (pattern in the JAX name, whether the op's last name is kept beside it), first match wins.
+PARTS = (
+    (r"edec_\d+", True),
+    (r"conv_\d+", True),
+    (r"encoder/dense", False),
+    (r"projection", False),
+    (r"heads", False),
+    (r"encoder", True),
+)
 
 
 def hlo_names(hlo_text: str) -> dict[str, tuple[str, str]]:
@@ -66,10 +75,10 @@ def group(op_name: str) -> tuple[str, str]:
     """(pass, part) of an op from its JAX name."""
     phase = "backward" if "transpose(jvp" in op_name else "forward" if "jvp(" in op_name else "rollout"
     last = op_name.rsplit("/", 1)[-1] or "?"
-    for pattern in PARTS:
+    for pattern, with_last in PARTS:
         m = re.search(pattern, op_name)
         if m:
-            return phase, m.group(0) + ("" if pattern in (r"encoder/dense", r"projection", r"heads") else f"/{last}")
+            return phase, f"{m.group(0)}/{last}" if with_last else m.group(0)
     return phase, last
 
 

@@ -124,7 +124,7 @@ def block_sparse_conv2d(x, kernel_weights, stride: int, capacity: int, padding: 
     if padding == "same":
         x = same_padding(x, k, stride)
     if not block_sparse_applies(k, stride, capacity):
-        return conv2d(x.astype(kernel_weights.dtype), kernel_weights, stride)
+        return _dense(x, kernel_weights, stride)
     images = x.reshape((-1,) + x.shape[-3:])
     out = _block_sparse(images, kernel_weights, stride, capacity)
     return out.reshape(x.shape[:-3] + out.shape[1:])
@@ -194,6 +194,7 @@ def _whole_batch_vmap(axis_size, in_batched, fits):
 
 
 def _dense(images, kernel_weights, s: int):
+    """The dense fallback: `conv2d` of the (padded) images, counts converted."""
     return conv2d(images.astype(kernel_weights.dtype), kernel_weights, s)
 
 
