@@ -80,7 +80,8 @@ def numbered_folder(root: Path, stem: str) -> Path:
 
 def remove_temporaries(out: Path) -> list[Path]:
     """Delete the `.tmp` files an interrupted `atomic_write` (or video) left in `out`."""
-    leftovers = sorted(p for pattern in ("*.tmp", "*.tmp.gif", "*.tmp.mp4") for p in out.glob(pattern))
+    patterns = ("*.tmp", "*.tmp.gif", "*.tmp.mp4", "host_state/*.tmp")
+    leftovers = sorted(p for pattern in patterns for p in out.glob(pattern))
     for path in leftovers:
         path.unlink()
     return leftovers

@@ -19,6 +19,7 @@ import dataclasses
 import io
 import json
 import os
+import pickle
 import signal
 import sys
 import time
@@ -64,7 +65,7 @@ def _read_rows(path: Path) -> list[dict]:
     if not path.exists():
         return []
     with open(path) as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: int(v) if k == "update" else float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def _csv_text(rows: list[dict]) -> str:
@@ -135,10 +136,11 @@ class _Record:
     """One run folder of a training program: its metrics rows, evaluations, checkpoints
     and TensorBoard log, and how the run ended (`status`, None while it trains)."""
 
-    def __init__(self, cfg: C.TrainConfig, primary: bool):
+    def __init__(self, cfg: C.TrainConfig, primary: bool, host=None):
         self.cfg = cfg
         self.out = Path(cfg.out)
         self.primary = primary
+        self.host = host  # a host-bridged env, whose host state is saved beside each checkpoint
         self.write = atomic_write if primary else lambda path, data: None
         self.rows: list[dict] = []
         self.evals: list[dict] = []
@@ -156,10 +158,14 @@ class _Record:
         self.write(self.out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(self.cfg))))
         self.ckpt = Checkpoints(self.out)
 
-    def restore(self, runner):
+    def restore(self, runner, fresh_episodes=None):
         """The runner to continue from: the last good checkpoint for `cfg.resume` (the
-        logs cut back to it), else `runner` itself."""
+        logs cut back to it), else `runner` itself. A host-bridged env's host state
+        saved with that checkpoint is put back (the run goes on exactly); where there is
+        none, `fresh_episodes(restored)` gives the runner new episodes."""
         step, restored = self.ckpt.restore_latest_good(self.ckpt.latest, runner) if self.cfg.resume else (None, None)
+        if step is not None and self.host is not None:
+            restored = self._restore_host(step, restored, fresh_episodes)
         if step is not None:
             runner, self.saved = restored, step
             done = int(runner.update)
@@ -226,8 +232,45 @@ class _Record:
             plots.run_curve(self.evals, self.out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
 
     def save(self, runner) -> None:
+        if self.saved == self.update:  # already on disk (a stop right after a checkpoint)
+            return
         self.ckpt.save(self.ckpt.latest, self.update, runner)
         self.saved = self.update
+        if self.host is not None:
+            self._save_host(runner)
+
+    def _host_path(self, step: int) -> Path:
+        return self.out / "host_state" / f"{step}.process{jax.process_index()}.pkl"
+
+    def _save_host(self, runner) -> None:
+        """The host envs' state beside the checkpoint of the same update (every process
+        its own envs'), where they can save it and it is the state `runner` steps on;
+        files of checkpoints orbax has removed go too."""
+        saved = self.host.host_state(_first_token(runner))
+        folder = self.out / "host_state"
+        if saved is not None:
+            folder.mkdir(exist_ok=True)
+            atomic_write(self._host_path(self.update), pickle.dumps(saved))
+        kept = {self._host_path(s).name for s in self.ckpt.latest.all_steps()}
+        for path in folder.glob(f"*.process{jax.process_index()}.pkl") if folder.exists() else ():
+            if path.name not in kept:
+                path.unlink()
+
+    def _restore_host(self, step: int, runner, fresh_episodes):
+        path = self._host_path(step)
+        reason = "it cannot save its emulator state" if not path.exists() else None
+        if reason is None:
+            try:
+                self.host.restore_host_state(pickle.loads(path.read_bytes()))  # the run's own file
+                return runner
+            except Exception as e:  # a damaged file: the episodes start anew
+                reason = f"its saved host state {path} is unusable ({type(e).__name__}: {e})"
+        print(
+            f"warning: env={self.cfg.env!r}: {reason}; the resumed run starts new episodes "
+            f"(parameters, optimiser, key and counters restored at update {step})",
+            file=sys.stderr,
+        )
+        return fresh_episodes(runner)
 
     def stop_on_error(self, error: Exception, runner) -> None:
         """Save `runner` (the last good state) and say why the run stopped."""
@@ -284,6 +327,12 @@ class _Record:
         return summary
 
 
+def _first_token(runner) -> int:
+    """The host-call token of a runner's env states (this process's first; all equal)."""
+    token = runner.env_state.pipeline_state.token
+    return int(np.asarray(token.addressable_shards[0].data).ravel()[0])
+
+
 def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -> dict:
     """Train `cfg` into its run folder (resuming where `cfg.resume` says); the summary
     that `eval.json` holds. `observation_transform`: see `ppo.trainer.make_train`."""
@@ -324,10 +373,11 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(f"ceril_jax: {cfg.out} checked")
-    records = [_Record(c, primary) for c in cfgs]
+    trainer = make_train(cfg, observation_transform)
+    host = trainer.env.base if trainer.env.base.host_backed else None
+    records = [_Record(c, primary, host) for c in cfgs]
     for record in records:
         record.open()
-    trainer = make_train(cfg, observation_transform)
     keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
     if vmapped:
         train_chunk, evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
@@ -337,7 +387,14 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
             return jax.tree.map(lambda x: x[i], tree)
     else:
         train_chunk, evaluate = trainer.train_chunk, trainer.evaluate
-        runner = records[0].restore(trainer.init(keys[0]))
+
+        def fresh_episodes(restored):
+            """`restored` with new episodes: env states, carries and episode statistics
+            of a reset with the key folded with the update count."""
+            new = trainer.init(jax.random.fold_in(keys[0], int(restored.update)))
+            return restored.replace(env_state=new.env_state, carry=new.carry, reset=new.reset, stats=new.stats)
+
+        runner = records[0].restore(trainer.init(keys[0]), fresh_episodes)
 
         def pick(tree, i):
             return tree
@@ -376,7 +433,9 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
     t0 = time.perf_counter()
     for record in records:
         record.start(t0)
-    chunk = 0
+    # Evaluations every `eval_every` chunks, counted in updates from the run's start: a
+    # resumed run evaluates where an uninterrupted one does.
+    period = cfg.eval_every * cfg.updates_per_chunk
     training = [i for i, r in enumerate(records) if r.training]
     try:
         while training:
@@ -402,8 +461,12 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
             if not training:  # every run stopped on a NaN loss
                 break
             runner = new_runner
-            chunk += 1
-            due = [i for i in training if chunk % cfg.eval_every == 0 or not records[i].training]
+            due = [
+                i
+                for i in training
+                if records[i].update // period > (records[i].update - cfg.updates_per_chunk) // period
+                or not records[i].training
+            ]
             if due:
                 try:
                     returns = np.asarray(evaluate(runner.params, eval_keys()))

@@ -151,6 +151,39 @@ def test_resize_equals_jax_image_resize():
         np.testing.assert_allclose(env.process(x), np.clip(want, 0, 1), atol=1e-6)
 
 
+@pytest.mark.parametrize("name", ["pong", "gym:CartPole-v1"])
+def test_saved_host_state_continues_the_episodes_exactly(name):
+    """A host state saved after some decisions and put back into a new env object (a
+    resumed process) gives the same frames, rewards and mu as stepping on, through
+    CartPole's host auto-resets (its generator restored) and ALE's sticky actions (its
+    RNG restored)."""
+    options = dict(substeps=4, resolution=(21, 16)) if name == "pong" else dict(substeps=4, resolution=8)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    actions = np.random.default_rng(0).integers(0, 2 if name != "pong" else 6, (40, 2))
+
+    def run(env, state, steps):
+        step = jax.jit(jax.vmap(env.step))
+        out = []
+        for a in steps:
+            state = step(state, jnp.asarray(a, jnp.int32))
+            out.append((state.obs, state.reward, state.done, state.info["next_physics"]))
+        return state, [np.stack(field) for field in zip(*out)]
+
+    env = sim.make(name, **options)
+    state, _ = run(env, jax.jit(jax.vmap(env.reset))(keys), actions[:15])
+    saved = env.host_state(int(state.pipeline_state.token[0]))
+    assert saved is not None and env.host_state(int(state.pipeline_state.token[0]) - 1) is None
+    _, want = run(env, state, actions[15:])
+
+    resumed = sim.make(name, **options)  # a new process: its own host vector, reset, then restored
+    jax.jit(jax.vmap(resumed.reset))(jax.random.split(jax.random.PRNGKey(9), 2))
+    resumed.restore_host_state(saved)
+    _, got = run(resumed, state, actions[15:])
+    for a, b in zip(want, got):
+        np.testing.assert_array_equal(a, b)
+    assert name == "pong" or np.any(want[2]), "no episode ended after the restore"
+
+
 def test_irregular_intervals_step_each_env_its_own_frames():
     env = sim.make("gym:CerilTest/Toy-v0", substeps=4, resolution=16)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
@@ -248,3 +281,71 @@ def test_trainer_saves_its_checkpoint_when_the_host_env_fails(tmp_path, capsys):
 def test_events_control_is_refused_for_host_envs(capsys, tmp_path):
     assert main(["env=pong", "control.mode=events", f"out={tmp_path / 'x'}"]) == 2
     assert "control.mode" in capsys.readouterr().err
+
+
+def _metrics(out):
+    """metrics.csv without its clock columns."""
+    import csv
+
+    with open(out / "metrics.csv") as f:
+        return [{k: v for k, v in row.items() if k not in ("wall_s", "steps_per_s")} for row in csv.DictReader(f)]
+
+
+def _evals(out):
+    return [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((out / "evals.json").read_text())]
+
+
+BRIDGED_STATE = TINY + ["env=gym:CartPole-v1", "model=state", "ppo.num_steps=16", "ppo.minibatch_size=16"]
+
+
+@pytest.mark.slow
+def test_bridged_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
+    """SIGKILL after the first checkpoints, then `resume=`: CartPole's host state saved
+    beside each checkpoint is put back, so metrics, evaluations (every 3 updates: the
+    kill falls between two), the best checkpoint and the final evaluation are the
+    uninterrupted run's."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = BRIDGED_STATE + ["eval_every=3", "total_steps=448"]
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    assert main(args + [f"out={straight}"]) == 0
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"],
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline and not (killed / "host_state" / "2.process0.pkl").exists():
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "eval.json").exists(), "the run finished before the kill"
+    assert main([f"resume={killed}"]) == 0
+    rows = _metrics(killed)
+    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= 7
+    assert rows == _metrics(straight)
+    assert _evals(killed) == _evals(straight)
+    a, b = (json.loads((d / "eval.json").read_text()) for d in (straight, killed))
+    assert {k: a[k] for k in ("mean_return", "best_mean_return", "updates")} == {
+        k: b[k] for k in ("mean_return", "best_mean_return", "updates")
+    }
+    assert sorted(p.name for p in (killed / "best").iterdir()) == sorted(p.name for p in (straight / "best").iterdir())
+
+
+def test_host_env_that_cannot_save_its_state_resumes_with_new_episodes(tmp_path, capsys):
+    out = tmp_path / "toy"
+    args = BRIDGED_STATE + ["env=gym:CerilTest/Toy-v0", "eval_every=100"]
+    assert main(args + ["total_steps=64", f"out={out}"]) == 0
+    assert not (out / "host_state").exists()  # nothing saved for it
+    capsys.readouterr()
+    assert main([f"resume={out}", "total_steps=160"]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if "new episodes" in line]
+    assert len(said) == 1 and "CerilTest/Toy-v0" in said[0] and "cannot save" in said[0]
+    rows = _metrics(out)
+    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and float(rows[-1]["env_steps"]) >= 160
+    assert json.loads((out / "eval.json").read_text())["status"] == "finished"

@@ -145,7 +145,8 @@ def _final_params(out: Path):
 
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     # With the observation statistics, which must resume with the parameters.
-    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_every=100"]
+    # Evaluations every 3 updates: the kill (after checkpoint 2) falls between two.
+    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_every=3"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     straight = tmp_path / "straight"
     subprocess.run(
@@ -164,6 +165,7 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert any((killed / "checkpoints").glob("*")), "no checkpoint before the kill"
+    assert not (killed / "eval.json").exists(), "the run finished before the kill"
     resumed = subprocess.run(
         [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True
     )
@@ -176,6 +178,12 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
         np.testing.assert_array_equal(a, b)  # bitwise on CPU
     rows = (killed / "metrics.csv").read_text().splitlines()
     assert len(rows) == step_b + 1  # header + one row per update, none duplicated by the resume
+    evals = [
+        [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((d / "evals.json").read_text())]
+        for d in (straight, killed)
+    ]
+    assert evals[0] == evals[1] and [e["update"] for e in evals[0]][:3] == [3, 6, 9]
+    assert [p.name for p in (killed / "best").iterdir()] == [p.name for p in (straight / "best").iterdir()]
 
 
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):

@@ -26,6 +26,7 @@ takes, so XLA runs them in order; their results are consumed, so none is dropped
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 from typing import Any, NamedTuple
@@ -204,6 +205,49 @@ def _physics(env) -> np.ndarray:
     return np.asarray(state, np.float32).ravel()
 
 
+# Plain data among a classic-control env's attributes: its state, flags and constants
+# (not its pygame surfaces or its spaces).
+_PLAIN = (np.ndarray, np.generic, int, float, bool, str, type(None))
+
+
+def snapshot(env) -> dict | None:
+    """What restores a host env's episode exactly (`restore`), or None where it cannot
+    be saved: ALE's emulator state with its RNG (`cloneState(include_rng=True)`), or a
+    gymnasium classic-control env's plain attributes (`state` among them); with the
+    env's generator and the time limit's step count."""
+    base = env.unwrapped
+    if hasattr(base, "ale"):
+        saved = {"ale": base.ale.cloneState(include_rng=True)}
+    elif type(base).__module__.startswith("gymnasium.envs.classic_control."):
+        saved = {"attributes": {k: copy.deepcopy(v) for k, v in vars(base).items() if isinstance(v, _PLAIN)}}
+    else:
+        return None
+    saved["np_random"] = base.np_random.bit_generator.state
+    saved["elapsed_steps"] = getattr(_time_limit(env), "_elapsed_steps", None)
+    return saved
+
+
+def restore(env, saved: dict) -> None:
+    """Put a `snapshot` back into an env made with the same id and options."""
+    base = env.unwrapped
+    if "ale" in saved:
+        base.ale.restoreState(saved["ale"])
+    else:
+        for name, value in saved["attributes"].items():
+            setattr(base, name, copy.deepcopy(value))
+    base.np_random.bit_generator.state = saved["np_random"]
+    limit = _time_limit(env)
+    if limit is not None:
+        limit._elapsed_steps = saved["elapsed_steps"]
+
+
+def _time_limit(env):
+    """gymnasium's `TimeLimit` in the env's wrapper chain, or None."""
+    while env is not None and not isinstance(env, gym.wrappers.TimeLimit):
+        env = getattr(env, "env", None)
+    return env
+
+
 def cropped_shape(spec: HostSpec, rows: slice, cols: slice) -> tuple[int, int]:
     """The host frames' shape after the viewport's crop."""
     return len(range(*rows.indices(spec.screen[0]))), len(range(*cols.indices(spec.screen[1])))
@@ -310,6 +354,22 @@ class HostVector:
     def _frame_shape(self):
         return cropped_shape(self.spec, self.rows, self.cols)
 
+    def snapshot(self) -> dict | None:
+        """The whole vector's state (`restore`), or None where an env cannot be saved."""
+        envs = [snapshot(env) for env in self.envs]
+        if any(e is None for e in envs):
+            return None
+        return {"envs": envs, "clock": self.clock.copy(), "steps": self.steps, "calls": self.calls}
+
+    def restore(self, saved: dict) -> None:
+        """Continue from a `snapshot` of a vector of as many envs (states from the call
+        it was taken after step on)."""
+        if len(saved["envs"]) != len(self.envs):
+            raise ValueError(f"env={self.name!r}: a host state of {len(saved['envs'])} envs for {len(self.envs)}")
+        for env, state in zip(self.envs, saved["envs"]):
+            restore(env, state)
+        self.clock, self.steps, self.calls = saved["clock"].copy(), saved["steps"], saved["calls"]
+
     def close(self):
         for env in self.envs:
             env.close()
@@ -385,6 +445,22 @@ class GymBridge(FrameEnv):
         if i not in self.hosts:
             self.hosts[i] = HostVector(self.name, self.spec, self.substeps, *self.viewport.screen_slices())
         return self.hosts[i]
+
+    def host_state(self, token: int) -> dict | None:
+        """The state of this process's host vectors (by shard) after the host call
+        `token` (the token a runner's env states hold), or None where an env cannot be
+        saved or a vector has moved past that call."""
+        saved = {i: vector.snapshot() for i, vector in self.hosts.items()}
+        if not saved or any(v is None or v["calls"] != token for v in saved.values()):
+            return None
+        return saved
+
+    def restore_host_state(self, saved: dict) -> None:
+        """Put `host_state`'s vectors back (made by a reset of the same batch first)."""
+        if set(saved) != set(self.hosts):
+            raise ValueError(f"env={self.name!r}: a host state of shards {sorted(saved)} for {sorted(self.hosts)}")
+        for i, vector in saved.items():
+            self.hosts[i].restore(vector)
 
     def _shard(self) -> jax.Array:
         return jnp.int32(0) if self.shard_axis is None else jax.lax.axis_index(self.shard_axis).astype(jnp.int32)
