@@ -26,7 +26,7 @@ import jax
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
+from ceril_jax.timing import machine, median_seconds_chained, trainer_configs, trainer_parser
 
 # (pattern in the JAX name, whether the op's last name is kept beside it), first match wins.
 PARTS = (
@@ -88,7 +88,8 @@ def profile(cfg: C.TrainConfig, repeats: int, top: int) -> None:
     chunk = trainer.train_chunk.lower(runner).compile()
     names = hlo_names(chunk.as_text())
     runner, _ = jax.block_until_ready(chunk(runner))  # from a state past init
-    print(f"update: {median_seconds(chunk, runner, repeats=3):.3f} s (median of 3)")
+    update_s, runner = median_seconds_chained(chunk, runner, 3)  # (a bridged env's state steps once)
+    print(f"update: {update_s:.3f} s (median of 3)")
     with tempfile.TemporaryDirectory() as folder:
         with jax.profiler.trace(folder, create_perfetto_trace=True):
             for _ in range(repeats):

@@ -6,6 +6,8 @@ At each model's preset (with the overrides given), after compilation, medians of
 `--repeats` timings of:
 
 - the update: the trainer's jitted chunk of one PPO update (rollout, GAE, every epoch);
+  each timing continues from the runner the last one returned (a host-bridged env's
+  state can be stepped once), as the rollout's do;
 - the rollout alone (`Trainer.rollout`, jitted: physics, rendering, events and the
   encoder's forward pass, decision by decision);
 - one evaluation decision of the `eval_episodes` greedy envs (`Trainer.eval_step`, 100
@@ -27,7 +29,7 @@ import jax.numpy as jnp
 
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
+from ceril_jax.timing import machine, median_seconds, median_seconds_chained, trainer_configs, trainer_parser
 
 EVAL_DECISIONS = 100
 
@@ -37,9 +39,10 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> d
     runner = trainer.init(jax.random.PRNGKey(0))
     chunk = trainer.train_chunk.lower(runner).compile()
     runner, _ = jax.block_until_ready(chunk(runner))  # time from a state past init
-    update_s = median_seconds(chunk, runner, repeats=repeats)
+    update_s, runner = median_seconds_chained(chunk, runner, repeats)
     rollout = jax.jit(trainer.rollout)
-    rollout_s = median_seconds(rollout, runner, repeats=repeats)
+    runner, _ = jax.block_until_ready(rollout(runner))  # compiled
+    rollout_s, runner = median_seconds_chained(rollout, runner, repeats)
 
     n = cfg.eval_episodes
     env, model = trainer.eval_env, trainer.model

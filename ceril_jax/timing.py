@@ -29,6 +29,18 @@ def median_seconds(fn, *args, repeats: int, warmup: bool = True) -> float:
     return float(np.median(times))
 
 
+def median_seconds_chained(fn, state, repeats: int) -> tuple[float, object]:
+    """Median wall time of `state, *_ = fn(state)` called `repeats` times in a row, each
+    call from the state the last one returned (a host-bridged env's state can be
+    stepped once), and the last state."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(fn(state))[0]
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), state
+
+
 def trainer_parser(description: str, models: list[str], raw: bool = True) -> argparse.ArgumentParser:
     """A benchmark's parser with the options every trainer benchmark takes: `--env`,
     `--models` (checked against the model names) and trailing `key=value` overrides."""

@@ -329,8 +329,11 @@ class _Record:
 
 def _first_token(runner) -> int:
     """The host-call token of a runner's env states (this process's first; all equal)."""
-    token = runner.env_state.pipeline_state.token
-    return int(np.asarray(token.addressable_shards[0].data).ravel()[0])
+    from ceril_jax.sim.gym_bridge import HostState
+
+    is_host = lambda x: isinstance(x, HostState)  # noqa: E731 (under the event camera's state too)
+    (host,) = [x for x in jax.tree.leaves(runner.env_state, is_leaf=is_host) if is_host(x)]
+    return int(np.asarray(host.token.addressable_shards[0].data).ravel()[0])
 
 
 def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -> dict:

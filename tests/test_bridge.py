@@ -91,19 +91,25 @@ def test_cartpole_bridge_matches_pure_jax_cartpole():
 
 
 def _reference_pong(seed, actions, frames_per_action):
+    """gymnasium's own Pong: RGB renders, the grey observations (`obs_type="grayscale"`,
+    a second env of the same seed) and the RAM, frame by frame."""
     env = gym.make("ALE/Pong-v5", frameskip=1, render_mode="rgb_array")
+    grey_env = gym.make("ALE/Pong-v5", frameskip=1, obs_type="grayscale")
     env.reset(seed=seed)
-    frames, rams = [], []
+    grey_env.reset(seed=seed)
+    frames, greys, rams = [], [], []
     for a in actions:
         for _ in range(frames_per_action):
             env.step(int(a))
+            greys.append(grey_env.step(int(a))[0])
             frames.append(np.asarray(env.render()))
             rams.append(env.unwrapped.ale.getRAM().astype(np.float32) / 128 - 1)
     env.close()
-    return np.stack(frames), np.stack(rams)
+    grey_env.close()
+    return np.stack(frames), np.stack(greys), np.stack(rams)
 
 
-def test_pong_frames_equal_gymnasium_render():
+def test_pong_frames_equal_gymnasiums_render_and_grey_observation():
     n = 3
     actions = [2, 2, 3, 0, 5, 1, 4, 2, 3, 3]
     key = jax.random.PRNGKey(11)
@@ -118,10 +124,11 @@ def test_pong_frames_equal_gymnasium_render():
         got_c.append(s_c.obs)
         got_mu.append(s_g.info["frame_physics"])
         got_labels.append(s_c.info["frame_physics"])
-    want, ram = _reference_pong(int(host_seed(key)), actions, n)
-    # Exactly gymnasium's pixels (the [0, 1] scaling is one float32 rounding away).
+    want, want_grey, ram = _reference_pong(int(host_seed(key)), actions, n)
+    # Exactly gymnasium's pixels, RGB and ALE's grey (the [0, 1] scaling is one float32
+    # rounding away).
     np.testing.assert_array_equal(np.rint(np.concatenate(got_c) * 255).astype(np.uint8), want)
-    np.testing.assert_allclose(np.concatenate(got_g), (want.astype(np.float32) / 255) @ LUMA, atol=1e-6)
+    np.testing.assert_array_equal(np.rint(np.concatenate(got_g) * 255).astype(np.uint8), want_grey)
     np.testing.assert_array_equal(np.concatenate(got_mu), ram)
     np.testing.assert_array_equal(np.concatenate(got_labels), ram[:, list(PONG_LABELS)])
     assert np.ptp(want) > 0 and grey.state_size == 128
@@ -141,12 +148,19 @@ def test_pong_preset_resizes_and_feeds_the_event_camera():
 
 
 def test_resize_equals_jax_image_resize():
-    """The two matmuls reproduce `jax.image.resize` (linear, antialiased), grey and RGB."""
-    x = np.random.default_rng(0).integers(0, 256, (2, 210, 160, 3)).astype(np.uint8)
-    for rgb in (False, True):
-        env = sim.make("pong", resolution=(84, 60), rgb=rgb)
+    """The two matmuls reproduce `jax.image.resize` (linear, antialiased): Pong's host grey
+    frames, Pong's RGB frames, and a classic-control env's RGB render made grey."""
+    rng = np.random.default_rng(0)
+    cases = [
+        ("pong", False, (2, 210, 160)),
+        ("pong", True, (2, 210, 160, 3)),
+        ("gym:CartPole-v1", False, (2, 400, 600, 3)),
+    ]
+    for name, rgb, shape in cases:
+        x = rng.integers(0, 256, shape).astype(np.uint8)
+        env = sim.make(name, resolution=(84, 60), rgb=rgb)
         image = x.astype(np.float32) / 255
-        image = image if rgb else image @ LUMA
+        image = image @ LUMA if len(shape) == 4 and not rgb else image
         want = jax.image.resize(image, (2, 84, 60) + ((3,) if rgb else ()), "linear", antialias=True)
         np.testing.assert_allclose(env.process(x), np.clip(want, 0, 1), atol=1e-6)
 

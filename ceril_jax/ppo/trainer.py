@@ -72,13 +72,21 @@ class TrainEnv:
     def reset(self, key):
         return self.env.reset(key)
 
-    def step(self, state, action, key, num_substeps):
-        after = self.env.step(state, action, num_substeps=num_substeps)
-        fresh = self.env.restart(after, key)
-        done = after.done > 0
-        merged = jax.tree.map(lambda r, a: jnp.where(done, r, a), fresh, after)
-        merged = merged.replace(reward=after.reward, done=after.done)
-        return merged, after
+    def step(self, states, actions, keys, num_substeps):
+        """One decision of a batch of envs: (merged, after) as the class says. The
+        ended episodes' restarts are computed only when some episode ended (their
+        frames, events and, for a host env, resized first frames cost as much as a step)."""
+        after = jax.vmap(lambda s, a, m: self.env.step(s, a, num_substeps=m))(states, actions, num_substeps)
+
+        def restarted(after):
+            def one(after, key):
+                fresh = self.env.restart(after, key)
+                return jax.tree.map(lambda r, a: jnp.where(after.done > 0, r, a), fresh, after)
+
+            return jax.vmap(one)(after, keys)
+
+        merged = jax.lax.cond(jnp.any(after.done > 0), restarted, lambda after: after, after)
+        return merged.replace(reward=after.reward, done=after.done), after
 
 
 # ----------------------------------------------------------------------------- state
@@ -193,7 +201,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
     # replicated, in and out of every jitted program that carries the runner.
     mesh = data_mesh(cfg.devices)
-    vstep, vreset = jax.vmap(env.step), jax.vmap(env.reset)
+    vstep, vreset = env.step, jax.vmap(env.reset)
     if env.base.host_backed and mesh.size > 1:
         # Each device's shard of the env batch calls the host with its own envs, kept
         # in a host vector of its own: each process steps the emulators of its share.

@@ -88,6 +88,7 @@ class HostSpec:
     action_high: np.ndarray | None
     max_episode_steps: int
     frame_dt: float  # seconds per rendered frame (1 / render_fps)
+    atari: bool  # an ALE env (its grey screen and its state come from the emulator)
 
 
 class HostReset(NamedTuple):
@@ -189,6 +190,7 @@ def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> HostS
             or kwargs.get("max_num_frames_per_episode")
             or 108_000,
             frame_dt=1.0 / float(fps),
+            atari=hasattr(env.unwrapped, "ale"),
         )
     finally:
         env.close()
@@ -253,13 +255,31 @@ def cropped_shape(spec: HostSpec, rows: slice, cols: slice) -> tuple[int, int]:
     return len(range(*rows.indices(spec.screen[0]))), len(range(*cols.indices(spec.screen[1])))
 
 
-class HostVector:
-    """B gymnasium envs on the host, each stepped for its own number of frames."""
+def ale_direct(env) -> bool:
+    """Whether an env's frames can be stepped on its ALE interface directly: an Atari env
+    with a fixed frame skip, discrete actions and no time limit of gymnasium's (ALE
+    counts its own episode frames). Then one host step is what `AtariEnv.step` does,
+    without the observation it copies and the wrappers' checks around it."""
+    base = env.unwrapped
+    return (
+        hasattr(base, "ale")
+        and isinstance(getattr(base, "_frameskip", None), int)
+        and not getattr(base, "continuous", True)
+        and _time_limit(env) is None
+    )
 
-    def __init__(self, name: str, spec: HostSpec, substeps: int, rows: slice, cols: slice):
+
+class HostVector:
+    """B gymnasium envs on the host, each stepped for its own number of frames. `grey`:
+    Atari frames are ALE's own grey screen (`getScreenGrayscale`, what `obs_type=
+    "grayscale"` returns) instead of the RGB render."""
+
+    def __init__(self, name: str, spec: HostSpec, substeps: int, rows: slice, cols: slice, grey: bool = False):
         self.name, self.spec, self.substeps = name, spec, substeps
         self.rows, self.cols = rows, cols
+        self.grey = grey
         self.envs: list = []
+        self.direct = False  # ale_direct of the envs
         self.clock = np.zeros(0, np.int64)
         self.steps = 0  # host steps since the last reset call (for error messages)
         self.calls = 0  # host calls so far: the token of the latest state
@@ -270,13 +290,29 @@ class HostVector:
         self.envs = self.envs[:count]
         while len(self.envs) < count:
             self.envs.append(gym.make(self.spec.env_id, render_mode="rgb_array", **self.spec.kwargs))
+        self.direct = all(ale_direct(env) for env in self.envs)
+        if self.direct:  # the emulator's own screen buffer is read into this one
+            height, width = self.spec.screen
+            self._screen = np.empty((height, width) if self.grey else (height, width, 3), np.uint8)
 
     def _mu(self, env) -> np.ndarray:
         mu = _physics(env)
         return mu[list(self.spec.physics_index)] if self.spec.physics_index else mu
 
     def _frame(self, env) -> np.ndarray:
+        if self.grey:
+            return env.unwrapped.ale.getScreenGrayscale()[self.rows, self.cols]
         return np.asarray(env.render())[self.rows, self.cols]
+
+    def _step_direct(self, env, action: int):
+        """One `AtariEnv.step` (frame skip, reward, flags) on the ALE interface, and the
+        frame (read straight into the screen buffer)."""
+        base = env.unwrapped
+        ale, action_id = base.ale, base._action_set[action]
+        reward = sum(ale.act(action_id, 1.0) for _ in range(base._frameskip))
+        terminated, truncated = ale.game_over(with_truncation=False), ale.game_truncated()
+        (ale.getScreenGrayscale if self.grey else ale.getScreenRGB)(self._screen)
+        return reward, terminated, truncated, self._screen[self.rows, self.cols]
 
     def _start(self, i: int, seed: int):
         env = self.envs[i]
@@ -310,14 +346,13 @@ class HostVector:
                 "a host-bridged state can be stepped only once (the emulator cannot go back)"
             )
         n, b = self.substeps, len(counts)
-        h, w = self._frame_shape
-        frames = np.empty((b, n, h, w, 3), np.uint8)
+        frames = np.empty((b, n) + self._frame_shape, np.uint8)
         rewards = np.zeros((b, n), np.float32)
         valid = np.zeros((b, n), bool)
         clock = np.zeros((b, n), np.int32)
         physics = np.empty((b, n, self.spec.state_size), np.float32)
         terminated, truncated = np.zeros(b, bool), np.zeros(b, bool)
-        next_frames = np.empty((b, h, w, 3), np.uint8)
+        next_frames = np.empty((b,) + self._frame_shape, np.uint8)
         next_physics = np.empty((b, self.spec.state_size), np.float32)
         for i, env in enumerate(self.envs):
             action = actions[i].item() if self.spec.discrete else actions[i]
@@ -325,14 +360,18 @@ class HostVector:
             for j in range(n):
                 if j < counts[i] and not ended:
                     try:
-                        _, reward, term, trunc, _ = env.step(action)
+                        if self.direct:
+                            reward, term, trunc, frame = self._step_direct(env, action)
+                        else:
+                            _, reward, term, trunc, _ = env.step(action)
+                            frame = self._frame(env)
                     except Exception as e:  # the host env's own error, with where it happened
                         raise RuntimeError(
                             f"env={self.name!r} ({self.spec.env_id}): host env {i} raised during step "
                             f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
                         ) from e
                     self.clock[i] += 1
-                    frame, mu = self._frame(env), self._mu(env)
+                    mu = self._mu(env)
                     rewards[i, j], valid[i, j] = reward, True
                     terminated[i] |= bool(term)
                     truncated[i] |= bool(trunc)
@@ -352,7 +391,7 @@ class HostVector:
 
     @property
     def _frame_shape(self):
-        return cropped_shape(self.spec, self.rows, self.cols)
+        return cropped_shape(self.spec, self.rows, self.cols) + (() if self.grey else (3,))
 
     def snapshot(self) -> dict | None:
         """The whole vector's state (`restore`), or None where an env cannot be saved."""
@@ -404,6 +443,8 @@ class GymBridge(FrameEnv):
         height, width = resolution if resolution is not None else spec.default_resolution
         sh, sw = spec.screen
         self.viewport = R.Viewport(int(height), int(width), (sw, sh), tuple(crop), rgb)
+        # Atari's grey frames come from the emulator (ALE's own grey, one byte a pixel).
+        self.host_grey = spec.atari and not rgb and obs != "state"
         self.hosts: dict[int, HostVector] = {}  # per shard (see HostState.vector)
         self.shard_axis: str | None = None  # set by a trainer that shards the env batch
         self._resize_ops = self._resize_matrices()
@@ -443,7 +484,9 @@ class GymBridge(FrameEnv):
             raise RuntimeError(f"env={self.name!r}: one host call for the envs of shards {indices.tolist()}")
         i = int(indices[0])
         if i not in self.hosts:
-            self.hosts[i] = HostVector(self.name, self.spec, self.substeps, *self.viewport.screen_slices())
+            self.hosts[i] = HostVector(
+                self.name, self.spec, self.substeps, *self.viewport.screen_slices(), grey=self.host_grey
+            )
         return self.hosts[i]
 
     def host_state(self, token: int) -> dict | None:
@@ -467,7 +510,7 @@ class GymBridge(FrameEnv):
 
     @property
     def _raw_shape(self):
-        return cropped_shape(self.spec, *self.viewport.screen_slices()) + (3,)
+        return cropped_shape(self.spec, *self.viewport.screen_slices()) + (() if self.host_grey else (3,))
 
     # ------------------------------------------------------------------ frames
     def _resize_matrices(self):
@@ -496,9 +539,12 @@ class GymBridge(FrameEnv):
         return image
 
     def process(self, rgb: jax.Array) -> jax.Array:
-        """Host RGB uint8 [..., h, w, 3] -> [..., H, W] grey (BT.601 luma) or RGB in [0, 1]."""
+        """Host RGB uint8 [..., h, w, 3] -> [..., H, W] grey (BT.601 luma) or RGB in [0, 1]
+        (host grey frames [..., h, w]: resized only)."""
         image = rgb.astype(jnp.float32) / 255.0
-        if self.viewport.rgb:
+        if self.host_grey:
+            image = self._resize(image)
+        elif self.viewport.rgb:
             image = jnp.moveaxis(self._resize(jnp.moveaxis(image, -1, 0)), 0, -1)
         else:  # elementwise: XLA's CPU dot with a contraction of 3 is slow
             luma = R.LUMA
@@ -545,7 +591,6 @@ class GymBridge(FrameEnv):
 
     def _start(self, rgb, physics, token, vector) -> State:
         n = self.substeps
-        frames = jnp.broadcast_to(rgb, (n,) + rgb.shape)
         ps = HostState(substep=jnp.int32(0), terminated=jnp.bool_(False), token=token, vector=vector)
         info = self._info(
             ps,
@@ -560,7 +605,8 @@ class GymBridge(FrameEnv):
         )
         return State(
             pipeline_state=ps,
-            obs=self._observe(frames, physics),
+            # The first frame, processed once, stands for each of the N.
+            obs=physics if self.obs_kind == "state" else jnp.broadcast_to(self.process(rgb), (n,) + self._obs_frame),
             reward=jnp.float32(0.0),
             done=jnp.float32(0.0),
             metrics={},
@@ -590,6 +636,12 @@ class GymBridge(FrameEnv):
             done=(r.terminated | r.truncated).astype(jnp.float32),
             info={**state.info, **info},
         )
+
+    @property
+    def _obs_frame(self) -> tuple[int, ...]:
+        """One observed frame's shape."""
+        vp = self.viewport
+        return (vp.height, vp.width) + ((3,) if vp.rgb else ())
 
     def _observe(self, rgb, physics):
         return physics if self.obs_kind == "state" else self.process(rgb)

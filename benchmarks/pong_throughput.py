@@ -1,0 +1,115 @@
+"""Pong training throughput (decisions/s) at each model's preset, optionally beside another checkout.
+
+    python benchmarks/pong_throughput.py [key=value ...] [--models ceril state] [--repeats 3] [--baseline DIR]
+
+Per model, at its Pong preset with the overrides given (one update per chunk): the
+trainer's chunk is compiled and run once, then timed `--repeats` times, each call from
+the runner the last one returned (a host-bridged env's state can be stepped once); then
+the rollout alone (`Trainer.rollout`, jitted) the same way. Learning is the update less
+its rollout. Printed: decisions/s of the update (the training rate between evaluations)
+and of the rollout, as medians.
+
+With `--baseline DIR` (a checkout of another commit, e.g. `git worktree add /tmp/base
+COMMIT`), each model is timed in subprocesses, this tree and DIR in turn for `--rounds`
+rounds (each subprocess compiles, then times), so that both see the same state of the
+machine; the table gives each tree's median over its rounds and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def time_model(model: str, overrides: list[str], repeats: int) -> dict:
+    """Decisions/s of one model's update and rollout in this process's ceril_jax."""
+    import jax
+    import numpy as np
+
+    from ceril_jax import config as C
+    from ceril_jax.ppo.trainer import make_train
+
+    cfg = C.parse(["env=pong", f"model={model}", "updates_per_chunk=1", *overrides])
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    rollout = jax.jit(trainer.rollout)
+
+    def chained(fn, runner):
+        runner = jax.block_until_ready(fn(runner))[0]  # compiled, and past init
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            runner = jax.block_until_ready(fn(runner))[0]
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times)), runner
+
+    update_s, runner = chained(trainer.train_chunk, runner)
+    rollout_s, _ = chained(rollout, runner)
+    decisions = cfg.ppo.num_envs * cfg.ppo.num_steps
+    return dict(model=model, update_s=update_s, rollout_s=rollout_s, decisions=decisions)
+
+
+def worker(tree: Path, model: str, overrides: list[str], repeats: int) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    command = [sys.executable, __file__, "--worker", "--models", model, "--repeats", str(repeats), *overrides]
+    out = subprocess.run(command, env=env, cwd=tree, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"{tree}: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def row(name: str, results: list[dict]) -> tuple[float, float]:
+    import numpy as np
+
+    update = float(np.median([r["update_s"] for r in results]))
+    rollout = float(np.median([r["rollout_s"] for r in results]))
+    d = results[0]["decisions"]
+    print(
+        f"| {name} | {d / update:,.0f} | {update:.3f} | {rollout:.3f} ({rollout / update:.0%}) "
+        f"| {update - rollout:.3f} | {d / rollout:,.0f} |",
+        flush=True,
+    )
+    return d / update, d / rollout
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", nargs="+", default=["ceril", "state"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=2, help="with --baseline: alternations of the two trees")
+    parser.add_argument("--baseline", type=Path, help="another checkout, timed in turn with this tree")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(time_model(args.models[0], args.overrides, args.repeats)))
+        return
+    from ceril_jax.timing import machine
+
+    print(machine())
+    print(f"# pong, each model at its preset {' '.join(args.overrides)}, medians of {args.repeats} timings")
+    print("| model (tree) | decisions/s | update s | rollout s (share) | learning s | rollout decisions/s |")
+    print("|---|---|---|---|---|---|")
+    for model in args.models:
+        if args.baseline is None:
+            row(model, [time_model(model, args.overrides, args.repeats)])
+            continue
+        trees = {"baseline": args.baseline.resolve(), "this": ROOT}
+        results = {name: [] for name in trees}
+        for _ in range(args.rounds):
+            for name, tree in trees.items():
+                results[name].append(worker(tree, model, args.overrides, args.repeats))
+        base, _ = row(f"{model} (baseline {args.baseline})", results["baseline"])
+        this, _ = row(f"{model} (this tree)", results["this"])
+        print(f"| {model}: this / baseline | {this / base:.2f}x | | | | |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
