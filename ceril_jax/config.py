@@ -208,6 +208,18 @@ class TrainConfig:
 
 PRESET_NAMES = ("best", "paper")
 
+# Keys that leave what a run computes unchanged (one list; tests/test_config.py): how long
+# it runs, how often it logs and evaluates, where it runs, and the block-sparse layer's
+# budget (the same sums either way). A resumed run may change the first three groups
+# (train.py), and Table 1 does not compare any of them (table.py).
+RUN_LENGTH_AND_LOGGING = ("total_steps", "eval_every", "eval_episodes", "updates_per_chunk", "tb_video_decisions")
+PLACEMENT = ("devices", "distributed.coordinator", "distributed.num_processes", "distributed.process_id")
+SAME_SUMS = ("net.sparse_blocks",)
+# `eval_deterministic` changes the evaluations' numbers, not the learning: a resumed run
+# may change it, and the table compares it.
+RESUMABLE = RUN_LENGTH_AND_LOGGING + PLACEMENT + ("eval_deterministic",)
+NOT_COMPARED = ("out", "resume") + RUN_LENGTH_AND_LOGGING + PLACEMENT + SAME_SUMS
+
 # Per env, shared by every preset: the frame geometry and the env-step budget (the same
 # for every model, so that the models compare at one budget). CartPole frames are cropped
 # to the band the pole sweeps (the authors cropped to 40-80% of the height): 40 x 80.
@@ -657,6 +669,7 @@ def to_dict(cfg: TrainConfig) -> dict:
 def from_dict(values: dict) -> TrainConfig:
     """A saved config; keys added since it was written take their defaults (and
     `model_cfg`, the name `net` had in config files written before, is read as `net`)."""
+    values = {k: v for k, v in values.items() if k != "provenance"}  # the code that trained it (train.py)
     if "model_cfg" in values and "net" not in values:
         values = {("net" if k == "model_cfg" else k): v for k, v in values.items()}
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))

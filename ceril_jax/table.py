@@ -31,6 +31,7 @@ import numpy as np
 from ceril_jax import config as C
 from ceril_jax import plots
 from ceril_jax.nets.registry import MODELS
+from ceril_jax.provenance import code_version
 from ceril_jax.sim import is_bridged
 
 # The paper's Table 1 (best average reward), per env and model.
@@ -56,21 +57,7 @@ DEFAULTS = {
     "train": True,
     "vmap_seeds": True,
 }
-# Keys that do not change what a run computes: a run that differs only in these is current.
-NOT_COMPARED = (
-    "out",
-    "resume",
-    "total_steps",
-    "eval_every",
-    "eval_episodes",
-    "updates_per_chunk",
-    "tb_video_decisions",
-    "devices",
-    "coordinator",
-    "num_processes",
-    "process_id",
-    "sparse_blocks",  # the block-sparse first layer's budget: the same sums either way (tests/test_nets.py)
-)
+NOT_COMPARED = C.NOT_COMPARED  # keys that do not change what a run computes (config.py)
 
 
 @dataclass(frozen=True)
@@ -114,7 +101,7 @@ def differences(cell: Cell, want: dict) -> list[str]:
         for k, v in d.items():
             if isinstance(v, dict):
                 yield from flat(v, f"{prefix}{k}.")
-            elif k not in NOT_COMPARED:
+            elif f"{prefix}{k}" not in NOT_COMPARED:
                 yield f"{prefix}{k}", v
 
     have = dict(flat(have))
@@ -205,9 +192,17 @@ def collect(cells: list[Cell], stale: dict) -> list[dict]:
                     # seeds trained in one program each report the program's wall time
                     program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
                     paper=PAPER_TABLE.get(env, {}).get(model),
+                    older_code=sum(not current_code(r) for r in results),
                 )
             )
     return rows
+
+
+def current_code(summary: dict) -> bool:
+    """Whether a run's eval.json says this checkout's commit, unmodified, trained it all."""
+    now = code_version()
+    code = summary.get("code") or [{}]
+    return now["commit"] is not None and all(c.get("commit") == now["commit"] and c.get("dirty") is False for c in code)
 
 
 def markdown(rows: list[dict]) -> str:
@@ -228,10 +223,18 @@ def markdown(rows: list[dict]) -> str:
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         if r["program_seeds"] > 1:
             wall += f" ({r['program_seeds']} seeds in one program)"
+        if r["older_code"]:
+            final += f" [{r['older_code']} of {r['seeds']} by older code]"
         lines.append(
             f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {plots.format_steps(r['env_steps']) if r['env_steps'] else '-'} "
             f"| {wall} | {f(r['paper'])} |"
         )
+    if any(r["older_code"] for r in rows):
+        lines += [
+            "",
+            "[n of m by older code]: n of the row's m runs were trained by another commit than this "
+            "checkout's, by modified files, or before runs recorded their code (eval.json's `code`).",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -23,6 +23,7 @@ import pickle
 import signal
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -31,6 +32,7 @@ import numpy as np
 from ceril_jax import config as C
 from ceril_jax import plots, sim, viz
 from ceril_jax.ppo.devices import check, mesh_devices
+from ceril_jax.provenance import code_version
 from ceril_jax.run_folder import (
     Checkpoints,
     DiskFullError,
@@ -40,6 +42,7 @@ from ceril_jax.run_folder import (
     numbered_folder,
     remove_temporaries,
 )
+from ceril_jax.sim.gym_bridge import HOST_ENV_RAISED
 
 METRIC_KEYS = (
     "update",
@@ -77,20 +80,7 @@ def _csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-# Options a resumed run may change: when it ends, how often it logs and evaluates. The
-# rest would change the program or its numbers.
-RESUMABLE = (
-    "total_steps",
-    "eval_every",
-    "eval_episodes",
-    "eval_deterministic",
-    "updates_per_chunk",
-    "tb_video_decisions",
-    "devices",
-    "distributed.coordinator",
-    "distributed.num_processes",
-    "distributed.process_id",
-)
+RESUMABLE = C.RESUMABLE  # options a resumed run may change (config.py)
 
 
 def _coordinated(argv: list[str]) -> bool:
@@ -146,8 +136,9 @@ class _Record:
         self.evals: list[dict] = []
         self.status: str | None = None
         self.update = 0  # updates done
+        self.substeps = 0  # sub-steps done (env steps: substeps / N, exactly)
         self.saved = None  # the update of the newest checkpoint on disk
-        self.eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)  # evaluation envs get their own seeds
+        self.eval_key = evaluation_key(cfg.seed)
 
     def open(self) -> None:
         from omegaconf import OmegaConf
@@ -155,7 +146,12 @@ class _Record:
         self.out.mkdir(parents=True, exist_ok=True)
         for leftover in remove_temporaries(self.out) if self.primary else ():
             print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
-        self.write(self.out / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(C.to_dict(self.cfg))))
+        # The code of every process that trained the run, oldest first (a resume adds one).
+        path = self.out / "config.yaml"
+        before = OmegaConf.to_container(OmegaConf.load(path)).get("provenance", []) if self.cfg.resume else []
+        self.provenance = before + [code_version()]
+        saved = {**C.to_dict(self.cfg), "provenance": self.provenance}
+        self.write(path, OmegaConf.to_yaml(OmegaConf.create(saved)))
         self.ckpt = Checkpoints(self.out)
 
     def restore(self, runner, fresh_episodes=None):
@@ -173,7 +169,7 @@ class _Record:
             evals_path = self.out / "evals.json"
             if evals_path.exists():
                 self.evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done]
-        self.update = int(runner.update)
+        self.update, self.substeps = int(runner.update), int(runner.substeps)
         return runner
 
     def start(self, t0: float) -> None:
@@ -184,22 +180,22 @@ class _Record:
 
     @property
     def env_steps(self) -> float:
-        return self.rows[-1]["env_steps"] if self.rows else 0.0
+        return self.substeps / self.cfg.sim.substeps
 
     @property
     def training(self) -> bool:
-        return self.status is None and self.env_steps < self.cfg.total_steps
+        return self.status is None and self.substeps < self.cfg.total_steps * self.cfg.sim.substeps
 
     def log_chunk(self, metrics: dict, elapsed: float) -> None:
-        """The rows of one chunk of updates (`metrics`: this run's [updates_per_chunk] arrays)."""
-        chunk = self.cfg.updates_per_chunk
-        steps_done = self.env_steps
+        """The rows of one chunk of updates (`metrics`: this run's [updates_per_chunk]
+        arrays; the updates past the budget, not performed, are not rows)."""
+        chunk = int(np.sum(metrics["performed"]))
         for i in range(chunk):
-            steps_done += float(metrics["env_steps"][i])
+            self.substeps += int(metrics["substeps"][i])
             row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
             row.update(
                 update=self.update + i + 1,
-                env_steps=steps_done,
+                env_steps=self.env_steps,
                 wall_s=time.perf_counter() - self.t0,
                 steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed,
             )
@@ -277,9 +273,7 @@ class _Record:
         lines = [line for line in str(error).splitlines() if line.strip()]
         # A host env's own message (it names the env and the step) is the useful line of
         # the runtime error that carries it out of the compiled program.
-        reason = next(
-            (line for line in lines if "raised during step" in line), lines[0] if lines else type(error).__name__
-        )
+        reason = next((line for line in lines if HOST_ENV_RAISED in line), lines[0] if lines else type(error).__name__)
         self.save(runner)
         self.fail(f"stopped: {reason.strip()}; checkpoint saved at update {self.update}")
 
@@ -318,6 +312,7 @@ class _Record:
                 best_mean_return=best["mean_return"],
                 best_env_steps=best["env_steps"],
                 **devices,
+                code=self.provenance,
             )
             try:
                 self.write(self.out / "eval.json", json.dumps(summary, indent=1))
@@ -325,6 +320,62 @@ class _Record:
                 self.disk_full(e)
                 summary["status"] = self.status
         return summary
+
+
+# The evaluation envs' stream of a seed's key (`fold_in`): no seed's training key.
+EVALUATION_STREAM = 1
+
+
+def evaluation_key(seed: int) -> jax.Array:
+    """The key a run's evaluations start from (folded with the update count at each)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), EVALUATION_STREAM)
+
+
+def _learnt(runner) -> dict:
+    """What a checkpoint must hold finite: the parameters (with the running statistics)
+    and the optimiser states."""
+    return {"params": runner.params, "opt_state": runner.opt_state}
+
+
+def leaf_finiteness(tree, seeds: bool = False) -> jax.Array:
+    """[leaves] (with `seeds`: [leaves, seeds]) whether each float leaf of `tree` is finite."""
+    leaves = [x for x in jax.tree.leaves(tree) if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)]
+    axes = lambda x: tuple(range(1 if seeds else 0, x.ndim))  # noqa: E731
+    return jax.numpy.stack([jax.numpy.all(jax.numpy.isfinite(x), axis=axes(x)) for x in leaves])
+
+
+def nonfinite(metrics: dict, finite_leaves: np.ndarray, tree) -> tuple[int, str] | None:
+    """The first update of a chunk (its index) with a non-finite metric or non-finite
+    parameters or optimiser state (the metric `finite_state` of each update, and
+    `finite_leaves`, by the float leaves of `tree`, after the chunk), and what went
+    non-finite; None when all is finite."""
+    performed = int(np.sum(metrics.get("performed", 1)))  # the updates past the budget are zeros
+    metrics = {k: np.asarray(v)[:performed] for k, v in metrics.items()}
+    last = performed - 1
+    bad = {k: np.flatnonzero(~np.isfinite(np.asarray(v, np.float64))) for k, v in metrics.items()}
+    bad = {f"metric {k}": int(v[0]) for k, v in bad.items() if v.size}
+    state = np.flatnonzero(np.asarray(metrics.get("finite_state", np.ones(last + 1))) == 0)
+    if state.size or not np.all(finite_leaves):
+        paths = [
+            "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+            for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]
+            if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)
+        ]
+        broken = [path for path, ok in zip(paths, finite_leaves) if not ok]
+        named = f", e.g. {', '.join(broken[:3])}" if broken else ""
+        bad[f"parameters or optimiser state{named}"] = int(state[0]) if state.size else last
+    if not bad:
+        return None
+    first = min(bad.values())
+    return first, "; ".join(k for k, v in bad.items() if v == first)
+
+
+def host_env_failed(error: Exception) -> bool:
+    """Whether a runtime error carries a host env's own exception (the fault a bridged env
+    may meet at run time), not a fault of the program."""
+    from ceril_jax.sim.gym_bridge import HOST_ENV_RAISED
+
+    return HOST_ENV_RAISED in str(error)
 
 
 def _first_token(runner) -> int:
@@ -436,6 +487,11 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
     t0 = time.perf_counter()
     for record in records:
         record.start(t0)
+    # Compiled here, outside the handlers below: a tracing or shape error is a
+    # programming error and keeps its traceback.
+    train_chunk = train_chunk.lower(runner).compile()
+    evaluate = evaluate.lower(runner.params, eval_keys()).compile()
+    finiteness = jax.jit(partial(leaf_finiteness, seeds=vmapped)).lower(_learnt(runner)).compile()
     # Evaluations every `eval_every` chunks, counted in updates from the run's start: a
     # resumed run evaluates where an uninterrupted one does.
     period = cfg.eval_every * cfg.updates_per_chunk
@@ -446,22 +502,27 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
             try:
                 new_runner, metrics = train_chunk(runner)
                 metrics = jax.device_get(metrics)
-            except Exception as e:  # e.g. a host-bridged env raised: keep what was learnt
-                for i in training:
+            except jax.errors.JaxRuntimeError as e:
+                if not host_env_failed(e):
+                    raise
+                for i in training:  # the host env raised: keep what was learnt
                     records[i].stop_on_error(e, pick(runner, i))
                 break
             elapsed = time.perf_counter() - t_chunk
+            finite = np.asarray(jax.device_get(finiteness(_learnt(new_runner))))
             for i in list(training):
                 record, mine = records[i], pick(metrics, i)
-                if not np.all(np.isfinite(mine["loss"])):
-                    bad = record.update + int(np.argmin(np.isfinite(mine["loss"]))) + 1
+                fault = nonfinite(mine, finite[:, i] if vmapped else finite, _learnt(new_runner))
+                if fault is not None:
+                    bad, what = fault
                     record.fail(
-                        f"stopped: NaN loss at update {bad}; the last good checkpoint (update {record.update}) is kept"
+                        f"stopped: non-finite values at update {record.update + bad + 1} ({what}); "
+                        f"the last finite checkpoint (update {record.saved}) is kept"
                     )
                     training.remove(i)
                     continue
                 record.log_chunk(mine, elapsed)
-            if not training:  # every run stopped on a NaN loss
+            if not training:  # every run stopped on non-finite values
                 break
             runner = new_runner
             due = [
@@ -473,7 +534,9 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
             if due:
                 try:
                     returns = np.asarray(evaluate(runner.params, eval_keys()))
-                except Exception as e:
+                except jax.errors.JaxRuntimeError as e:
+                    if not host_env_failed(e):
+                        raise
                     for i in training:
                         records[i].stop_on_error(e, pick(runner, i))
                     break
@@ -584,19 +647,22 @@ def main(argv: list[str]) -> int:
         print(usage())
         return 0
     progress = sys.stderr.isatty() or os.environ.get("CERIL_PROGRESS") == "1"
-    try:
+    try:  # bad options, found before anything compiles
         cfgs = seed_configs(argv)
         if cfgs:
             check_devices(cfgs[0])
-            print(f"run folders: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
-            summaries = run_seeds(cfgs, progress=progress)
+            check_group(cfgs)
         else:
-            cfg = load_config(argv, numbered=not _coordinated(argv))
-            start_processes(cfg)
-            check_devices(cfg)
-            print(f"run folder: {cfg.out}", file=sys.stderr)
-            summaries = [run(cfg, progress=progress)]
-    except ValueError as e:  # bad options, or a run folder that cannot be used as asked
+            cfgs = [load_config(argv, numbered=not _coordinated(argv))]
+            start_processes(cfgs[0])
+            check_devices(cfgs[0])
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"run folder{'s' if len(cfgs) > 1 else ''}: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
+    try:
+        summaries = run_seeds(cfgs, progress=progress)
+    except RunFolderError as e:  # a run folder that cannot be used as asked; anything else keeps its traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0 if all(s["status"].startswith(("finished", "interrupted")) for s in summaries) else 1

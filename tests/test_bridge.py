@@ -14,6 +14,8 @@ from ceril_jax import sim
 from ceril_jax.sim.gym_bridge import PONG_LABELS, host_seed
 from ceril_jax.train import main
 
+from tiny import assert_it_learnt
+
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # BT.601, as PIL's "L"
 
 
@@ -280,7 +282,11 @@ def test_trainer_runs_on_a_bridged_env(tmp_path):
     out = tmp_path / "acro"
     assert main(TINY + ["env=gym:Acrobot-v1", "model=ceril", "total_steps=24", f"out={out}"]) == 0
     summary = json.loads((out / "eval.json").read_text())
-    assert summary["episodes"] == 2 and summary["env_steps"] >= 24 and -501 <= summary["mean_return"] <= 0
+    assert summary["episodes"] == 2 and summary["env_steps"] >= 24
+    # Acrobot pays -1 a step until the goal: two episodes return the negated lengths of
+    # their non-final steps, integers no worse than its 500-step limit.
+    assert -500 <= summary["mean_return"] < 0 and 2 * summary["mean_return"] == round(2 * summary["mean_return"])
+    assert_it_learnt(out)
 
 
 def test_trainer_saves_its_checkpoint_when_the_host_env_fails(tmp_path, capsys):

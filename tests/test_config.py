@@ -24,14 +24,115 @@ def test_every_key_is_documented():
     assert not undocumented
 
 
-@pytest.mark.parametrize("name,default", [(n, d) for n, d, _ in C.keys() if n not in ("preset", "resume")])
-def test_each_key_is_taken_by_the_command_line_with_its_default(name, default):
-    # preset=paper on CartPole: the authors' CartPole row, which the PPO defaults are
-    cfg = C.parse(["env=cartpole", "preset=paper", f"{name}={C.show_value(default)}"])
-    value = C.to_dict(cfg)
-    for part in name.split("."):
-        value = value[part]
-    assert (tuple(value) if isinstance(value, list) else value) == default
+# A value other than the default for every key (with the keys it needs beside it): an
+# override the parser ignored would leave the default and fail.
+OTHER_VALUES = {
+    "env": ("pendulum", []),
+    "model": ("state", []),
+    "seed": (7, []),
+    "total_steps": (12345, []),
+    "out": ("runs/elsewhere", []),
+    "updates_per_chunk": (3, []),
+    "eval_every": (5, []),
+    "eval_episodes": (7, []),
+    "eval_deterministic": (False, []),
+    "tb_video_decisions": (9, []),
+    "devices": (1, []),
+    "sim.substeps": (4, []),
+    "sim.height": (48, []),
+    "sim.width": (56, []),
+    "sim.crop": ((0.2, 0.8, 0.1, 0.9), []),
+    "sim.physics_index": ((49, 54), ["env=pong"]),
+    "events.threshold_pos": (0.3, []),
+    "events.threshold_neg": (0.25, []),
+    "events.refractory": (0.001, []),
+    "events.mismatch_sigma": (0.05, []),
+    "events.threshold_noise": (0.01, []),
+    "events.shot_noise_rate": (0.5, []),
+    "events.leak_rate": (0.1, []),
+    "control.mode": ("random", []),
+    "control.min_substeps": (2, []),
+    "control.max_substeps": (2, []),
+    "control.min_events": (20, []),
+    "net.channels": ((8, 16, 16), []),
+    "net.kernels": ((4, 4, 3), []),
+    "net.strides": ((2, 2, 1), []),
+    "net.features": (96, []),
+    "net.hidden": ((32, 32), []),
+    "net.decay_init": ((-2.0, 2.0), []),
+    "net.padding": ("same", []),
+    "net.integrate": (0.5, []),
+    "net.sparse_blocks": (8, []),
+    "net.detach_encoder": (False, []),
+    "net.head_input": ("both", ["net.head_stack=1"]),
+    "net.head_stack": (3, ["net.head_input=projection"]),
+    "ppo.num_envs": (16, []),
+    "ppo.num_steps": (64, []),
+    "ppo.lr": (0.0005, []),
+    "ppo.encoder_lr": (0.002, []),
+    "ppo.anneal_lr": (True, ["model=naturecnn"]),
+    "ppo.gamma": (0.95, []),
+    "ppo.gae_lambda": (0.9, []),
+    "ppo.epochs": (3, []),
+    "ppo.proj_epochs": (2, []),
+    "ppo.proj_fraction": (0.5, []),
+    "ppo.proj_minibatch_size": (128, []),
+    "ppo.warmup_updates": (2, []),
+    "ppo.proj_sequence": (2, []),
+    "ppo.minibatch_size": (128, []),
+    "ppo.clip": (0.1, []),
+    "ppo.ent_coef": (0.01, []),
+    "ppo.vf_coef": (0.25, []),
+    "ppo.proj_coef": (2.0, []),
+    "ppo.proj_normalize": (True, ["model=naturecnn"]),
+    "ppo.normalize_obs": (True, ["model=state"]),
+    "ppo.normalize_targets": (True, []),
+    "ppo.normalize_reward": (True, []),
+    "ppo.max_grad_norm": (1.0, []),
+    "ppo.value_loss": ("l1", []),
+    "ppo.normalize_advantages": (False, []),
+    "distributed.coordinator": ("localhost:12355", ["distributed.num_processes=2", "distributed.process_id=0"]),
+    "distributed.num_processes": (2, ["distributed.coordinator=localhost:12355", "distributed.process_id=0"]),
+    "distributed.process_id": (1, ["distributed.coordinator=localhost:12355", "distributed.num_processes=2"]),
+}
+
+
+def test_every_key_has_another_value_to_try():
+    assert set(OTHER_VALUES) == {n for n, _, _ in C.keys()} - {"preset", "resume"}
+
+
+@pytest.mark.parametrize("name", sorted(OTHER_VALUES))
+def test_each_key_is_taken_by_the_command_line(name):
+    """Each key set to a value other than its default (and other than its CartPole
+    preset's) comes back from the parser as that value."""
+    other, beside = OTHER_VALUES[name]
+
+    def value(argv):
+        v = C.to_dict(C.parse(["env=cartpole", *beside, *argv]))
+        for part in name.split("."):
+            v = v[part]
+        return tuple(v) if isinstance(v, list) else v
+
+    try:
+        preset = value([])
+    except ValueError:  # the key is required beside the others (distributed.*)
+        preset = None
+    assert other != {n: d for n, d, _ in C.keys()}[name] and other != preset
+    assert value([f"{name}={C.show_value(other)}"]) == other
+
+
+def test_one_list_of_keys_that_leave_a_runs_numbers_unchanged():
+    """train.py's resumable keys and table.py's uncompared keys are config.py's lists:
+    every name in them is a key, and they differ only where they should (the table
+    ignores the folder and the sparse layer's budget; a resume may change how the
+    evaluation acts, which the table compares)."""
+    from ceril_jax import table, train
+
+    names = {n for n, _, _ in C.keys()}
+    assert set(C.RESUMABLE) <= names and set(C.NOT_COMPARED) <= names
+    assert train.RESUMABLE is C.RESUMABLE and table.NOT_COMPARED is C.NOT_COMPARED
+    assert set(C.RESUMABLE) - set(C.NOT_COMPARED) == {"eval_deterministic"}
+    assert set(C.NOT_COMPARED) - set(C.RESUMABLE) == {"out", "resume", "net.sparse_blocks"}
 
 
 def test_help_lists_every_key(capsys):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ceril_jax import config as C
-from ceril_jax.ppo.gae import continuous_gae, interval_reward
+from ceril_jax.ppo.gae import continuous_gae, decision_substeps, interval_reward
 
 from tiny import TINY
 
@@ -55,6 +55,29 @@ def test_continuous_gae_matches_numpy_on_irregular_intervals():
     ref = numpy_continuous_gae(rewards, values, next_values, deltas, terminated, done, 0.97, 0.9)
     np.testing.assert_allclose(ours[0], ref[0], atol=1e-4)
     np.testing.assert_allclose(ours[1], ref[1], atol=1e-4)
+
+
+def test_env_step_counter_is_exact_after_ten_million_irregular_intervals():
+    """The trainer's counter adds each decision's sub-steps as integers (int32 on device,
+    as the update does) and divides by N only to report: after 10^7 intervals of 1..5 of
+    N = 5 sub-steps (early terminations among them) it equals NumPy's integer count, and
+    the env steps equal the exact fraction. The float32 sum of the intervals (the counter
+    before) is off by more than an env step."""
+    n, updates, decisions = 5, 10_000, 1_000
+    rng = np.random.default_rng(0)
+    held = rng.integers(1, n + 1, (updates, decisions))
+    valid = np.arange(n) < held[..., None]  # [updates, decisions, N]: the first k sub-steps
+
+    def update(counter, valid):
+        return counter + jnp.sum(decision_substeps(valid)), None
+
+    counter = jax.jit(lambda v: jax.lax.scan(update, jnp.int32(0), v)[0])(valid)
+    exact = int(held.sum())
+    assert int(counter) == exact and int(counter) / n == exact / n
+    drifted = np.float32(0)
+    for row in (held / n).astype(np.float32):
+        drifted = np.float32(drifted + row.sum(dtype=np.float32))
+    assert abs(float(drifted) - exact / n) > 1
 
 
 def test_continuous_gae_reduces_to_standard_gae_with_unit_intervals():
@@ -397,12 +420,16 @@ def test_annealed_rate_follows_env_steps_not_decisions():
     runner = trainer.init(jax.random.PRNGKey(0))
     rates, steps = [], []
     for _ in range(4):  # 32 decisions an update of 0.5 env steps each: 16 env steps
-        steps.append(float(runner.env_steps))
+        steps.append(int(runner.substeps) / cfg.sim.substeps)
         runner, _ = trainer.train_chunk(runner)
         rates.append(float(runner.opt_state[0].hyperparams["learning_rate"]))
-    np.testing.assert_allclose(steps, [0, 16, 32, 48], atol=1e-3)
+    assert steps == [0, 16, 32, 48]  # exactly: an integer count of sub-steps
     np.testing.assert_allclose(rates, [1e-3 * (1 - s / 64) for s in steps], rtol=1e-5)
     assert rates[-1] > 0  # two updates past 64 decisions, a quarter of the rate left
+    # At the budget (64 env steps), a chunk performs no update: the run stops there.
+    after, metrics = trainer.train_chunk(runner)
+    assert int(runner.substeps) == 64 * cfg.sim.substeps and float(metrics["performed"][0]) == 0
+    assert int(after.update) == int(runner.update) and int(after.substeps) == int(runner.substeps)
 
 
 def test_projection_targets_in_units_of_their_running_statistics():
@@ -539,3 +566,24 @@ def test_ppo_learns_cartpole_from_the_state():
         runner, _ = trainer.train_chunk(runner)
     after = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
     assert before < 100 and after >= 200, (before, after)
+
+
+def test_evaluation_keys_are_no_seeds_training_key():
+    """A run's evaluations start from its seed's key folded with a stream of their own,
+    not from another seed's training key (threefry's `PRNGKey(s)` is [0, s])."""
+    from ceril_jax.train import evaluation_key
+
+    keys = [np.asarray(jax.random.key_data(evaluation_key(seed))) for seed in range(4)]
+    assert all(int(k[0]) != 0 for k in keys) and len({tuple(k) for k in keys}) == 4
+
+
+def test_every_preset_builds():
+    """Each model's preset on each env builds its trainer and its initial runner
+    (`jax.eval_shape` of `init`: nothing compiles or runs), with the preset's env batch."""
+    from ceril_jax.ppo.trainer import make_train
+
+    for env in C.ENVS:
+        for model in C.MODELS:
+            cfg = C.parse([f"env={env}", f"model={model}"])
+            runner = jax.eval_shape(make_train(cfg).init, jax.random.PRNGKey(0))
+            assert runner.reset.shape == (cfg.ppo.num_envs,), (env, model)

@@ -98,3 +98,24 @@ def test_table_names_a_bad_option(capsys, tmp_path):
     assert table.main(["models=resnet", f"out={tmp_path}"]) == 2
     assert "models" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
+    """A run whose eval.json names this checkout's commit, unmodified, is current; one by
+    another commit, by modified files, or with no code recorded is counted in its row."""
+    monkeypatch.setattr(table, "code_version", lambda: {"version": "0.1.0", "commit": "abc", "dirty": False})
+    codes = [
+        [{"version": "0.1.0", "commit": "abc", "dirty": False}],
+        [{"version": "0.1.0", "commit": "abc", "dirty": False}, {"version": "0.1.0", "commit": "old", "dirty": False}],
+        [{"version": "0.1.0", "commit": "abc", "dirty": True}],
+        None,  # written before runs recorded their code
+    ]
+    cells = table.grid(["cartpole"], ["state"], range(len(codes)), 1.0, tmp_path)
+    for cell, code in zip(cells, codes):
+        cell.folder.mkdir(parents=True)
+        summary = {"status": "finished", "mean_return": 1.0, "best_mean_return": 1.0, "env_steps": 10, "wall_s": 1}
+        cell.folder.joinpath("eval.json").write_text(json.dumps(summary | ({"code": code} if code else {})))
+    (row,) = table.collect(cells, {})
+    assert row["older_code"] == 3 and row["seeds"] == 4
+    assert "[3 of 4 by older code]" in table.markdown([row])
+    assert "older code" not in table.markdown([row | {"older_code": 0}])

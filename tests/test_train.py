@@ -14,10 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import ceril_jax
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-from tiny import TINY
+from tiny import TINY, _final_params, _numbers, assert_it_learnt
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
@@ -92,6 +93,7 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         assert key in header
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert len(rows) >= 2 and float(rows[-1].split(",")[1]) >= 64  # 64 env steps, 32 decisions an update
+    assert_it_learnt(out)
     if model in ("ceril", "naturecnn"):  # reload, evaluate and film (event and RGB inputs)
         from ceril_jax.evaluate import main as evaluate
 
@@ -107,14 +109,26 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         assert (out / "episode.png").stat().st_size > 0
     if filmed:
         assert tensorboard_images(out / "tb") == ["eval_video"] * len(json.loads((out / "evals.json").read_text()))
+    code = _yaml(out / "config.yaml")["provenance"]
+    assert code == summary["code"] and len(code) == 1 and code[0]["version"] == ceril_jax.__version__
+    assert code[0]["commit"] == _git_head()  # None for an installed copy
     if model == "ceril":  # stopped halfway and resumed: both optimiser states come back, bitwise
         halves = tmp_path / "halves"
         assert main(args + ["total_steps=32", f"out={halves}"]) == 0
         assert main([f"resume={halves}", "total_steps=64"]) == 0
+        assert len(_yaml(halves / "config.yaml")["provenance"]) == 2  # each process that trained it
         (step_a, params_a), (step_b, params_b) = _final_params(out), _final_params(halves)
         assert step_a == step_b >= 2
         for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def _git_head() -> str | None:
+    """The commit of the checkout the imported ceril_jax lives in (None: an installed copy)."""
+    root = Path(ceril_jax.__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 
 
 def tensorboard_images(folder: Path) -> list[str]:
@@ -133,14 +147,6 @@ def tensorboard_images(folder: Path) -> list[str]:
             tags += [v.tag for v in event.summary.value if v.HasField("image")]
             i += 16 + length
     return tags
-
-
-def _final_params(out: Path):
-    import orbax.checkpoint as ocp
-
-    mngr = ocp.CheckpointManager(out.absolute() / "checkpoints")
-    restored = mngr.restore(mngr.latest_step())
-    return mngr.latest_step(), restored["params"]
 
 
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
@@ -280,30 +286,94 @@ def _yaml(path: Path) -> dict:
     return OmegaConf.to_container(OmegaConf.load(path))
 
 
-def _numbers(path: Path) -> dict:
-    import csv
+def _poison_one_parameter(params, update):
+    """params with its first array NaN from update 3 on."""
+    leaves, tree = jax.tree.flatten(params)
+    leaves[0] = jnp.where(update >= 3, jnp.nan, leaves[0])
+    return jax.tree.unflatten(tree, leaves)
 
-    rows = list(csv.DictReader(open(path)))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
-
-def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize(
+    "poison,named",
+    [
+        ("loss", "metric loss"),
+        ("projection_loss", "metric projection_loss"),  # the encoder's loss alone (a detached encoder)
+        ("parameter", "parameters or optimiser state, e.g. params/params/heads/"),
+    ],
+)
+def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
+    poison, named, tmp_path, monkeypatch, capsys
+):
+    """From update 3 on, a NaN in one metric or in one parameter array: the run stops
+    naming the update and what went non-finite; nothing of update 3 is written."""
     from ceril_jax.ppo import trainer as T
 
     real = T.make_train
 
-    def poisoned(cfg, *args, **kwargs):  # the loss of the third update onwards is NaN
+    def poisoned(cfg, *args, **kwargs):
         trainer = real(cfg, *args, **kwargs)
 
+        @jax.jit
         def chunk(runner):
             runner, metrics = trainer.train_chunk(runner)
-            return runner, {**metrics, "loss": jnp.where(runner.update >= 3, jnp.nan, metrics["loss"])}
+            if poison == "parameter":
+                return runner.replace(params=_poison_one_parameter(runner.params, runner.update)), metrics
+            return runner, {**metrics, poison: jnp.where(runner.update >= 3, jnp.nan, metrics[poison])}
 
         return trainer._replace(train_chunk=chunk)
 
     monkeypatch.setattr(T, "make_train", poisoned)
     out = tmp_path / "nan"
     assert main(TINY + ["model=state", "total_steps=256", "eval_every=100", f"out={out}"]) == 1
-    assert "NaN loss at update 3; the last good checkpoint (update 2) is kept" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "non-finite values at update 3 (" + named in err, err
+    assert "the last finite checkpoint (update 2) is kept" in err
     assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [1, 2]
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 2 and not (out / "eval.json").exists()
+
+
+@pytest.mark.parametrize("where", ["train_chunk", "evaluate"])
+def test_a_programming_error_keeps_its_traceback(where, tmp_path, monkeypatch):
+    """A shape bug in the compiled programs is raised as itself (a traceback, a non-zero
+    exit from the CLI), not turned into a one-line stop or a bad-option error."""
+    from ceril_jax.ppo import trainer as T
+
+    real = T.make_train
+
+    def broken(cfg, *args, **kwargs):
+        trainer = real(cfg, *args, **kwargs)
+        bug = jax.jit(lambda *args: (jnp.ones(3) @ jnp.ones(4), args))  # mismatched shapes
+        return trainer._replace(**{where: bug})
+
+    monkeypatch.setattr(T, "make_train", broken)
+    with pytest.raises(TypeError, match="dot_general"):
+        main(TINY + ["model=state", f"out={tmp_path / 'bug'}"])
+
+
+def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
+    """A plain CartPole run on a machine without a display: stderr holds the trainer's own
+    lines and nothing from the libraries it imports (MuJoCo's warp notice, SDL's
+    XDG_RUNTIME_DIR error)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SDL_", "DISPLAY", "WAYLAND"))}
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ceril_jax.train",
+            "env=cartpole",
+            "model=state",
+            "total_steps=8192",
+            f"out={tmp_path / 'r'}",
+        ],
+        env=dict(env, JAX_PLATFORMS="cpu"),
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert lines and all(line.startswith(("run folder: ", "training on cpu")) for line in lines), lines
+    printed = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]  # the summary alone
+    assert len(printed) == 1 and printed[0]["status"] == "finished"
+    # The run stops at its budget, not at the end of its last chunk: 8,192 env steps and
+    # less than one more update of 8 envs x 32 decisions (it trained 10,198 before).
+    assert 8192 <= printed[0]["env_steps"] < 8192 + 256

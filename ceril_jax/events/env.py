@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import State, Wrapper
 from flax import struct
 
 from ceril_jax.events import representations as rep
 from ceril_jax.events import simulator as esim
 from ceril_jax.events.timestamp import Timestamp
 from ceril_jax.sim.base import FrameEnv
+from ceril_jax.sim.env_api import State, Wrapper
 
 
 @struct.dataclass

@@ -26,6 +26,12 @@ def interval_reward(substep_rewards, substep_valid, substeps_per_step: int, gamm
     return reward, jnp.sum(substep_valid, axis=-1) / substeps_per_step
 
 
+def decision_substeps(substep_valid) -> jax.Array:
+    """[..., N] sub-step validity -> int32 sub-steps each decision held for: the exact
+    count the env-step counter adds up (env steps = sub-steps / N, divided only to report)."""
+    return jnp.sum(substep_valid, axis=-1, dtype=jnp.int32)
+
+
 def next_values(values, last_value, final_values, done):
     """V of the observation after each decision of a rollout [T, ...]: the next decision's
     value (`last_value`, after the rollout's end, for the last), except where the episode

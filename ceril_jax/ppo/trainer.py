@@ -15,7 +15,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
-from brax.envs.base import State
 from flax import struct
 
 from ceril_jax import events as ev
@@ -24,8 +23,9 @@ from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import DATA, data_mesh, per_shard, replicated, runner_shardings
-from ceril_jax.ppo.gae import continuous_gae, interval_reward, next_values
+from ceril_jax.ppo.gae import continuous_gae, decision_substeps, interval_reward, next_values
 from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_params, split_params
+from ceril_jax.sim.env_api import State
 
 __all__ = ["ProjectionBatch", "Runner", "Trainer", "TrainEnv", "make_train", "join_params", "split_params"]
 
@@ -110,7 +110,7 @@ class Runner:
     stats: Stats
     key: jax.Array
     update: jax.Array  # int32 updates done
-    env_steps: jax.Array  # float32 env steps done (decisions x their intervals)
+    substeps: jax.Array  # int32 sub-steps done, exactly (env steps: substeps / N)
 
 
 class Transition(NamedTuple):
@@ -124,6 +124,7 @@ class Transition(NamedTuple):
     final_value: jax.Array  # V of the episode's final observation where it was truncated here (else unused)
     reward: jax.Array
     delta: jax.Array
+    substeps: jax.Array  # int32 sub-steps the decision held for (N delta, exactly)
     terminated: jax.Array
     done: jax.Array
     physics: jax.Array  # mu at the observation's time (projection target)
@@ -191,6 +192,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     model = _model_spec(cfg, env)
     agent = model.module
     E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
+    budget = cfg.total_steps * N  # sub-steps
     batch = E * T
     num_minibatches = batch // p.minibatch_size
 
@@ -229,7 +231,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
             stats=Stats(jnp.zeros(E), jnp.zeros(E), jnp.zeros(E)),
             key=key,
             update=jnp.int32(0),
-            env_steps=jnp.float32(0),
+            substeps=jnp.int32(0),
         )
 
     c = cfg.control
@@ -312,6 +314,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
             final_value=final_value,
             reward=reward,
             delta=delta,
+            substeps=decision_substeps(info["frame_valid"]),
             terminated=terminated,
             done=done,
             physics=state.info["physics"],
@@ -350,7 +353,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         opt_state = runner.opt_state
         target_stats = runner.params.get(running.TARGETS)
         if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
-            remaining = jnp.clip(1.0 - runner.env_steps / cfg.total_steps, 0.0, 1.0)
+            remaining = jnp.clip(1.0 - runner.substeps / budget, 0.0, 1.0)
             opt_state = losses.scale_learning_rates(p, opt_state, remaining)
 
         if split_mode:
@@ -365,29 +368,41 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
             )  # fmt: skip
         params = {**runner.params, **join_params(heads, body)}
         ended = jnp.sum(traj.done)
+        floats = [x for x in jax.tree.leaves((params, opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact)]
         metrics.update(
+            # 1 while every parameter and optimiser value is finite (the run stops at the first 0)
+            finite_state=jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats])).astype(jnp.float32),
             episodes=ended,
             episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
             episode_length=jnp.sum(traj.episode_length) / jnp.maximum(ended, 1),
             events_per_frame=jnp.mean(traj.events) / N,
             dropped_events=jnp.sum(traj.dropped),
-            env_steps=jnp.sum(traj.delta),
+            substeps=jnp.sum(traj.substeps),
+            env_steps=jnp.sum(traj.substeps) / N,
             decisions=jnp.float32(batch),
+            performed=jnp.float32(1.0),
         )
         runner = runner.replace(
             params=params,
             opt_state=opt_state,
             key=key,
             update=runner.update + 1,
-            env_steps=runner.env_steps + metrics["env_steps"],
+            substeps=runner.substeps + metrics["substeps"],
         )
         return runner, metrics
+
+    def update_within_budget(runner: Runner, _):
+        """An update while the budget's sub-steps are not all done, else nothing (its
+        metrics zero, `performed` 0): a chunk stops at the budget, not at its end."""
+        shapes = jax.eval_shape(lambda r: update_step(r, None)[1], runner)
+        skipped = lambda r: (r, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))  # noqa: E731
+        return jax.lax.cond(runner.substeps < budget, lambda r: update_step(r, None), skipped, runner)
 
     shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
 
     @partial(jax.jit, in_shardings=(shardings,), out_shardings=(shardings, replicated(mesh)))
     def train_chunk(runner: Runner):
-        return jax.lax.scan(update_step, runner, None, length=cfg.updates_per_chunk)
+        return jax.lax.scan(update_within_budget, runner, None, length=cfg.updates_per_chunk)
 
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.

@@ -17,10 +17,10 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, State
 from flax import struct
 
 from ceril_jax.sim import render as R
+from ceril_jax.sim.env_api import Env, State
 
 OBS_KINDS = ("pixels", "state")
 

@@ -29,17 +29,24 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import os
 from typing import Any, NamedTuple
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import State
 from flax import struct
 
 from ceril_jax.sim import render as R
 from ceril_jax.sim.base import FrameEnv, step_info
+from ceril_jax.sim.env_api import State
+
+# gymnasium's `rgb_array` rendering (pygame) draws off-screen: without a display, SDL's
+# dummy video driver, rather than its probing for one (which prints XDG_RUNTIME_DIR
+# errors on a headless machine).
+if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 try:  # Atari ids ("ALE/...") are registered by ale-py
     import ale_py
@@ -49,6 +56,8 @@ except ImportError:  # pragma: no cover - ale-py is a dependency
     ale_py = None
 
 PREFIX = "gym:"
+# What the error of a host env's own exception says (the trainer stops on it, saving).
+HOST_ENV_RAISED = "raised during step"
 PRESETS = {"pong": ("ALE/Pong-v5", {"frameskip": 1}, (84, 84))}
 # Labelled Pong RAM bytes (AtariARI, Anand et al. 2019): ball x / y, player and enemy
 # paddle y, enemy and player score; `physics_index=PONG_LABELS` makes them mu.
@@ -367,7 +376,7 @@ class HostVector:
                             frame = self._frame(env)
                     except Exception as e:  # the host env's own error, with where it happened
                         raise RuntimeError(
-                            f"env={self.name!r} ({self.spec.env_id}): host env {i} raised during step "
+                            f"env={self.name!r} ({self.spec.env_id}): host env {i} {HOST_ENV_RAISED} "
                             f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
                         ) from e
                     self.clock[i] += 1
