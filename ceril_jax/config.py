@@ -210,8 +210,8 @@ PRESET_NAMES = ("best", "paper")
 
 # Keys that leave what a run computes unchanged (one list; tests/test_config.py): how long
 # it runs, how often it logs and evaluates, where it runs, and the block-sparse layer's
-# budget (the same sums either way). A resumed run may change the first three groups
-# (train.py), and Table 1 does not compare any of them (table.py).
+# budget (the same sums either way). A resumed run may change the first two groups
+# (train.py), and Table 1 does not compare any of the three (table.py).
 RUN_LENGTH_AND_LOGGING = ("total_steps", "eval_every", "eval_episodes", "updates_per_chunk", "tb_video_decisions")
 PLACEMENT = ("devices", "distributed.coordinator", "distributed.num_processes", "distributed.process_id")
 SAME_SUMS = ("net.sparse_blocks",)

@@ -213,18 +213,17 @@ def markdown(rows: list[dict]) -> str:
     ]
     for r in rows:
         final = "not run" if r["final_mean"] is None else f"{f(r['final_mean'])} +- {f(r['final_std'])}"
+        older = f"; {r['older_code']} by older code" if r["older_code"] else ""
         seeds = (
             ""
             if not r["seeds"]
-            else f" ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''})"
+            else f" ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''}{older})"
             if r["seeds"] == r["of"]
-            else f" ({r['seeds']} of {r['of']} seeds)"
+            else f" ({r['seeds']} of {r['of']} seeds{older})"
         )
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         if r["program_seeds"] > 1:
             wall += f" ({r['program_seeds']} seeds in one program)"
-        if r["older_code"]:
-            final += f" [{r['older_code']} of {r['seeds']} by older code]"
         lines.append(
             f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {plots.format_steps(r['env_steps']) if r['env_steps'] else '-'} "
             f"| {wall} | {f(r['paper'])} |"
@@ -232,8 +231,8 @@ def markdown(rows: list[dict]) -> str:
     if any(r["older_code"] for r in rows):
         lines += [
             "",
-            "[n of m by older code]: n of the row's m runs were trained by another commit than this "
-            "checkout's, by modified files, or before runs recorded their code (eval.json's `code`).",
+            "n by older code: n of the row's runs were trained by another commit than this checkout's, "
+            "by modified files, or before runs recorded their code (eval.json's `code`).",
         ]
     return "\n".join(lines) + "\n"
 

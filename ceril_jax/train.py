@@ -254,13 +254,22 @@ class _Record:
 
     def _restore_host(self, step: int, runner, fresh_episodes):
         path = self._host_path(step)
-        reason = "it cannot save its emulator state" if not path.exists() else None
-        if reason is None:
+        if not path.exists():
+            reason = "it cannot save its emulator state"
+        else:
             try:
-                self.host.restore_host_state(pickle.loads(path.read_bytes()))  # the run's own file
-                return runner
+                exact = self.host.restore_host_state(pickle.loads(path.read_bytes()))  # the run's own file
             except Exception as e:  # a damaged file: the episodes start anew
                 reason = f"its saved host state {path} is unusable ({type(e).__name__}: {e})"
+            else:
+                if not exact:
+                    print(
+                        f"warning: env={self.cfg.env!r}: the episodes go on from the saved emulator state, but ALE "
+                        "does not save the action its sticky actions repeat: the first frames may differ from an "
+                        "uninterrupted run's",
+                        file=sys.stderr,
+                    )
+                return runner
         print(
             f"warning: env={self.cfg.env!r}: {reason}; the resumed run starts new episodes "
             f"(parameters, optimiser, key and counters restored at update {step})",
@@ -373,8 +382,6 @@ def nonfinite(metrics: dict, finite_leaves: np.ndarray, tree) -> tuple[int, str]
 def host_env_failed(error: Exception) -> bool:
     """Whether a runtime error carries a host env's own exception (the fault a bridged env
     may meet at run time), not a fault of the program."""
-    from ceril_jax.sim.gym_bridge import HOST_ENV_RAISED
-
     return HOST_ENV_RAISED in str(error)
 
 
@@ -515,10 +522,12 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
                 fault = nonfinite(mine, finite[:, i] if vmapped else finite, _learnt(new_runner))
                 if fault is not None:
                     bad, what = fault
-                    record.fail(
-                        f"stopped: non-finite values at update {record.update + bad + 1} ({what}); "
+                    kept = (
                         f"the last finite checkpoint (update {record.saved}) is kept"
+                        if record.saved is not None
+                        else "no checkpoint had been written"
                     )
+                    record.fail(f"stopped: non-finite values at update {record.update + bad + 1} ({what}); {kept}")
                     training.remove(i)
                     continue
                 record.log_chunk(mine, elapsed)

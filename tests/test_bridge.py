@@ -170,12 +170,14 @@ def test_resize_equals_jax_image_resize():
 @pytest.mark.parametrize("name", ["pong", "gym:CartPole-v1"])
 def test_saved_host_state_continues_the_episodes_exactly(name):
     """A host state saved after some decisions and put back into a new env object (a
-    resumed process) gives the same frames, rewards and mu as stepping on, through
-    CartPole's host auto-resets (its generator restored) and ALE's sticky actions (its
-    RNG restored)."""
-    options = dict(substeps=4, resolution=(21, 16)) if name == "pong" else dict(substeps=4, resolution=8)
-    keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    actions = np.random.default_rng(0).integers(0, 2 if name != "pong" else 6, (40, 2))
+    resumed process) gives the same frames, rewards and mu as stepping on: through
+    CartPole's host auto-resets (its generator restored), and for Pong the emulator with
+    its RNG, without sticky actions (ALE does not save the action a sticky repeat
+    applies: with them, about a quarter of the envs differ from the first frame on)."""
+    pong = dict(resolution=(21, 16), gym_kwargs={"repeat_action_probability": 0.0})
+    options = dict(substeps=4, **(pong if name == "pong" else dict(resolution=8)))
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    actions = np.random.default_rng(0).integers(0, 2 if name != "pong" else 6, (40, 8))
 
     def run(env, state, steps):
         step = jax.jit(jax.vmap(env.step))
@@ -192,12 +194,16 @@ def test_saved_host_state_continues_the_episodes_exactly(name):
     _, want = run(env, state, actions[15:])
 
     resumed = sim.make(name, **options)  # a new process: its own host vector, reset, then restored
-    jax.jit(jax.vmap(resumed.reset))(jax.random.split(jax.random.PRNGKey(9), 2))
-    resumed.restore_host_state(saved)
+    jax.jit(jax.vmap(resumed.reset))(jax.random.split(jax.random.PRNGKey(9), 8))
+    assert resumed.restore_host_state(saved)  # exact
     _, got = run(resumed, state, actions[15:])
     for a, b in zip(want, got):
         np.testing.assert_array_equal(a, b)
     assert name == "pong" or np.any(want[2]), "no episode ended after the restore"
+    if name == "pong":  # v5's sticky actions: restored, but said not to be exact
+        sticky = sim.make(name, substeps=4, resolution=(21, 16))
+        first = jax.jit(sticky.reset)(keys[0])
+        assert not sticky.restore_host_state(sticky.host_state(int(first.pipeline_state.token)))
 
 
 def test_irregular_intervals_step_each_env_its_own_frames():

@@ -81,7 +81,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
     assert "seed0: trained with other settings" not in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
-    assert "(1 of 2 seeds)" in (tmp_path / "table.md").read_text()
+    assert "(1 of 2 seeds" in (tmp_path / "table.md").read_text()
     # A larger budget: the state preset anneals its rate over the budget, so the finished
     # run is not extended (its schedule ended at the smaller one) and stays in the table.
     assert table.main(["envs=cartpole", "seeds=0", "budget=0.008", f"out={tmp_path}", "models=state"]) == 0
@@ -117,5 +117,6 @@ def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
         cell.folder.joinpath("eval.json").write_text(json.dumps(summary | ({"code": code} if code else {})))
     (row,) = table.collect(cells, {})
     assert row["older_code"] == 3 and row["seeds"] == 4
-    assert "[3 of 4 by older code]" in table.markdown([row])
+    assert "(4 of 5 seeds; 3 by older code)" in table.markdown([row | {"of": 5}])
+    assert "(4 seeds; 3 by older code)" in table.markdown([row])
     assert "older code" not in table.markdown([row | {"older_code": 0}])

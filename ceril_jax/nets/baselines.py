@@ -14,7 +14,9 @@ from ceril_jax.nets.layers import SPARSE_BLOCKS, Conv, relu_init, time_major_mas
 
 
 class NatureCNN(nn.Module):
-    """Mnih et al. 2015: 32 k8 s4, 64 k4 s2, 64 k3 s1, Dense 512, ReLU throughout."""
+    """Mnih et al. 2015's layout: k8 s4, k4 s2, k3 s1 convolutions and a Dense layer, ReLU
+    throughout. The defaults are the Nature sizes (32, 64, 64, Dense 512); the trainer
+    builds it at `net.channels` / `net.features` (16, 32, 32, Dense 128 by default)."""
 
     channels: Sequence[int] = (32, 64, 64)
     kernels: Sequence[int] = (8, 4, 3)
@@ -70,7 +72,8 @@ def lif(current, v0, leak: float, threshold: float, valid=None):
 
 class SNN(nn.Module):
     """The CERiL authors' three-layer adaptation of Gehrig et al. 2020: LIF conv layers
-    (32 k8 s4, 64 k4 s2, 128 k3 s1) run over the bins, the last layer's membrane
+    (their sizes 32 k8 s4, 64 k4 s2, 128 k3 s1 are the defaults; the trainer builds it at
+    `net.channels`, 16/32/32 by default) run over the bins, the last layer's membrane
     potential at the last bin mean-pooled over space as the features. Each layer's
     convolution runs over all bins at once; only the neuron dynamics are scanned."""
 

@@ -228,7 +228,10 @@ def snapshot(env) -> dict | None:
     env's generator and the time limit's step count."""
     base = env.unwrapped
     if hasattr(base, "ale"):
-        saved = {"ale": base.ale.cloneState(include_rng=True)}
+        # ALE keeps the action a sticky repeat applies (the last one) outside its state:
+        # with sticky actions, a restored env's first frames may repeat another action.
+        sticky = base.ale.getFloat("repeat_action_probability") > 0
+        saved = {"ale": base.ale.cloneState(include_rng=True), "sticky": sticky}
     elif type(base).__module__.startswith("gymnasium.envs.classic_control."):
         saved = {"attributes": {k: copy.deepcopy(v) for k, v in vars(base).items() if isinstance(v, _PLAIN)}}
     else:
@@ -507,12 +510,15 @@ class GymBridge(FrameEnv):
             return None
         return saved
 
-    def restore_host_state(self, saved: dict) -> None:
-        """Put `host_state`'s vectors back (made by a reset of the same batch first)."""
+    def restore_host_state(self, saved: dict) -> bool:
+        """Put `host_state`'s vectors back (made by a reset of the same batch first);
+        whether the continuation is exact (not with ALE's sticky actions, whose last
+        action ALE does not save)."""
         if set(saved) != set(self.hosts):
             raise ValueError(f"env={self.name!r}: a host state of shards {sorted(saved)} for {sorted(self.hosts)}")
         for i, vector in saved.items():
             self.hosts[i].restore(vector)
+        return not any(env.get("sticky") for vector in saved.values() for env in vector["envs"])
 
     def _shard(self) -> jax.Array:
         return jnp.int32(0) if self.shard_axis is None else jax.lax.axis_index(self.shard_axis).astype(jnp.int32)
