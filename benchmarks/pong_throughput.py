@@ -42,6 +42,8 @@ def time_model(model: str, overrides: list[str], repeats: int) -> dict:
     rollout = jax.jit(trainer.rollout)
 
     def chained(fn, runner):
+        # ceril_jax.timing.median_seconds_chained, written out: a --baseline checkout may
+        # predate it (this function runs in that checkout's ceril_jax).
         runner = jax.block_until_ready(fn(runner))[0]  # compiled, and past init
         times = []
         for _ in range(repeats):
