@@ -128,7 +128,8 @@ def _git_head() -> str | None:
     root = Path(ceril_jax.__file__).resolve().parent.parent
     if not (root / ".git").exists():
         return None
-    return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
+    return out.stdout.strip() if out.returncode == 0 else None  # (git refusing the folder: none recorded)
 
 
 def tensorboard_images(folder: Path) -> list[str]:
