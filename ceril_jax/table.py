@@ -57,7 +57,6 @@ DEFAULTS = {
     "train": True,
     "vmap_seeds": True,
 }
-NOT_COMPARED = C.NOT_COMPARED  # keys that do not change what a run computes (config.py)
 
 
 @dataclass(frozen=True)
@@ -101,7 +100,7 @@ def differences(cell: Cell, want: dict) -> list[str]:
         for k, v in d.items():
             if isinstance(v, dict):
                 yield from flat(v, f"{prefix}{k}.")
-            elif f"{prefix}{k}" not in NOT_COMPARED:
+            elif f"{prefix}{k}" not in C.NOT_COMPARED:  # keys that leave the sums unchanged
                 yield f"{prefix}{k}", v
 
     have = dict(flat(have))

@@ -80,9 +80,6 @@ def _csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-RESUMABLE = C.RESUMABLE  # options a resumed run may change (config.py)
-
-
 def _coordinated(argv: list[str]) -> bool:
     """Whether this process is one of several (then the run folder is never numbered)."""
     given = [a.split("=", 1)[1] for a in argv if a.startswith("distributed.coordinator=")]
@@ -90,7 +87,7 @@ def _coordinated(argv: list[str]) -> bool:
 
 
 def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
-    """The CLI config, or for `resume=DIR` the saved one with the `RESUMABLE` overrides;
+    """The CLI config, or for `resume=DIR` the saved one with the `C.RESUMABLE` overrides;
     without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (when `numbered`)."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
     if not resume or not resume[0]:
@@ -113,10 +110,10 @@ def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
     extra = [a for a in argv if not a.startswith("resume=")]
     for a in extra:
         key = a.split("=", 1)[0]
-        if key not in RESUMABLE:
+        if key not in C.RESUMABLE:
             raise ValueError(
                 f"{key}={a.split('=', 1)[-1]!r} cannot change on resume (it would change the run's program or numbers): "
-                f"allowed keys on resume are {list(RESUMABLE)}; start a new run with a new out= instead"
+                f"allowed keys on resume are {list(C.RESUMABLE)}; start a new run with a new out= instead"
             )
     cfg = C.parse(extra, base=saved)
     return dataclasses.replace(cfg, resume=folder, out=folder)

@@ -122,15 +122,12 @@ def test_each_key_is_taken_by_the_command_line(name):
 
 
 def test_one_list_of_keys_that_leave_a_runs_numbers_unchanged():
-    """train.py's resumable keys and table.py's uncompared keys are config.py's lists:
-    every name in them is a key, and they differ only where they should (the table
+    """config.py's lists, which train.py (resumable keys) and table.py (uncompared keys)
+    read: every name in them is a key, and they differ only where they should (the table
     ignores the folder and the sparse layer's budget; a resume may change how the
     evaluation acts, which the table compares)."""
-    from ceril_jax import table, train
-
     names = {n for n, _, _ in C.keys()}
     assert set(C.RESUMABLE) <= names and set(C.NOT_COMPARED) <= names
-    assert train.RESUMABLE is C.RESUMABLE and table.NOT_COMPARED is C.NOT_COMPARED
     assert set(C.RESUMABLE) - set(C.NOT_COMPARED) == {"eval_deterministic"}
     assert set(C.NOT_COMPARED) - set(C.RESUMABLE) == {"out", "resume", "net.sparse_blocks"}
 

@@ -23,7 +23,7 @@ def interval_reward(substep_rewards, substep_valid, substeps_per_step: int, gamm
     offset = jnp.cumsum(substep_valid, axis=-1) - substep_valid  # sub-steps before j
     discount = gamma ** (offset / substeps_per_step)
     reward = jnp.sum(jnp.where(substep_valid, discount * substep_rewards, 0.0), axis=-1)
-    return reward, jnp.sum(substep_valid, axis=-1) / substeps_per_step
+    return reward, decision_substeps(substep_valid) / substeps_per_step
 
 
 def decision_substeps(substep_valid) -> jax.Array:
