@@ -15,9 +15,9 @@ At each model's preset (with the overrides given), after compilation, medians of
   to the env's step limit follows.
 
 Learning (GAE and the epochs) is the update less its rollout. The last columns put one
-evaluation of full-length episodes against the updates between two evaluations
-(`eval_every` chunks of `updates_per_chunk`), which is what a run at that preset adds on
-top of its updates.
+evaluation of full-length episodes against the updates between two evaluations (the
+budget's updates over `eval_points`), which is what a run at that preset adds on top of
+its updates.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from ceril_jax.timing import machine, median_seconds, median_seconds_chained, tr
 EVAL_DECISIONS = 100
 
 
-def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: int) -> dict:
+def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: float) -> dict:
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
     chunk = trainer.train_chunk.lower(runner).compile()
@@ -88,7 +88,8 @@ def main():
     presets = trainer_configs(parser, args)
     for name, preset in presets.items():
         cfg = dataclasses.replace(preset, updates_per_chunk=1)
-        r = breakdown(cfg, args.repeats, preset.eval_every * preset.updates_per_chunk)
+        decisions = preset.ppo.num_envs * preset.ppo.num_steps  # an update's (fixed intervals)
+        r = breakdown(cfg, args.repeats, preset.total_steps / decisions / preset.eval_points)
         u = r["update_s"]
         print(
             f"| {name} | {r['decisions_per_s']:,.0f} | {u:.3f} | {r['rollout_s']:.3f} ({r['rollout_s'] / u:.0%}) "

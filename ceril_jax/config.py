@@ -188,8 +188,8 @@ class TrainConfig:
     """a run folder to continue from its last checkpoint"""
     updates_per_chunk: int = 10
     """updates per jitted call, between logs and checkpoints"""
-    eval_every: int = 2
-    """chunks between evaluations"""
+    eval_points: int = 20
+    """evaluations at 1/eval_points, 2/eval_points, ... of the budget, the last at its end (the final policy); `best` is the best of them"""
     eval_episodes: int = 20
     """episodes per evaluation (envs and seeds of their own)"""
     eval_deterministic: bool = True
@@ -212,7 +212,7 @@ PRESET_NAMES = ("best", "paper")
 # it runs, how often it logs and evaluates, where it runs, and the block-sparse layer's
 # budget (the same sums either way). A resumed run may change the first two groups
 # (train.py), and Table 1 does not compare any of the three (table.py).
-RUN_LENGTH_AND_LOGGING = ("total_steps", "eval_every", "eval_episodes", "updates_per_chunk", "tb_video_decisions")
+RUN_LENGTH_AND_LOGGING = ("total_steps", "eval_points", "eval_episodes", "updates_per_chunk", "tb_video_decisions")
 PLACEMENT = ("devices", "distributed.coordinator", "distributed.num_processes", "distributed.process_id")
 SAME_SUMS = ("net.sparse_blocks",)
 # `eval_deterministic` changes the evaluations' numbers, not the learning: a resumed run
@@ -229,8 +229,7 @@ ENV_SETTINGS: dict[str, dict[str, Any]] = {
     "mountaincar": {"sim": {"height": 40, "width": 80}, "total_steps": 1_000_000},
     # Pong through the host bridge: N = 4 emulator frames per decision (Atari's usual
     # frame skip), 84 x 84 grey frames.
-    # Evaluations every 4 chunks: a Pong evaluation plays 20 whole games.
-    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_200_000, "eval_every": 4},
+    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_200_000},
 }
 
 
@@ -346,6 +345,18 @@ def preset(env: str, model: str, name: str = "best") -> dict[str, Any]:
     else:
         layers += [BEST.get(env, {}), BEST.get((env, model), {})]
     return OmegaConf.to_container(OmegaConf.merge(*[OmegaConf.create(layer) for layer in layers]))
+
+
+def evaluation_points_reached(done: int, total: int, points: int) -> int:
+    """How many of the `points` evaluation points (k / points of the budget `total`, k =
+    1..points) `done` steps have reached; the schedule `eval_points` sets, in any unit."""
+    return min(points, done * points // total)
+
+
+def next_evaluation_point(done: int, total: int, points: int) -> int:
+    """The steps at which the next evaluation point falls (`total` once all are reached)."""
+    k = evaluation_points_reached(done, total, points) + 1
+    return min(total, -(-k * total // points))
 
 
 def field_docs(cls) -> dict[str, str]:
@@ -498,7 +509,7 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.preset in PRESET_NAMES, "preset", cfg.preset, str(list(PRESET_NAMES)))
     _check(cfg.total_steps > 0, "total_steps", cfg.total_steps, "> 0")
     _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
-    _check(cfg.eval_every >= 1, "eval_every", cfg.eval_every, ">= 1")
+    _check(cfg.eval_points >= 1, "eval_points", cfg.eval_points, ">= 1")
     _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
     _check(cfg.tb_video_decisions >= 0, "tb_video_decisions", cfg.tb_video_decisions, ">= 0")
     _check(cfg.devices >= 0, "devices", cfg.devices, "0 (all local devices) or a count >= 1")
@@ -668,8 +679,11 @@ def to_dict(cfg: TrainConfig) -> dict:
 
 def from_dict(values: dict) -> TrainConfig:
     """A saved config; keys added since it was written take their defaults (and
-    `model_cfg`, the name `net` had in config files written before, is read as `net`)."""
-    values = {k: v for k, v in values.items() if k != "provenance"}  # the code that trained it (train.py)
+    `model_cfg`, the name `net` had in config files written before, is read as `net`;
+    `eval_every` is dropped)."""
+    # `provenance`: the code that trained it (train.py); `eval_every`: the evaluation
+    # period (in chunks) that `eval_points` replaced (a resumed run evaluates at points)
+    values = {k: v for k, v in values.items() if k not in ("provenance", "eval_every")}
     if "model_cfg" in values and "net" not in values:
         values = {("net" if k == "model_cfg" else k): v for k, v in values.items()}
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))

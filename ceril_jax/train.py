@@ -493,18 +493,28 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
         record.start(t0)
     # Compiled here, outside the handlers below: a tracing or shape error is a
     # programming error and keeps its traceback.
-    train_chunk = train_chunk.lower(runner).compile()
+    # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
+    # last at its end: each chunk stops at the next point, so every run evaluates at the
+    # same fractions of its budget, and a resumed run where an uninterrupted one does.
+    budget = cfg.total_steps * cfg.sim.substeps
+
+    def reached(record) -> int:
+        return C.evaluation_points_reached(record.substeps, budget, cfg.eval_points)
+
+    def untils():
+        ends = [C.next_evaluation_point(r.substeps, budget, cfg.eval_points) for r in records]
+        return np.asarray(ends if vmapped else ends[0], np.int32)
+
+    train_chunk = train_chunk.lower(runner, untils()).compile()
     evaluate = evaluate.lower(runner.params, eval_keys()).compile()
     finiteness = jax.jit(partial(leaf_finiteness, seeds=vmapped)).lower(_learnt(runner)).compile()
-    # Evaluations every `eval_every` chunks, counted in updates from the run's start: a
-    # resumed run evaluates where an uninterrupted one does.
-    period = cfg.eval_every * cfg.updates_per_chunk
     training = [i for i, r in enumerate(records) if r.training]
     try:
         while training:
             t_chunk = time.perf_counter()
+            before = [reached(r) for r in records]
             try:
-                new_runner, metrics = train_chunk(runner)
+                new_runner, metrics = train_chunk(runner, untils())
                 metrics = jax.device_get(metrics)
             except jax.errors.JaxRuntimeError as e:
                 if not host_env_failed(e):
@@ -531,12 +541,7 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
             if not training:  # every run stopped on non-finite values
                 break
             runner = new_runner
-            due = [
-                i
-                for i in training
-                if records[i].update // period > (records[i].update - cfg.updates_per_chunk) // period
-                or not records[i].training
-            ]
+            due = [i for i in training if reached(records[i]) > before[i] or not records[i].training]
             if due:
                 try:
                     returns = np.asarray(evaluate(runner.params, eval_keys()))

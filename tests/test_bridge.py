@@ -274,7 +274,7 @@ TINY = [
     "ppo.minibatch_size=8",
     "ppo.epochs=1",
     "updates_per_chunk=1",
-    "eval_every=1",
+    "eval_points=1000",
     "eval_episodes=2",
     "net.channels=[4,8,8]",
     "net.kernels=[4,2,2]",
@@ -327,16 +327,16 @@ BRIDGED_STATE = TINY + ["env=gym:CartPole-v1", "model=state", "ppo.num_steps=16"
 @pytest.mark.slow
 def test_bridged_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
     """SIGKILL after the first checkpoints, then `resume=`: CartPole's host state saved
-    beside each checkpoint is put back, so metrics, evaluations (every 3 updates: the
-    kill falls between two), the best checkpoint and the final evaluation are the
-    uninterrupted run's."""
+    beside each checkpoint is put back, so metrics, evaluations (at updates 4, 7, 11 and
+    14: the kill falls before the first), the best checkpoint and the final evaluation
+    are the uninterrupted run's."""
     import os
     import signal
     import subprocess
     import sys
     import time
 
-    args = BRIDGED_STATE + ["eval_every=3", "total_steps=448"]
+    args = BRIDGED_STATE + ["eval_points=4", "total_steps=448"]
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     assert main(args + [f"out={straight}"]) == 0
     proc = subprocess.Popen(
@@ -365,7 +365,7 @@ def test_bridged_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
 
 def test_host_env_that_cannot_save_its_state_resumes_with_new_episodes(tmp_path, capsys):
     out = tmp_path / "toy"
-    args = BRIDGED_STATE + ["env=gym:CerilTest/Toy-v0", "eval_every=100"]
+    args = BRIDGED_STATE + ["env=gym:CerilTest/Toy-v0", "eval_points=1"]
     assert main(args + ["total_steps=64", f"out={out}"]) == 0
     assert not (out / "host_state").exists()  # nothing saved for it
     capsys.readouterr()

@@ -33,7 +33,7 @@ OTHER_VALUES = {
     "total_steps": (12345, []),
     "out": ("runs/elsewhere", []),
     "updates_per_chunk": (3, []),
-    "eval_every": (5, []),
+    "eval_points": (5, []),
     "eval_episodes": (7, []),
     "eval_deterministic": (False, []),
     "tb_video_decisions": (9, []),

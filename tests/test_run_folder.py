@@ -21,7 +21,7 @@ from tiny import TINY
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
 # A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
-TINY = [*TINY, "model=state", "eval_every=2", "total_steps=128"]
+TINY = [*TINY, "model=state", "eval_points=2", "total_steps=128"]
 
 
 def tree_digest(folder: Path) -> dict[str, str]:
@@ -77,12 +77,12 @@ def test_resume_applies_allowed_overrides_and_cleans_temporaries(finished_run, t
     orbax_tmp = out / "checkpoints" / "99.orbax-checkpoint-tmp-1765000000000000"  # a save killed midway
     orbax_tmp.mkdir()
     (orbax_tmp / "_CHECKPOINT_METADATA").write_text("{")
-    assert main([f"resume={out}", "total_steps=192", "eval_every=1"]) == 0
+    assert main([f"resume={out}", "total_steps=192", "eval_points=6"]) == 0
     err = capsys.readouterr().err
     assert "metrics.csv.tmp" in err and not list(out.glob("*.tmp"))
     assert not orbax_tmp.exists() and 99 not in [int(p.name) for p in (out / "checkpoints").iterdir()]
     config = (out / "config.yaml").read_text()
-    assert "total_steps: 192" in config and "eval_every: 1" in config
+    assert "total_steps: 192" in config and "eval_points: 6" in config
     updates = [int(float(row.split(",")[0])) for row in (out / "metrics.csv").read_text().splitlines()[1:]]
     first = json.loads((finished_run / "eval.json").read_text())["updates"]
     assert updates == list(range(1, len(updates) + 1)) and len(updates) > first  # continued, no update repeated

@@ -152,8 +152,9 @@ def tensorboard_images(folder: Path) -> list[str]:
 
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     # With the observation statistics, which must resume with the parameters.
-    # Evaluations every 3 updates: the kill (after checkpoint 2) falls between two.
-    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_every=3"]
+    # Evaluations at updates 4, 7 and 10 (a third of the budget each): the kill (after
+    # checkpoint 2) falls before the first.
+    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_points=3"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     straight = tmp_path / "straight"
     subprocess.run(
@@ -189,7 +190,10 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
         [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((d / "evals.json").read_text())]
         for d in (straight, killed)
     ]
-    assert evals[0] == evals[1] and [e["update"] for e in evals[0]][:3] == [3, 6, 9]
+    # each evaluation at the first update whose env steps reach k / 3 of the budget
+    steps = _numbers(killed / "metrics.csv")["env_steps"]
+    points = [int(np.argmax(steps >= k * 320 / 3)) + 1 for k in (1, 2, 3)]
+    assert evals[0] == evals[1] and [e["update"] for e in evals[0]] == points
     assert [p.name for p in (killed / "best").iterdir()] == [p.name for p in (straight / "best").iterdir()]
 
 
@@ -204,7 +208,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
             *TINY,
             "model=state",
             "total_steps=100000",
-            "eval_every=1000",
+            "eval_points=1",
             f"out={out}",
         ],
         env=env,
@@ -315,8 +319,8 @@ def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
         trainer = real(cfg, *args, **kwargs)
 
         @jax.jit
-        def chunk(runner):
-            runner, metrics = trainer.train_chunk(runner)
+        def chunk(runner, until):
+            runner, metrics = trainer.train_chunk(runner, until)
             if poison == "parameter":
                 return runner.replace(params=_poison_one_parameter(runner.params, runner.update)), metrics
             return runner, {**metrics, poison: jnp.where(runner.update >= 3, jnp.nan, metrics[poison])}
@@ -325,7 +329,7 @@ def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
 
     monkeypatch.setattr(T, "make_train", poisoned)
     out = tmp_path / "nan"
-    assert main(TINY + ["model=state", "total_steps=256", "eval_every=100", f"out={out}"]) == 1
+    assert main(TINY + ["model=state", "total_steps=256", "eval_points=1", f"out={out}"]) == 1
     err = capsys.readouterr().err
     assert "non-finite values at update 3 (" + named in err, err
     assert "the last finite checkpoint (update 2) is kept" in err

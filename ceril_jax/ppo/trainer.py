@@ -155,7 +155,9 @@ class Trainer(NamedTuple):
     rollout: Callable[[Runner], tuple[Runner, Transition]]  # one rollout [T, E], no update
     # (Runner after the rollout, its Transition [T, E]) -> (advantages, returns) [T, E]
     targets: Callable[[Runner, Transition], tuple[jax.Array, jax.Array]]
-    train_chunk: Callable[[Runner], tuple[Runner, dict[str, jax.Array]]]  # updates_per_chunk updates, their metrics
+    # (runner, until) -> up to updates_per_chunk updates, stopping once `until` sub-steps
+    # (default: the budget) are done, and their metrics
+    train_chunk: Callable[..., tuple[Runner, dict[str, jax.Array]]]
     # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
     eval_step: Callable[[Params, State, Any, jax.Array, jax.Array], tuple[State, nets.AgentOutput, jax.Array]]
     # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
@@ -391,18 +393,20 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         )
         return runner, metrics
 
-    def update_within_budget(runner: Runner, _):
-        """An update while the budget's sub-steps are not all done, else nothing (its
-        metrics zero, `performed` 0): a chunk stops at the budget, not at its end."""
+    def update_until(until, runner: Runner, _):
+        """An update while fewer than `until` sub-steps are done, else nothing (its
+        metrics zero, `performed` 0): a chunk stops at the budget or at the next
+        evaluation point, not at its end."""
         shapes = jax.eval_shape(lambda r: update_step(r, None)[1], runner)
         skipped = lambda r: (r, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))  # noqa: E731
-        return jax.lax.cond(runner.substeps < budget, lambda r: update_step(r, None), skipped, runner)
+        return jax.lax.cond(runner.substeps < until, lambda r: update_step(r, None), skipped, runner)
 
     shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
 
-    @partial(jax.jit, in_shardings=(shardings,), out_shardings=(shardings, replicated(mesh)))
-    def train_chunk(runner: Runner):
-        return jax.lax.scan(update_within_budget, runner, None, length=cfg.updates_per_chunk)
+    @partial(jax.jit, in_shardings=(shardings, replicated(mesh)), out_shardings=(shardings, replicated(mesh)))
+    def train_chunk(runner: Runner, until=budget):
+        until = jnp.minimum(jnp.asarray(until, jnp.int32), budget)
+        return jax.lax.scan(partial(update_until, until), runner, None, length=cfg.updates_per_chunk)
 
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
