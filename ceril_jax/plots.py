@@ -74,3 +74,28 @@ def run_curve(evals: list[dict], path: Path, env: str, title: str) -> None:
     s = np.array([e["std_return"] for e in evals])
     curve = {"x": x, "y": m[None], "band": (m - s, m + s), "label": "mean +- std over evaluation episodes"}
     curves_figure(path, title, [curve] if evals else [], env=env, size=(5.0, 3.2))
+
+
+def profile_figure(path: Path, thresholds, curves: list[tuple[str, np.ndarray]], envs: list[str]) -> None:
+    """rliable's performance profile: per curve (label, [thresholds] fractions), the
+    fraction of runs whose normalised final return exceeds each threshold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for i, (label, fractions) in enumerate(curves):
+        ax.plot(thresholds, fractions, color=f"C{i % 10}", linestyle="-" if i < 10 else "--", label=label)
+    ax.axvline(1.0, color="grey", linestyle=":", linewidth=1, label="the paper's best entry")
+    ax.set_xlabel("normalised final return (0: random policy, 1: the paper's best entry)")
+    ax.set_ylabel("fraction of runs above")
+    ax.set_title(f"performance profile over {', '.join(envs)}")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="lower left")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write(path, buf.getvalue())

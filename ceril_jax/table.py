@@ -1,24 +1,33 @@
 """The paper's Table 1, rebuilt: every env x model x seed at its preset, one command.
 
     python -m ceril_jax.table [envs=cartpole,pendulum,mountaincar] [models=ceril,naturecnn,naturecnn_e,snn,state]
-                              [seeds=0,1,2] [budget=1.0] [out=results] [train=true] [vmap_seeds=true]
+                              [seeds=tuning] [budget=1.0] [out=results] [train=true] [vmap_seeds=true]
 
 Each run trains `python -m ceril_jax.train env=E model=M seed=S` at the preset (the same
 env-step budget for every model of an env; `budget=` scales it, for a quick look) into
-`out/runs/<env>/<model>/seed<S>/`. A finished run is skipped, a killed one resumed, one
-finished at a smaller budget extended (resume with the larger `total_steps`) unless its
-learning rate was annealed over the smaller budget (the extension would not follow the
-larger budget's schedule: reported, kept as it is), and one whose settings differ from
-the current preset reported as stale and left untouched. The fresh seeds of `state`
-train together, vmapped in one program (`python -m ceril_jax.train seeds=...`; pure-JAX
-envs), unless `vmap_seeds=false`; the convolutional models train seed by seed.
-`train=false` only rebuilds the table and plots from the run folders. Pong is opt-in
-(`envs=pong`). Writes `out/table.md`, `out/table.csv` and `out/<env>.png`.
+`out/runs/<env>/<model>/seed<S>/`. `seeds` takes integers and the named sets `tuning`
+(0-2, the seeds the presets were chosen on) and `held-out` (100-104, which no decision
+about a preset may look at); `seeds=tuning,held-out` gives a row per set.
+
+A finished run is skipped, a killed one resumed, one finished at a smaller budget
+extended (resume with the larger `total_steps`) unless its learning rate was annealed
+over the smaller budget (the extension would not follow the larger budget's schedule:
+reported, kept as it is), and one whose settings differ from the current preset reported
+as stale and left untouched. The fresh seeds of `state` train together, vmapped in one
+program (`python -m ceril_jax.train seeds=...`; pure-JAX envs), unless
+`vmap_seeds=false`; the convolutional models train seed by seed. `train=false` only
+rebuilds the table and plots from the run folders. Pong is opt-in (`envs=pong`).
+
+Writes `out/table.md` and `out/table.csv` (per row: the mean final return with its 95%
+bootstrap interval, the sample std, the IQM from 5 seeds, the best of the scheduled
+evaluations; `ceril_jax.stats`), `out/<env>.png` and the performance profile
+`out/profile.png` (`profile`).
 """
 
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import subprocess
@@ -29,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax import plots
+from ceril_jax import plots, stats
 from ceril_jax.nets.registry import MODELS
 from ceril_jax.provenance import code_version
 from ceril_jax.sim import is_bridged
@@ -48,10 +57,19 @@ LABELS = {
     "snn": "SNN (events)",
     "state": "MLP (true state)",
 }
+# A random policy's return per env, the 0 of the normalised scores (`profile.png`):
+# gymnasium's CartPole-v1, Pendulum-v1 and MountainCar-v0 over 100 seeded episodes of
+# uniform actions (tests/test_table.py measures them again); Pong's from the DQN paper
+# (Mnih et al., Nature 2015, Extended Data Table 2).
+RANDOM_RETURN = {"cartpole": 23.7, "pendulum": -1207.6, "mountaincar": -200.0, "pong": -20.7}
+# Named seed sets. No decision about a preset, a default or a recipe may look at a run
+# on the held-out seeds: the presets were tuned on seeds 0-2, and the held-out rows say
+# how they do on seeds they never saw.
+SEED_SETS = {"tuning": (0, 1, 2), "held-out": (100, 101, 102, 103, 104)}
 DEFAULTS = {
     "envs": "cartpole,pendulum,mountaincar",
     "models": ",".join(C.MODELS),
-    "seeds": "0,1,2",
+    "seeds": "tuning",
     "budget": 1.0,
     "out": "results",
     "train": True,
@@ -67,6 +85,11 @@ class Cell:
     folder: Path
     argv: tuple[str, ...]  # the trainer's command line for a fresh run
     total_steps: int
+
+    @property
+    def seed_set(self) -> str:
+        """The named seed set the seed belongs to ('other' for none)."""
+        return next((name for name, seeds in SEED_SETS.items() if self.seed in seeds), "other")
 
 
 def grid(envs, models, seeds, budget: float, out: Path) -> list[Cell]:
@@ -163,75 +186,174 @@ def _launch(what: str, argv: list[str], log: Path) -> int:
         ).returncode
 
 
+def scheduled_best(evals: list[dict], total_steps: int, points: int = C.TrainConfig.eval_points) -> tuple[float, int]:
+    """(best mean return, how many evaluations it is the best of) over a run's
+    evaluations at the `eval_points` schedule: for each point k / points of the budget,
+    the first evaluation at or past it. A run trained on that schedule has exactly one
+    there (`points` of them); a run evaluated more often is read at the same points, so
+    that `best` is the maximum of the same count in every env; one evaluated less often
+    has fewer."""
+    chosen = []
+    for k in range(1, points + 1):
+        at = next((e for e in evals if e["env_steps"] >= k * total_steps / points), None)
+        if at is not None and at not in chosen:
+            chosen.append(at)
+    chosen = chosen or evals[-1:]
+    return max(e["mean_return"] for e in chosen), len(chosen)
+
+
+def _run_result(cell: Cell) -> dict | None:
+    """A finished run's eval.json, with its best over the scheduled evaluations."""
+    path = cell.folder / "eval.json"
+    summary = json.loads(path.read_text()) if path.exists() else {}
+    if summary.get("status") != "finished":
+        return None
+    evals_path = cell.folder / "evals.json"
+    evals = json.loads(evals_path.read_text()) if evals_path.exists() else []
+    total = _saved_config(cell.folder)["total_steps"] if (cell.folder / "config.yaml").exists() else cell.total_steps
+    best, count = scheduled_best(evals, total) if evals else (summary["best_mean_return"], 0)
+    return summary | {"scheduled_best": best, "scheduled_evaluations": count}
+
+
 def collect(cells: list[Cell], stale: dict) -> list[dict]:
-    """One row per (env, model): the finished seeds' results at the current preset."""
+    """One row per (env, model, seed set): the finished seeds' results at the current
+    preset, with the aggregates of `ceril_jax.stats`. A seed set other than the first
+    one asked for gets a row only where some of its seeds have a run folder."""
     rows = []
+    sets = list(dict.fromkeys(c.seed_set for c in cells))
     for env in dict.fromkeys(c.env for c in cells):
         for model in dict.fromkeys(c.model for c in cells if c.env == env):
-            mine = [c for c in cells if c.env == env and c.model == model]
-            results = []
-            for c in mine:
-                path = c.folder / "eval.json"
-                summary = json.loads(path.read_text()) if path.exists() else {}
-                if summary.get("status") == "finished" and c not in stale:
-                    results.append(summary)
-            final = np.array([r["mean_return"] for r in results])
-            best = np.array([r["best_mean_return"] for r in results])
-            rows.append(
-                dict(
-                    env=env,
-                    model=model,
-                    seeds=len(results),
-                    of=len(mine),
-                    final_mean=float(final.mean()) if results else None,
-                    final_std=float(final.std()) if results else None,
-                    best_mean=float(best.mean()) if results else None,
-                    env_steps=float(np.mean([r["env_steps"] for r in results])) if results else None,
-                    wall_s=float(np.mean([r["wall_s"] for r in results])) if results else None,
-                    # seeds trained in one program each report the program's wall time
-                    program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
-                    paper=PAPER_TABLE.get(env, {}).get(model),
-                    older_code=sum(not current_code(r) for r in results),
-                )
-            )
+            for seed_set in sets:
+                mine = [c for c in cells if (c.env, c.model, c.seed_set) == (env, model, seed_set)]
+                if not mine or (seed_set != sets[0] and not any(c.folder.exists() for c in mine)):
+                    continue
+                results = [r for c in mine if c not in stale and (r := _run_result(c)) is not None]
+                rows.append(_row(env, model, seed_set, mine, results))
     return rows
 
 
+def _row(env: str, model: str, seed_set: str, cells: list[Cell], results: list[dict]) -> dict:
+    final = np.array([r["mean_return"] for r in results])
+    none = dict.fromkeys(("final_mean", "ci_low", "ci_high", "final_std", "iqm", "best_mean", "env_steps", "wall_s"))
+    numbers = none
+    if results:
+        mean, low, high = stats.mean_ci(final)
+        numbers = dict(
+            final_mean=mean,
+            ci_low=low,
+            ci_high=high,
+            final_std=stats.sample_std(final),
+            iqm=stats.iqm(final) if final.size >= 5 else None,
+            best_mean=float(np.mean([r["scheduled_best"] for r in results])),
+            env_steps=float(np.mean([r["env_steps"] for r in results])),
+            wall_s=float(np.mean([r["wall_s"] for r in results])),
+        )
+    return dict(
+        env=env,
+        model=model,
+        seed_set=seed_set,
+        seed_list=seed_ranges(c.seed for c in cells),
+        seeds=len(results),
+        of=len(cells),
+        **numbers,
+        # the fewest evaluations a run's best is taken over (fewer than eval_points:
+        # a run evaluated less often than the schedule)
+        best_of=min((r["scheduled_evaluations"] for r in results), default=None),
+        # seeds trained in one program each report the program's wall time
+        program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
+        paper=PAPER_TABLE.get(env, {}).get(model),
+        older_code=sum(not current_code(r) for r in results),
+        finals=",".join(f"{v:.2f}" for v in final),
+    )
+
+
+def seed_ranges(seeds) -> str:
+    """Seeds as runs of consecutive integers: 0-2,5,100-104."""
+    parts, seeds = [], sorted(seeds)
+    for seed in seeds:
+        if parts and seed == parts[-1][1] + 1:
+            parts[-1][1] = seed
+        else:
+            parts.append([seed, seed])
+    return ",".join(f"{a}-{b}" if b > a + 1 else f"{a},{b}" if b > a else f"{a}" for a, b in parts)
+
+
+# What a run's numbers depend on: the package less the modules that only report them.
+TRAINING_CODE = (
+    "ceril_jax",
+    ":(exclude)ceril_jax/table.py",
+    ":(exclude)ceril_jax/plots.py",
+    ":(exclude)ceril_jax/stats.py",
+)
+
+
 def current_code(summary: dict) -> bool:
-    """Whether a run's eval.json says this checkout's commit, unmodified, trained it all."""
-    now = code_version()
+    """Whether every commit eval.json names trained the run unmodified and holds the same
+    training code (`TRAINING_CODE`) as this checkout's files: a later commit that changed
+    only the docs, the tests or the table's own code, or that only added modules, leaves
+    a run current (a module a run used that changed shows as modified)."""
     code = summary.get("code") or [{}]
-    return now["commit"] is not None and all(c.get("commit") == now["commit"] and c.get("dirty") is False for c in code)
+    if code_version()["commit"] is None:
+        return False
+    return all(c.get("dirty") is False and c.get("commit") and _same_training_code(c["commit"]) for c in code)
+
+
+@functools.cache
+def _same_training_code(commit: str) -> bool:
+    """Whether `commit`'s training code equals the checkout's files (git says so)."""
+    from ceril_jax.provenance import ROOT
+
+    diff = subprocess.run(
+        ["git", "-C", str(ROOT), "diff", "--quiet", "--diff-filter=a", commit, "--", *TRAINING_CODE],
+        capture_output=True,
+    )
+    return diff.returncode == 0
 
 
 def markdown(rows: list[dict]) -> str:
-    f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"
+    f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"  # noqa: E731
+    points = C.TrainConfig.eval_points
     lines = [
-        "| env | model | final return (mean +- std over seeds) | best evaluation (mean over seeds) | env steps | wall per run | paper (Table 1) |",
-        "|---|---|---|---|---|---|---|",
+        "| env | model | seeds | final return: mean [95% CI] | std | IQM | best evaluation "
+        "| env steps | wall per run | paper (Table 1) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        final = "not run" if r["final_mean"] is None else f"{f(r['final_mean'])} +- {f(r['final_std'])}"
-        older = f"; {r['older_code']} by older code" if r["older_code"] else ""
-        seeds = (
-            ""
-            if not r["seeds"]
-            else f" ({r['seeds']} seed{'s' if r['seeds'] > 1 else ''}{older})"
-            if r["seeds"] == r["of"]
-            else f" ({r['seeds']} of {r['of']} seeds{older})"
-        )
+        seeds = f"{r['seed_set']} {r['seed_list']}"
+        if r["seeds"] != r["of"]:
+            seeds += f", {r['seeds']} finished"
+        if r["older_code"]:
+            seeds += f"; {r['older_code']} by older code"
+        if r["final_mean"] is None:
+            final = "not run"
+        else:
+            final = f"{f(r['final_mean'])} [{f(r['ci_low'])}, {f(r['ci_high'])}]"
+        best = f(r["best_mean"])
+        if r["best_of"] is not None and r["best_of"] < points:
+            best += f" (of {r['best_of']})"
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         if r["program_seeds"] > 1:
             wall += f" ({r['program_seeds']} seeds in one program)"
+        steps = plots.format_steps(r["env_steps"]) if r["env_steps"] else "-"
         lines.append(
-            f"| {r['env']} | {r['model']} | {final}{seeds} | {f(r['best_mean'])} | {plots.format_steps(r['env_steps']) if r['env_steps'] else '-'} "
-            f"| {wall} | {f(r['paper'])} |"
+            f"| {r['env']} | {r['model']} | {seeds} | {final} | {f(r['final_std'])} | {f(r['iqm'])} | {best} "
+            f"| {steps} | {wall} | {f(r['paper'])} |"
         )
+    lines += [
+        "",
+        "Final return: the greedy policy at the end of the budget, each seed's mean over its evaluation "
+        "episodes; the mean over seeds with its 95% percentile bootstrap interval (rliable's); std: the "
+        "sample std over seeds; IQM: the interquartile mean, with 5 seeds or more. Best evaluation: the "
+        f"best of the {points} evaluations at 1/{points}, 2/{points}, ... of the budget, the mean over "
+        f"seeds ('of n': runs evaluated less often, read at fewer points). Held-out seeds "
+        f"{'-'.join(str(s) for s in SEED_SETS['held-out'][::4])}: no preset was chosen on them.",
+    ]
     if any(r["older_code"] for r in rows):
         lines += [
             "",
-            "n by older code: n of the row's runs were trained by another commit than this checkout's, "
-            "by modified files, or before runs recorded their code (eval.json's `code`).",
+            "n by older code: n of the row's runs were trained by training code other than this checkout's "
+            "(ceril_jax/ less the table's own modules), by modified files, or before runs recorded their code "
+            "(eval.json's `code`).",
         ]
     return "\n".join(lines) + "\n"
 
@@ -245,23 +367,58 @@ def csv_text(rows: list[dict]) -> str:
 
 
 def plot(env: str, cells: list[Cell], stale: dict, path: Path) -> None:
-    """Evaluation return against env steps, a colour per model: the mean over its current
-    seeds with their min-max band, and the paper's value dashed."""
+    """Evaluation return against env steps, a colour per model and seed set: the mean
+    over its current seeds with their min-max band, and the paper's value dashed."""
     curves = []
+    sets = list(dict.fromkeys(c.seed_set for c in cells))
     for model in dict.fromkeys(c.model for c in cells if c.env == env):
-        runs = []
-        for c in cells:
-            if c.env == env and c.model == model and (c.folder / "evals.json").exists() and c not in stale:
-                evals = json.loads((c.folder / "evals.json").read_text())
-                runs.append((np.array([e["env_steps"] for e in evals]), np.array([e["mean_return"] for e in evals])))
-        n = min((len(x) for x, _ in runs), default=0)
-        curves.append({
-            "x": np.mean([x[:n] for x, _ in runs], axis=0) if runs else None,
-            "y": np.stack([y[:n] for _, y in runs]) if runs else None,
-            "label": f"{LABELS[model]} ({len(runs)} seed{'' if len(runs) == 1 else 's'})" if runs else LABELS[model],
-            "reference": PAPER_TABLE.get(env, {}).get(model),
-        })  # fmt: skip
+        for seed_set in sets:
+            runs = []
+            for c in cells:
+                if (c.env, c.model, c.seed_set) == (env, model, seed_set) and (c.folder / "evals.json").exists():
+                    if c not in stale:
+                        evals = json.loads((c.folder / "evals.json").read_text())
+                        runs.append(([e["env_steps"] for e in evals], [e["mean_return"] for e in evals]))
+            if not runs and seed_set != sets[0]:
+                continue
+            n = min((len(x) for x, _ in runs), default=0)
+            named = f", {seed_set} seeds" if len(sets) > 1 else ""
+            curves.append({
+                "x": np.mean([x[:n] for x, _ in runs], axis=0) if runs else None,
+                "y": np.stack([y[:n] for _, y in runs]) if runs else None,
+                "label": f"{LABELS[model]}{named} ({len(runs)})" if runs else LABELS[model],
+                "reference": PAPER_TABLE.get(env, {}).get(model) if seed_set == sets[0] else None,
+            })  # fmt: skip
     plots.curves_figure(path, env, curves, env=env)
+
+
+PROFILE_THRESHOLDS = np.linspace(0.0, 2.0, 201)
+
+
+def profile(rows: list[dict], path: Path) -> bool:
+    """rliable's performance profile of each (model, seed set) over the envs where every
+    one of its seeds finished: the fraction of runs whose final return, normalised
+    between a random policy (0) and the paper's best entry for the env (1), exceeds
+    each threshold. Written where some model has every env of the table; whether it
+    was."""
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    curves = []
+    for model in dict.fromkeys(r["model"] for r in rows):
+        for seed_set in dict.fromkeys(r["seed_set"] for r in rows):
+            mine = [r for r in rows if (r["model"], r["seed_set"]) == (model, seed_set)]
+            if len(mine) != len(envs) or any(not r["seeds"] or r["seeds"] != r["of"] for r in mine):
+                continue
+            scores = np.stack([
+                stats.normalized([float(v) for v in r["finals"].split(",")], RANDOM_RETURN[r["env"]],
+                                 max(PAPER_TABLE[r["env"]].values()))
+                for r in mine
+            ], axis=1)  # fmt: skip
+            label = f"{LABELS[model]}, {seed_set} seeds ({scores.shape[0]} x {len(envs)} envs)"
+            curves.append((label, stats.score_distribution(scores, PROFILE_THRESHOLDS)))
+    if not curves:
+        return False
+    plots.profile_figure(path, PROFILE_THRESHOLDS, curves, envs)
+    return True
 
 
 def _parse(argv: list[str]) -> dict:
@@ -277,13 +434,18 @@ def _parse(argv: list[str]) -> dict:
         C._check_env(env)
     for model in models:
         C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
+    seeds = []
+    for token in (t for t in str(options["seeds"]).split(",") if t):
+        if token in SEED_SETS:
+            seeds += SEED_SETS[token]
+        else:
+            C._check(token.lstrip("-").isdigit(), "seeds", token, f"integers or the seed sets {list(SEED_SETS)}")
+            seeds.append(int(token))
+    C._check(bool(seeds) and len(set(seeds)) == len(seeds), "seeds", options["seeds"], "each seed once")
     try:
-        seeds = [int(s) for s in str(options["seeds"]).split(",") if s]
         budget = float(options["budget"])
     except ValueError:
-        raise ValueError(
-            f"seeds={options['seeds']!r} / budget={options['budget']!r}: seeds are integers, budget a number"
-        ) from None
+        raise ValueError(f"budget={options['budget']!r} is invalid: allowed values are numbers > 0") from None
     C._check(budget > 0, "budget", budget, "> 0 (a fraction of each preset's env steps)")
     flags = {}
     for name in ("train", "vmap_seeds"):
@@ -345,6 +507,7 @@ def main(argv: list[str]) -> int:
     atomic_write(out / "table.csv", csv_text(rows))
     for env in opts["envs"]:
         plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
+    profile(rows, out / "profile.png")
     print(markdown(rows))
     for group, log in failed:
         print(f"[table] failed: {', '.join(str(c.folder) for c in group)} (log: {log})", file=sys.stderr)

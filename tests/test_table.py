@@ -65,7 +65,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
         line for line in (tmp_path / "table.md").read_text().splitlines() if line.startswith("| cartpole | state |")
     )
     mean = sum(s["mean_return"] for s in summaries) / 2
-    assert f"{mean:,.1f} +-" in row and "(2 seeds in one program)" in row
+    assert f"| {mean:,.1f} [" in row and "(2 seeds in one program)" in row
     assert (tmp_path / "table.csv").read_text().startswith("env,model,seeds")
     assert (tmp_path / "cartpole.png").stat().st_size > 10_000
     # Again: nothing to train; a run whose settings no longer match the preset is left alone.
@@ -81,7 +81,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
     assert "seed0: trained with other settings" not in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
-    assert "(1 of 2 seeds" in (tmp_path / "table.md").read_text()
+    assert "| tuning 0,1, 1 finished |" in (tmp_path / "table.md").read_text()
     # A larger budget: the state preset anneals its rate over the budget, so the finished
     # run is not extended (its schedule ended at the smaller one) and stays in the table.
     assert table.main(["envs=cartpole", "seeds=0", "budget=0.008", f"out={tmp_path}", "models=state"]) == 0
@@ -104,19 +104,101 @@ def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
     """A run whose eval.json names this checkout's commit, unmodified, is current; one by
     another commit, by modified files, or with no code recorded is counted in its row."""
     monkeypatch.setattr(table, "code_version", lambda: {"version": "0.1.0", "commit": "abc", "dirty": False})
+    monkeypatch.setattr(table, "_same_training_code", lambda commit: commit == "abc")
     codes = [
         [{"version": "0.1.0", "commit": "abc", "dirty": False}],
         [{"version": "0.1.0", "commit": "abc", "dirty": False}, {"version": "0.1.0", "commit": "old", "dirty": False}],
         [{"version": "0.1.0", "commit": "abc", "dirty": True}],
         None,  # written before runs recorded their code
     ]
-    cells = table.grid(["cartpole"], ["state"], range(len(codes)), 1.0, tmp_path)
+    cells = table.grid(["cartpole"], ["state"], range(10, 10 + len(codes)), 1.0, tmp_path)
     for cell, code in zip(cells, codes):
         cell.folder.mkdir(parents=True)
         summary = {"status": "finished", "mean_return": 1.0, "best_mean_return": 1.0, "env_steps": 10, "wall_s": 1}
         cell.folder.joinpath("eval.json").write_text(json.dumps(summary | ({"code": code} if code else {})))
     (row,) = table.collect(cells, {})
     assert row["older_code"] == 3 and row["seeds"] == 4
-    assert "(4 of 5 seeds; 3 by older code)" in table.markdown([row | {"of": 5}])
-    assert "(4 seeds; 3 by older code)" in table.markdown([row])
+    assert "| other 10-13, 4 finished; 3 by older code |" in table.markdown([row | {"of": 5}])
+    assert "| other 10-13; 3 by older code |" in table.markdown([row])
     assert "older code" not in table.markdown([row | {"older_code": 0}])
+
+
+def test_aggregates_with_known_values():
+    """NumPy references worked by hand: the IQM cuts floor(n / 4) scores at each end; the
+    bootstrap of two scores draws means 0, 0.5 and 1 (1/4, 1/2, 1/4): the 95% interval is
+    [0, 1]; one score repeated has the interval of a point; the sample std has ddof 1."""
+    assert table.stats.iqm([8, 1, 7, 2, 6, 3, 5, 4]) == 4.5  # the mean of 3, 4, 5, 6
+    assert table.stats.iqm([1, 2, 3, 4, 100]) == 3.0  # 2, 3, 4
+    assert table.stats.iqm([1, 2, 9]) == 4.0  # n < 4: nothing cut
+    assert table.stats.mean_ci([0.0, 1.0]) == (0.5, 0.0, 1.0)
+    assert table.stats.mean_ci([3.0, 3.0, 3.0]) == (3.0, 3.0, 3.0)
+    assert table.stats.sample_std([1.0, 3.0]) == pytest.approx(2**0.5) and table.stats.sample_std([5.0]) == 0.0
+    scores = [[0.2, 1.1], [0.5, 0.9]]  # runs x envs
+    assert list(table.stats.score_distribution(scores, [0.0, 0.5, 1.0])) == [1.0, 0.5, 0.25]
+
+
+def test_aggregates_equal_rliables():
+    """The mean's bootstrap interval, the IQM and the score distribution against rliable
+    itself (its `stats` extra): the interval within 2% of the scores' range (both are
+    50,000 random resamples), the others exactly."""
+    pytest.importorskip("rliable", reason="rliable is not installed (pip install -e '.[stats]')")
+    import numpy as np
+    from rliable import library, metrics
+
+    rng = np.random.default_rng(7)
+    for n in (3, 5, 10):
+        scores = rng.normal(100.0, 30.0, n)
+        mean, low, high = table.stats.mean_ci(scores)
+        points, intervals = library.get_interval_estimates(
+            {"m": scores[:, None]}, lambda x: np.array([np.mean(x)]), reps=50_000, random_state=np.random.RandomState(0)
+        )
+        assert mean == pytest.approx(points["m"][0])
+        tolerance = 0.02 * np.ptp(scores)
+        assert abs(low - intervals["m"][0, 0]) < tolerance and abs(high - intervals["m"][1, 0]) < tolerance
+        assert table.stats.iqm(scores) == pytest.approx(metrics.aggregate_iqm(scores[:, None]))
+    matrix = rng.uniform(-0.2, 1.4, (5, 3))
+    taus = np.linspace(0, 1.5, 31)
+    np.testing.assert_allclose(table.stats.score_distribution(matrix, taus), library.score_distributions(matrix, taus))
+
+
+def test_best_is_read_at_the_scheduled_points():
+    """Evaluations every 50 steps of a 1,000-step budget, read at 4 points: the first
+    evaluation at or past 250, 500, 750 and 1,000 steps; a run evaluated at two points
+    only gives its best of two."""
+    evals = [{"env_steps": 50.0 * i, "mean_return": float(i % 7)} for i in range(1, 21)]
+    # at 250, 500, 750, 1000 steps: evaluations 5, 10, 15, 20, returns 5, 3, 1, 6
+    assert table.scheduled_best(evals, 1000, points=4) == (6.0, 4)
+    assert table.scheduled_best(evals[:19], 1000, points=4) == (5.0, 3)  # none at or past 1000
+    sparse = [{"env_steps": 520.0, "mean_return": 2.0}, {"env_steps": 1010.0, "mean_return": 1.0}]
+    assert table.scheduled_best(sparse, 1000, points=4) == (2.0, 2)
+
+
+def test_seed_sets_by_name(tmp_path, capsys):
+    assert table._parse(["seeds=tuning,held-out"])["seeds"] == [0, 1, 2, 100, 101, 102, 103, 104]
+    assert table._parse(["seeds=held-out,7"])["seeds"] == [100, 101, 102, 103, 104, 7]
+    for bad in ("seeds=heldout", "seeds=0,0", "seeds=tuning,1"):
+        assert table.main([bad, f"out={tmp_path}"]) == 2
+        assert "seeds=" in capsys.readouterr().err
+    cells = table.grid(["cartpole"], ["state"], [1, 100, 7], 1.0, tmp_path)
+    assert [c.seed_set for c in cells] == ["tuning", "held-out", "other"]
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1", "MountainCar-v0"])
+def test_random_policy_returns_are_gymnasiums(env_id):
+    """The normalisation's 0, measured again: 100 episodes of uniform actions in gymnasium
+    (episode i reset with seed i, the action space seeded 0)."""
+    import gymnasium as gym
+    import numpy as np
+
+    env = gym.make(env_id)
+    env.action_space.seed(0)
+    returns = []
+    for episode in range(100):
+        env.reset(seed=episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    name = env_id.split("-")[0].lower()
+    assert table.RANDOM_RETURN[name] == pytest.approx(np.mean(returns), abs=0.05)
