@@ -1,4 +1,4 @@
-"""The key table: generated from the config dataclasses, equal to the README's, and
+"""The key table: generated from the config dataclasses, equal to docs/CONFIG.md's, and
 every key in it is one the command line takes, with the default it shows."""
 
 import re
@@ -9,14 +9,15 @@ import pytest
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DOC = ROOT / "docs" / "CONFIG.md"
 
 
-def test_readme_key_table_is_the_generated_one():
-    text = README.read_text()
+def test_the_documented_key_table_is_the_generated_one():
+    text = CONFIG_DOC.read_text()
     block = re.search(r"<!-- keys:[^\n]*-->\n(.*?)<!-- /keys -->", text, re.S)
-    assert block, "README has no generated key table"
-    assert block.group(1) == C.key_table(), "README's key table is stale: paste `python -m ceril_jax.config`"
+    assert block, "docs/CONFIG.md has no generated key table"
+    assert block.group(1) == C.key_table(), "docs/CONFIG.md's key table is stale: paste `python -m ceril_jax.config`"
 
 
 def test_every_key_is_documented():
