@@ -404,9 +404,15 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
 
     @partial(jax.jit, in_shardings=(shardings, replicated(mesh)), out_shardings=(shardings, replicated(mesh)))
-    def train_chunk(runner: Runner, until=budget):
-        until = jnp.minimum(jnp.asarray(until, jnp.int32), budget)
+    def chunk_until(runner: Runner, until):
+        until = jnp.minimum(until, budget)
         return jax.lax.scan(partial(update_until, until), runner, None, length=cfg.updates_per_chunk)
+
+    def train_chunk(runner: Runner, until=budget):
+        """`chunk_until` with `until` (sub-steps) defaulting to the budget."""
+        return chunk_until(runner, jnp.asarray(until, jnp.int32))
+
+    train_chunk.lower = lambda runner, until=budget: chunk_until.lower(runner, jnp.asarray(until, jnp.int32))
 
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
