@@ -29,6 +29,16 @@ CONTROL_MODES = ("fixed", "random", "events")
 
 
 @dataclass(frozen=True)
+class DisturbanceConfig:
+    rate: float = 0.0
+    """pure-JAX envs: impulses per simulated second (MountainCar: per time unit) at random times, drawn from the episode's key; 0: none"""
+    magnitude: float = 0.0
+    """the size of each impulse (a random sign): a change of velocity, rad/s or m/s (CartPole, Pendulum), MountainCar's velocity units"""
+    target: str = ""
+    """what an impulse kicks: CartPole `pole` (angular velocity, the default) or `cart`; Pendulum `torque`; MountainCar `velocity`"""
+
+
+@dataclass(frozen=True)
 class SimConfig:
     substeps: int = 5
     """sub-steps N per decision: frames rendered, and event-camera samples, per decision interval"""
@@ -40,6 +50,7 @@ class SimConfig:
     """the part of gymnasium's screen drawn: (top, bottom, left, right) as fractions"""
     physics_index: tuple[int, ...] = ()
     """host-bridged envs: components of mu kept as the projection target (empty: all; Pong's labelled RAM `[49,54,51,50]`)"""
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
 @dataclass(frozen=True)
@@ -663,14 +674,31 @@ def validate(cfg: TrainConfig) -> None:
     )
     # Event settings: EventConfig checks its own fields (naming them) at construction.
     from ceril_jax.events import EventConfig
+    from ceril_jax.sim import REGISTRY as ENV_CLASSES
     from ceril_jax.sim import validate_options
 
     EventConfig(**dataclasses.asdict(cfg.events))
     options = {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop}
+    d = s.disturbance
+    if disturbance_of(cfg) is not None:
+        _check(not is_bridged(cfg.env), "sim.disturbance.rate", d.rate, "0 for host-bridged envs")
+        _check(math.isfinite(d.rate) and d.rate >= 0, "sim.disturbance.rate", d.rate, ">= 0 (impulses per second)")
+        _check(math.isfinite(d.magnitude), "sim.disturbance.magnitude", d.magnitude, "finite numbers")
+        targets = list(ENV_CLASSES[cfg.env].DISTURBANCE_TARGETS)
+        _check(d.target in ("", *targets), "sim.disturbance.target", d.target, f"{targets} for env={cfg.env}")
+        options["disturbance"] = disturbance_of(cfg)
     _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
     if is_bridged(cfg.env):
         options["physics_index"] = s.physics_index
     validate_options(cfg.env, options)
+
+
+def disturbance_of(cfg: TrainConfig):
+    """The `sim.Disturbance` of `sim.disturbance.*` (None when off)."""
+    from ceril_jax.sim import Disturbance
+
+    d = cfg.sim.disturbance
+    return Disturbance(d.rate, d.magnitude, d.target) if d.rate or d.magnitude or d.target else None
 
 
 def to_dict(cfg: TrainConfig) -> dict:

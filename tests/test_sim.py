@@ -293,3 +293,76 @@ def test_q_from_physics_inverts_physics_vector(name):
     back = env.q_from_physics(jax.vmap(env.physics_vector)(qs))
     np.testing.assert_allclose(np.asarray(back), np.asarray(qs), atol=1e-5)
     np.testing.assert_allclose(np.asarray(jax.vmap(env.render)(back)), np.asarray(jax.vmap(env.render)(qs)), atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "name, target, index, rate", [("cartpole", "cart", 1, 25.0), ("pendulum", "", 1, 5.0), ("mountaincar", "", 1, 0.1)]
+)
+def test_disturbances_reproduce_by_seed_and_kick_only_their_target(name, target, index, rate):
+    """One sub-step per step: the disturbed env's trajectory is the undisturbed env's,
+    stepped from each state with the recorded impulse added to the target component at
+    the sub-step it names; the impulses are +-magnitude, repeat with the seed and differ
+    with another; their count over many episodes is the Poisson rate's."""
+    magnitude, steps = 0.3 if name != "mountaincar" else 0.01, 150
+    disturbed = sim.make(name, substeps=1, obs="state", disturbance=sim.Disturbance(rate, magnitude, target))
+    plain = sim.make(name, substeps=1, obs="state")
+    action = jnp.array([0.5]) if name == "pendulum" else 1
+
+    @jax.jit
+    def run(key):
+        def body(state, _):
+            state = disturbed.step(state, action)
+            return state, (state.info["frame_impulse"][0], state.info["physics"], state.pipeline_state.q)
+
+        first = disturbed.reset(key)
+        return first.pipeline_state.q, jax.lax.scan(body, first, None, length=steps)[1]
+
+    q0, (impulses, physics, qs) = run(jax.random.PRNGKey(1))
+    sizes = np.unique(np.asarray(impulses, np.float64))
+    np.testing.assert_allclose(np.abs(sizes[sizes != 0]), magnitude, rtol=1e-6)
+    assert np.any(impulses != 0)
+    np.testing.assert_array_equal(run(jax.random.PRNGKey(1))[1][0], impulses)
+    assert not np.array_equal(run(jax.random.PRNGKey(2))[1][0], impulses)
+    # The reference: the plain env, one step at a time from the previous state, kicked by hand.
+    step = jax.jit(lambda q, t: plain.step(_state_at(plain, q, t), action))
+    q, alive = np.asarray(q0), True
+    for t in range(steps):
+        kicked = q.copy()
+        kicked[index] += float(impulses[t])
+        out = step(jnp.asarray(kicked), t)
+        if not alive:
+            break
+        np.testing.assert_allclose(np.asarray(qs[t]), np.asarray(out.pipeline_state.q), atol=1e-5)
+        q, alive = np.asarray(qs[t]), not bool(out.done)
+    # Poisson counts: rate x simulated time over the sub-steps lived (Pendulum never ends early).
+    if name == "pendulum":
+        counts = [int(np.count_nonzero(run(jax.random.PRNGKey(k))[1][0])) for k in range(30)]
+        expected = rate * steps * disturbed.substep_dt
+        assert abs(np.mean(counts) - expected) < 3 * np.sqrt(expected / 30)
+
+
+def test_an_env_without_disturbance_is_unchanged():
+    """A Disturbance at rate 0 or magnitude 0 is no disturbance: the same states, and no
+    extra info, as the env built without one."""
+    plain = sim.make("pendulum", substeps=3, obs="state")
+    for off in (sim.Disturbance(0.0, 1.0), sim.Disturbance(2.0, 0.0)):
+        env = sim.make("pendulum", substeps=3, obs="state", disturbance=off)
+        a, b = env.reset(jax.random.PRNGKey(0)), plain.reset(jax.random.PRNGKey(0))
+        for _ in range(5):
+            a, b = env.step(a, jnp.array([1.0])), plain.step(b, jnp.array([1.0]))
+        assert sorted(a.info) == sorted(b.info)
+        np.testing.assert_array_equal(a.obs, b.obs)
+
+
+@pytest.mark.parametrize(
+    "disturbance, named",
+    [
+        (sim.Disturbance(-1.0, 1.0), "disturbance.rate=-1.0"),
+        (sim.Disturbance(1.0, float("nan")), "disturbance.magnitude=nan"),
+        (sim.Disturbance(1.0, 1.0, "pole"), "disturbance.target='pole'"),
+    ],
+)
+def test_a_bad_disturbance_is_a_named_error(disturbance, named):
+    with pytest.raises(ValueError) as error:
+        sim.make("pendulum", disturbance=disturbance)
+    assert named in str(error.value)

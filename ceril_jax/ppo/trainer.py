@@ -19,7 +19,7 @@ from flax import struct
 
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
-from ceril_jax.config import TrainConfig
+from ceril_jax.config import TrainConfig, disturbance_of
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import DATA, data_mesh, per_shard, replicated, runner_shardings
@@ -44,6 +44,8 @@ class TrainEnv:
     def __init__(self, cfg: TrainConfig, model_input: str, transform: Callable[[jax.Array], jax.Array] | None = None):
         s = cfg.sim
         options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
+        if disturbance_of(cfg) is not None:
+            options["disturbance"] = disturbance_of(cfg)
         if s.physics_index:
             options["physics_index"] = s.physics_index
         if model_input == "state":

@@ -10,7 +10,7 @@ import math
 from typing import Any
 
 from ceril_jax.sim import gym_bridge
-from ceril_jax.sim.base import OBS_KINDS, FrameEnv, PhysicsState, SubsteppedEnv
+from ceril_jax.sim.base import OBS_KINDS, Disturbance, FrameEnv, PhysicsState, SubsteppedEnv
 from ceril_jax.sim.cartpole import CartPole, CartPoleParams
 from ceril_jax.sim.gym_bridge import GymBridge
 from ceril_jax.sim.mountaincar import MountainCar, MountainCarParams
@@ -21,7 +21,7 @@ REGISTRY: dict[str, type[SubsteppedEnv]] = {
     "pendulum": Pendulum,
     "mountaincar": MountainCar,
 }
-OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params")
+OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params", "disturbance")
 BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs", "physics_index")
 
 
@@ -82,14 +82,32 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
     params_cls = REGISTRY[name].params_cls
     if out.get("params") is not None and not isinstance(out["params"], params_cls):
         raise ValueError(f"params must be a {params_cls.__name__} for env {name!r}")
+    if out.get("disturbance") is not None:
+        check_disturbance(name, out["disturbance"])
     return out
+
+
+def check_disturbance(name: str, d: Disturbance) -> None:
+    """A `Disturbance` for env `name`: finite numbers, rate >= 0, a target it has."""
+    if not isinstance(d, Disturbance):
+        raise ValueError(f"disturbance={d!r} is invalid: allowed values are a sim.Disturbance")
+    for field in ("rate", "magnitude"):
+        value = getattr(d, field)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"disturbance.{field}={value!r} is invalid: allowed values are finite numbers")
+    if d.rate < 0:
+        raise ValueError(f"disturbance.rate={d.rate!r} is invalid: allowed values are >= 0 (impulses per second)")
+    targets = list(REGISTRY[name].DISTURBANCE_TARGETS)
+    if d.target not in ("", *targets):
+        raise ValueError(f"disturbance.target={d.target!r} is invalid for env {name!r}: allowed values are {targets}")
 
 
 def make(name: str, **options) -> FrameEnv:
     """Build an env by name. Options: substeps (default 5; 4 host frames for bridged
     envs), resolution (int or (H, W), default 64 x 64, Pong 84 x 84), obs ("pixels" or
     "state"), rgb (False: grey frames), crop ((left, right, bottom, top) fractions of
-    the screen), params (pure-JAX physics) or, bridged, gym_kwargs (`gymnasium.make`
+    the screen), params (pure-JAX physics), disturbance (pure-JAX: impulses at random
+    times, a `Disturbance`) or, bridged, gym_kwargs (`gymnasium.make`
     options) and physics_index (the components of mu to keep, e.g. `PONG_LABELS`)."""
     options = validate_options(name, options)
     if is_bridged(name):
@@ -105,6 +123,7 @@ __all__ = [
     "FrameEnv",
     "SubsteppedEnv",
     "PhysicsState",
+    "Disturbance",
     "CartPole",
     "CartPoleParams",
     "Pendulum",

@@ -12,6 +12,7 @@ contract with a host emulator behind it.
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import Any, ClassVar
 
 import jax
@@ -23,6 +24,24 @@ from ceril_jax.sim import render as R
 from ceril_jax.sim.env_api import Env, State
 
 OBS_KINDS = ("pixels", "state")
+
+
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """Impulses at random times, to see how a policy reacts: `rate` impulses per simulated
+    second on average (MountainCar: per time unit; each sub-step holds one with
+    probability rate x dt / N, a Poisson process in the limit), each adding `magnitude`
+    times a random sign to the velocity component `target` of q (one of the env's
+    `DISTURBANCE_TARGETS`; empty: its first). Drawn from the episode's key (`reset`), so
+    a seed reproduces them; rate 0 (the default) leaves the env as it is."""
+
+    rate: float = 0.0
+    magnitude: float = 0.0
+    target: str = ""
+
+    @property
+    def active(self) -> bool:
+        return self.rate > 0 and self.magnitude != 0
 
 
 @struct.dataclass
@@ -106,6 +125,8 @@ class SubsteppedEnv(FrameEnv):
     screen: ClassVar[tuple[int, int]]
     default_resolution: ClassVar[tuple[int, int]] = (64, 64)
     params_cls: ClassVar[type]
+    # The components of q an impulse (`Disturbance`) may kick, by name; the first is the default.
+    DISTURBANCE_TARGETS: ClassVar[dict[str, int]]
 
     def __init__(
         self,
@@ -115,7 +136,12 @@ class SubsteppedEnv(FrameEnv):
         rgb: bool = False,
         crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0),
         params: Any = None,
+        disturbance: Disturbance | None = None,
     ):
+        self.disturbance = disturbance if disturbance is not None and disturbance.active else None
+        if self.disturbance is not None:
+            target = self.disturbance.target or next(iter(self.DISTURBANCE_TARGETS))
+            self._kicked = self.DISTURBANCE_TARGETS[target]
         self.substeps = substeps
         self.obs_kind = obs
         height, width = resolution if resolution is not None else self.default_resolution
@@ -206,15 +232,19 @@ class SubsteppedEnv(FrameEnv):
 
     def reset(self, rng: jax.Array, params=None) -> State:
         params = self.params if params is None else params
-        return self.reset_to(self.sample_initial(rng, params), params)
+        if self.disturbance is None:
+            return self.reset_to(self.sample_initial(rng, params), params)
+        rng, k_disturb = jax.random.split(rng)
+        return self.reset_to(self.sample_initial(rng, params), params, k_disturb)
 
     def restart(self, state: State, rng: jax.Array) -> State:
         """The first state of the episode after the one that ended in `state` (brax's
         auto-reset). Here a fresh reset; the host bridge reuses the host's own."""
         return self.reset(rng)
 
-    def reset_to(self, q: jax.Array, params=None) -> State:
-        """Start an episode from internal state q (gymnasium's `unwrapped.state` layout)."""
+    def reset_to(self, q: jax.Array, params=None, disturbance_key: jax.Array | None = None) -> State:
+        """Start an episode from internal state q (gymnasium's `unwrapped.state` layout);
+        with a `Disturbance`, its impulses drawn from `disturbance_key` (default key 0)."""
         params = self.params if params is None else params
         q = jnp.asarray(q, jnp.float32)
         ps = PhysicsState(q=q, substep=jnp.int32(0), terminated=jnp.bool_(False))
@@ -222,6 +252,14 @@ class SubsteppedEnv(FrameEnv):
         mu = self.physics_vector(q)
         qs = jnp.broadcast_to(q, (n,) + q.shape)
         info = self._info(ps, qs, jnp.zeros(n), jnp.ones(n, bool), jnp.zeros(n, jnp.int32), truncated=jnp.bool_(False))
+        if self.disturbance is not None:
+            key = jax.random.PRNGKey(0) if disturbance_key is None else disturbance_key
+            key, first = jax.random.split(key)
+            info.update(
+                disturbance_key=key,
+                next_impulse=self._impulse_gap(first),
+                frame_impulse=jnp.zeros(n, jnp.float32),
+            )
         return State(
             pipeline_state=ps,
             obs=self._observe(qs, mu, params),
@@ -241,31 +279,61 @@ class SubsteppedEnv(FrameEnv):
         n = self.substeps
         limit = self.max_steps * n  # the time limit, counted in sub-steps
         active = n if num_substeps is None else num_substeps
+        disturbed = self.disturbance is not None
+        schedule = (state.info["disturbance_key"], state.info["next_impulse"]) if disturbed else ()
 
-        def substep(carry: PhysicsState, index):
+        def substep(carry, index):
+            carry, schedule = carry
             alive = ~carry.terminated & (carry.substep < limit) & (index < active)
-            q_next = self.advance(carry.q, action, params, 1.0 / n)
+            q, impulse = carry.q, jnp.float32(0.0)
+            if disturbed:  # an impulse due at this sub-step's start kicks q before it is integrated
+                q, impulse, schedule = self._kick(q, alive & (carry.substep >= schedule[1]), carry.substep, schedule)
+            q_next = self.advance(q, action, params, 1.0 / n)
             # Reward density times the sub-step's duration: N of them sum to the step reward.
-            reward = jnp.where(alive, self.reward_rate(carry.q, action, params) / n, 0.0)
+            reward = jnp.where(alive, self.reward_rate(q, action, params) / n, 0.0)
             q = jnp.where(alive, q_next, carry.q)
             count = carry.substep + alive.astype(jnp.int32)
             terminated = carry.terminated | (alive & self.is_terminal(q, params))
             new = PhysicsState(q=q, substep=count, terminated=terminated)
-            return new, (q, reward, alive, count)
+            return (new, schedule), (q, reward, alive, count, impulse)
 
-        ps, (qs, rewards, valid, counts) = jax.lax.scan(substep, ps, jnp.arange(n))
+        (ps, schedule), (qs, rewards, valid, counts, impulses) = jax.lax.scan(substep, (ps, schedule), jnp.arange(n))
         # As gymnasium's TimeLimit: truncated whenever the limit is reached, even on the
         # step that also terminates (a terminated episode is never bootstrapped anyway).
         truncated = ps.substep >= limit
         mu = self.physics_vector(ps.q)
+        info = self._info(ps, qs, rewards, valid, counts, truncated)
+        if disturbed:
+            info.update(disturbance_key=schedule[0], next_impulse=schedule[1], frame_impulse=impulses)
         return state.replace(
             pipeline_state=ps,
             obs=self._observe(qs, mu, params),
             reward=jnp.sum(rewards),
             done=(ps.terminated | truncated).astype(jnp.float32),
             # Keep keys that wrappers put in info (brax's EpisodeWrapper does).
-            info={**state.info, **self._info(ps, qs, rewards, valid, counts, truncated)},
+            info={**state.info, **info},
         )
+
+    def _impulse_gap(self, key: jax.Array, after=0) -> jax.Array:
+        """The sub-step count at which the impulse after sub-step `after` falls: each
+        sub-step holds one with probability rate x (dt / N) (at most 1), so the gaps are
+        geometric and the count over a time T is rate x T on average."""
+        p = min(1.0, self.disturbance.rate * self.substep_dt)
+        return after + jax.random.geometric(key, p).astype(jnp.int32)
+
+    def _kick(self, q, due, clock, schedule):
+        """q with the impulse applied where `due`, the signed size applied (0 where not),
+        and the schedule drawn on past it."""
+        key, next_impulse = schedule
+        key, k_sign, k_gap = jax.random.split(key, 3)
+        size = jnp.where(jax.random.bernoulli(k_sign), 1.0, -1.0) * self.disturbance.magnitude
+        impulse = jnp.where(due, size, 0.0).astype(jnp.float32)
+        q = q.at[self._kicked].add(impulse)
+        schedule = (
+            jnp.where(due, key, schedule[0]),
+            jnp.where(due, self._impulse_gap(k_gap, clock), next_impulse),
+        )
+        return q, impulse, schedule
 
     def _observe(self, qs, mu, params):
         if self.obs_kind == "state":

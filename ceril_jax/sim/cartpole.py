@@ -33,6 +33,7 @@ class CartPole(SubsteppedEnv):
     num_actions = 2
     screen = (600, 400)
     params_cls = CartPoleParams
+    DISTURBANCE_TARGETS = {"pole": 3, "cart": 1}  # theta_dot (rad/s), x_dot (m/s)
 
     def sample_initial(self, key, params):
         return jax.random.uniform(key, (4,), jnp.float32, -0.05, 0.05)

@@ -40,6 +40,7 @@ class MountainCar(SubsteppedEnv):
     num_actions = 3
     screen = (600, 400)
     params_cls = MountainCarParams
+    DISTURBANCE_TARGETS = {"velocity": 1}
 
     def sample_initial(self, key, params):
         return jnp.stack([jax.random.uniform(key, (), jnp.float32, -0.6, -0.4), jnp.float32(0.0)])

@@ -32,6 +32,7 @@ class Pendulum(SubsteppedEnv):
     discrete = False
     screen = (500, 500)
     params_cls = PendulumParams
+    DISTURBANCE_TARGETS = {"torque": 1}  # an angular impulse: theta_dot (rad/s)
 
     def sample_initial(self, key, params):
         return jax.random.uniform(key, (2,), jnp.float32, jnp.array([-jnp.pi, -1.0]), jnp.array([jnp.pi, 1.0]))
