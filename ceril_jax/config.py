@@ -163,6 +163,8 @@ class PPOConfig:
     """`mse`, or `l1` (paper eq. 6)"""
     normalize_advantages: bool = True
     """advantages normalised per minibatch"""
+    time_weighting: bool = False
+    """each decision's policy, value and entropy terms weighted by its interval (normalised to mean 1 over the minibatch), the paper's integrals over time (eqs. 6-9); with equal intervals the unweighted losses"""
 
     def projection_minibatches(self) -> tuple[int, int]:
         """A projection epoch's (minibatches, decisions in each): `proj_fraction` of the

@@ -95,6 +95,7 @@ OTHER_VALUES = {
     "ppo.max_grad_norm": (1.0, []),
     "ppo.value_loss": ("l1", []),
     "ppo.normalize_advantages": (False, []),
+    "ppo.time_weighting": (True, []),
     "distributed.coordinator": ("localhost:12355", ["distributed.num_processes=2", "distributed.process_id=0"]),
     "distributed.num_processes": (2, ["distributed.coordinator=localhost:12355", "distributed.process_id=0"]),
     "distributed.process_id": (1, ["distributed.coordinator=localhost:12355", "distributed.num_processes=2"]),

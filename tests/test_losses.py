@@ -55,6 +55,49 @@ def test_ppo_terms_match_numpy(value_loss, normalize):
     )
 
 
+class TimedMinibatch(NamedTuple):
+    action: jax.Array
+    log_prob: jax.Array
+    delta: jax.Array
+
+
+@pytest.mark.parametrize("value_loss", ["mse", "l1"])
+def test_time_weighting_weighs_each_decision_by_its_interval(value_loss):
+    """`ppo.time_weighting`: the terms as interval-weighted means (NumPy, with the
+    weights delta / mean(delta) written out); with equal intervals the unweighted loss."""
+    rng = np.random.default_rng(3)
+    n = 48
+    new_lp, old_lp = rng.normal(-1.0, 0.3, n), rng.normal(-1.0, 0.3, n)
+    adv, value, ret, ent = rng.normal(0, 2, n), rng.normal(0, 1, n), rng.normal(0, 1, n), rng.uniform(0.1, 1, n)
+    delta = rng.integers(1, 6, n).astype(np.float64) / 5  # 1..5 sub-steps of N = 5
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    common = dict(clip=0.2, vf_coef=0.5, ent_coef=0.01, value_loss=value_loss, normalize_advantages=True)
+
+    def terms(intervals, weighted):
+        p = PPOConfig(time_weighting=weighted, **common)
+        mb = TimedMinibatch(f32(np.zeros(n)), f32(old_lp), f32(intervals))
+        return losses.ppo_terms(FixedPolicy(f32(new_lp), f32(ent)), f32(value), mb, f32(adv), f32(ret), p)
+
+    w = delta / delta.mean()
+    ratio = np.exp(new_lp - old_lp)
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)
+    surrogate = -np.mean(w * np.minimum(ratio * a, np.clip(ratio, 0.8, 1.2) * a))
+    err = value - ret
+    v = np.mean(w * np.abs(err)) if value_loss == "l1" else 0.5 * np.mean(w * err**2)
+    loss, parts = terms(delta, True)
+    np.testing.assert_allclose(float(parts["policy_loss"]), surrogate, rtol=1e-5)
+    np.testing.assert_allclose(float(parts["value_loss"]), v, rtol=1e-5)
+    np.testing.assert_allclose(float(parts["entropy"]), np.mean(w * ent), rtol=1e-5)
+    np.testing.assert_allclose(float(loss), surrogate + 0.5 * v - 0.01 * np.mean(w * ent), rtol=1e-5)
+    # every interval equal: the same numbers as without the weighting
+    equal = np.full(n, 0.6)
+    for (a_loss, a_parts), (b_loss, b_parts) in [(terms(equal, True), terms(equal, False))]:
+        np.testing.assert_allclose(float(a_loss), float(b_loss), rtol=1e-6)
+        for k in a_parts:
+            np.testing.assert_allclose(float(a_parts[k]), float(b_parts[k]), rtol=1e-6, atol=1e-8)
+    assert abs(float(terms(delta, False)[0]) - float(loss)) > 1e-4  # unequal intervals: another loss
+
+
 def test_clipping_stops_the_gradient_outside_the_trust_region():
     p = PPOConfig(clip=0.2, normalize_advantages=False, vf_coef=0.0)
     old = jnp.zeros(3)

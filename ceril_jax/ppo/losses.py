@@ -44,17 +44,25 @@ def join_params(heads, body):
 
 
 def ppo_terms(policy, value, mb, advantages, returns, p: PPOConfig):
-    """The PPO loss of a minibatch (`mb`: its actions and the rollout's log-probs) and its
-    parts: clipped surrogate, value loss (`p.value_loss`), entropy, approximate KL."""
+    """The PPO loss of a minibatch (`mb`: its actions, the rollout's log-probs and each
+    decision's interval `delta`) and its parts: clipped surrogate, value loss
+    (`p.value_loss`), entropy, approximate KL. With `p.time_weighting` each decision's
+    terms count in proportion to its interval, as the paper integrates them over time
+    (eqs. 6-9): the means become interval-weighted means."""
     log_prob = policy.log_prob(mb.action)
     ratio = jnp.exp(log_prob - mb.log_prob)
     adv = advantages
     if p.normalize_advantages:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - p.clip, 1 + p.clip) * adv))
+    if p.time_weighting:
+        weights = mb.delta / jnp.mean(mb.delta)
+        mean = lambda x: jnp.mean(weights * x)  # noqa: E731
+    else:
+        mean = jnp.mean
+    pg_loss = -mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - p.clip, 1 + p.clip) * adv))
     err = value - returns
-    value_loss = jnp.mean(jnp.abs(err)) if p.value_loss == "l1" else 0.5 * jnp.mean(err**2)
-    entropy = jnp.mean(policy.entropy())
+    value_loss = mean(jnp.abs(err)) if p.value_loss == "l1" else 0.5 * mean(err**2)
+    entropy = mean(policy.entropy())
     loss = pg_loss + p.vf_coef * value_loss - p.ent_coef * entropy
     approx_kl = jnp.mean((ratio - 1) - (log_prob - mb.log_prob))
     return loss, dict(policy_loss=pg_loss, value_loss=value_loss, entropy=entropy, approx_kl=approx_kl)
