@@ -371,3 +371,43 @@ def test_max_count_bounds_the_events_of_the_widest_swings(c_pos, c_neg):
     assert bound - 3 <= per_interval.max() <= bound
     assert float(jnp.max(_crossings(frames, times, config).count)) <= bound
     assert ev.max_count(ev.EventConfig(threshold_noise=0.05)) is None  # noisy thresholds: unbounded
+
+
+@pytest.mark.parametrize(
+    "config", [ev.EventConfig(threshold_pos=0.1, threshold_neg=0.1), ev.EventConfig(threshold_noise=0.02)]
+)
+def test_one_step_trigger_decides_at_the_first_sub_step_with_enough_events(config):
+    """`EventEnv.step_triggered` against a NumPy loop over the whole step's per-sub-step
+    event counts (the first sub-step whose running sum reaches the threshold, clipped to
+    [min, max]), and its state against `step(num_substeps=k)` with that k; noise-free
+    (the whole step's events cut) and with threshold noise (computed anew)."""
+    env = ev.wrap(sim.make("cartpole", substeps=5, resolution=(24, 32)), config)
+    keys = jax.random.split(jax.random.PRNGKey(4), 6)
+    states = jax.vmap(env.reset)(keys)
+    push = jax.jit(jax.vmap(lambda s: env.step(s, 1)))
+    for _ in range(3):  # moving poles: events in every sub-step, some more than others
+        states = push(states)
+    actions = jnp.array([0, 1, 0, 1, 0, 1])
+    whole = jax.vmap(env.step)(states, actions)
+    per_substep = np.asarray(whole.info["substep_events"])
+    assert per_substep.sum() > 0
+    lo, hi = 2, 4
+    for threshold in (1, int(np.median(per_substep.sum(axis=1)) // 2) + 1, 10**6):
+        expected = []
+        for counts in per_substep:
+            total, k = 0, hi
+            for j, c in enumerate(counts):
+                total += c
+                if total >= threshold:
+                    k = j + 1
+                    break
+            expected.append(min(max(k, lo), hi))
+        triggered, k = jax.jit(jax.vmap(lambda s, a, m=threshold: env.step_triggered(s, a, m, lo, hi)))(states, actions)
+        np.testing.assert_array_equal(np.asarray(k), expected)
+        cut = jax.vmap(lambda s, a, m: env.step(s, a, num_substeps=m))(states, actions, jnp.asarray(expected))
+        np.testing.assert_array_equal(np.asarray(triggered.obs), np.asarray(cut.obs))
+        for name in ("frame_valid", "substep", "terminated", "substep_events", "n_events"):
+            np.testing.assert_array_equal(np.asarray(triggered.info[name]), np.asarray(cut.info[name]), err_msg=name)
+        for a, b in zip(jax.tree.leaves(triggered.pipeline_state), jax.tree.leaves(cut.pipeline_state)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(triggered.reward), np.asarray(cut.reward), atol=1e-6)

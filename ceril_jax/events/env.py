@@ -79,10 +79,12 @@ class EventEnv(Wrapper):
         info = {**state.info, **self._event_info(empty, t, t, state.obs)}
         return state.replace(pipeline_state=ps, obs=rep.count_volume(empty), info=info)
 
-    def step(self, state: State, action: jax.Array, num_substeps=None) -> State:
+    def step(self, state: State, action: jax.Array, num_substeps=None, frames=None) -> State:
+        """One decision (of `num_substeps` sub-steps; `frames`: see the env's `step`)."""
         ps: EventPipelineState = state.pipeline_state
         inner_state = state.replace(pipeline_state=ps.env)
-        inner = self.env.step(inner_state, action, num_substeps=num_substeps)
+        extra = {} if frames is None else {"frames": frames}  # (a host env takes no frames)
+        inner = self.env.step(inner_state, action, num_substeps=num_substeps, **extra)
         frames = jnp.concatenate([ps.frame[None], inner.obs])
         times = self._times(jnp.concatenate([ps.substep[None], inner.info["frame_substep"]]))
         sim, crossed = esim.scan_crossings(ps.sim, frames, times, self.config)
@@ -96,6 +98,42 @@ class EventEnv(Wrapper):
             obs=rep.count_volume(crossed),
             info={**inner.info, **self._event_info(crossed, t0, t1, inner.obs)},
         )
+
+    def step_triggered(self, state: State, action: jax.Array, min_events, min_substeps: int, max_substeps: int):
+        """One decision held until the first sub-step by which `min_events` events have
+        arrived since it began, within [min_substeps, max_substeps] (the event-triggered
+        control), at the cost of one step: the whole step is rendered and its events
+        computed once, the interval k chosen from them, and the step cut to its first k
+        sub-steps (the physics integrated again, its frames reused). The result equals
+        `step(state, action, num_substeps=k)`; -> (that state, k)."""
+        ps: EventPipelineState = state.pipeline_state
+        inner_state = state.replace(pipeline_state=ps.env)
+        whole = self.env.step(inner_state, action)
+        times = self._times(jnp.concatenate([ps.substep[None], whole.info["frame_substep"]]))
+        frames = jnp.concatenate([ps.frame[None], whole.obs])
+        reuse = esim.idle_intervals_are_identity(self.config)
+        sims, crossed_all, per_interval = esim.scan_crossings(ps.sim, frames, times, self.config, keep_states=True)
+        arrived = jnp.cumsum(jnp.sum(crossed_all.count, axis=(1, 2, 3))) >= min_events
+        first = jnp.where(jnp.any(arrived), jnp.argmax(arrived) + 1, max_substeps)
+        k = jnp.clip(first, min_substeps, max_substeps).astype(jnp.int32)
+        if not reuse:  # noise draws in every interval: the cut step's events computed anew
+            return self.step(state, action, num_substeps=k, frames=whole.obs), k
+        inner = self.env.step(inner_state, action, num_substeps=k, frames=whole.obs)
+        kept = (jnp.arange(frames.shape[0] - 1) < k).reshape((-1,) + (1,) * (crossed_all.count.ndim - 1))
+        crossed = crossed_all.replace(count=jnp.where(kept, crossed_all.count, 0.0))
+        sim = jax.tree.map(lambda x: x[k - 1], per_interval)
+        cut_times = self._times(jnp.concatenate([ps.substep[None], inner.info["frame_substep"]]))
+        t0 = jax.tree.map(lambda x: x[:-1], cut_times)
+        t1 = jax.tree.map(lambda x: x[1:], cut_times)
+        new_ps = EventPipelineState(
+            env=inner.pipeline_state, sim=sim, frame=inner.obs[-1], substep=inner.info["substep"]
+        )
+        out = inner.replace(
+            pipeline_state=new_ps,
+            obs=rep.count_volume(crossed),
+            info={**inner.info, **self._event_info(crossed, t0, t1, inner.obs)},
+        )
+        return out, k
 
     def _event_info(self, crossed, t0, t1, frames) -> dict:
         info = {"n_events": jnp.sum(crossed.count), "substep_events": jnp.sum(crossed.count, axis=(1, 2, 3))}

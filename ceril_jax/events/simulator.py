@@ -168,26 +168,38 @@ def _log_crossings(state: SimState, L0, L1, t0: Timestamp, t1: Timestamp, config
     return SimState(offset=offset, c_pos=state.c_pos, c_neg=state.c_neg, last=last, key=key), crossed
 
 
-def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfig):
-    """Crossings of every interval of frames [T, H, W] at times [T]: [T - 1, G, H, W]."""
+def scan_crossings(state: SimState, frames, times: Timestamp, config: EventConfig, keep_states: bool = False):
+    """Crossings of every interval of frames [T, H, W] at times [T]: [T - 1, G, H, W]
+    (with `keep_states`, also the state after each interval, [T - 1, ...])."""
     logs = log_intensity(frames, config)  # once per frame, not twice per interval
 
     def body(state, x):
         L0, L1, t0, t1 = x
-        return _log_crossings(state, L0, L1, t0, t1, config)
+        state, crossed = _log_crossings(state, L0, L1, t0, t1, config)
+        return state, (crossed, state) if keep_states else crossed
 
     t0 = jax.tree.map(lambda x: x[:-1], times)
     t1 = jax.tree.map(lambda x: x[1:], times)
     intervals = frames.shape[0] - 1
     if intervals > UNROLL_LIMIT:
-        return jax.lax.scan(body, state, (logs[:-1], logs[1:], t0, t1))
-    # A step's few intervals as straight-line code: XLA fuses them, and drops what the
-    # caller does not read (event times, when only the count volume is used).
-    outs = []
-    for k in range(intervals):
-        state, crossed = body(state, jax.tree.map(lambda x: x[k], (logs[:-1], logs[1:], t0, t1)))
-        outs.append(crossed)
-    return state, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+        state, out = jax.lax.scan(body, state, (logs[:-1], logs[1:], t0, t1))
+    else:
+        # A step's few intervals as straight-line code: XLA fuses them, and drops what
+        # the caller does not read (event times, when only the count volume is used).
+        outs = []
+        for k in range(intervals):
+            state, one = body(state, jax.tree.map(lambda x: x[k], (logs[:-1], logs[1:], t0, t1)))
+            outs.append(one)
+        out = jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+    return (state, *out) if keep_states else (state, out)
+
+
+def idle_intervals_are_identity(config: EventConfig) -> bool:
+    """Whether an interval between two equal frames at one time leaves the state as it is
+    and has no events: true without per-frame threshold noise and shot noise (which draw
+    from the key in every interval); then the events of a step cut short after k intervals
+    are the first k of the whole step's."""
+    return config.threshold_noise == 0 and config.shot_noise_rate == 0
 
 
 def max_count(config: EventConfig) -> int | None:

@@ -62,6 +62,16 @@ class TrainEnv:
         self.base = base
         self.input = model_input
         self.transform = transform
+        c = cfg.control
+        # Event-triggered control: each decision held until `min_events` events arrived
+        # (EventEnv.step_triggered, one step's work); else `num_substeps` from outside.
+        self.trigger = (c.min_events, c.min_substeps, c.max_substeps or s.substeps) if c.mode == "events" else None
+
+    def step_one(self, state, action, num_substeps):
+        """One env's decision: `num_substeps` sub-steps, or as the event trigger decides."""
+        if self.trigger is not None:
+            return self.env.step_triggered(state, action, *self.trigger)[0]
+        return self.env.step(state, action, num_substeps=num_substeps)
 
     def view(self, obs):
         """The model's input from the env's observation (one env)."""
@@ -78,7 +88,7 @@ class TrainEnv:
         """One decision of a batch of envs: (merged, after) as the class says. The
         ended episodes' restarts are computed only when some episode ended (their
         frames, events and, for a host env, resized first frames cost as much as a step)."""
-        after = jax.vmap(lambda s, a, m: self.env.step(s, a, num_substeps=m))(states, actions, num_substeps)
+        after = jax.vmap(self.step_one)(states, actions, num_substeps)
 
         def restarted(after):
             def one(after, key):
@@ -240,19 +250,12 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
 
     c = cfg.control
     n_max = c.max_substeps or N
-    probe = jax.vmap(env.env.step)
 
     def interval(state, action, key):
-        """Sub-steps each env's decision holds for (the continuous-time control)."""
+        """Sub-steps each env's decision holds for (the continuous-time control; the
+        event trigger decides inside the env's step: `TrainEnv.step_one`)."""
         if c.mode == "random":
             return jax.random.randint(key, (state.reward.shape[0],), c.min_substeps, n_max + 1)
-        if c.mode == "events":
-            # Look ahead with the full N sub-steps, then hold until the sub-step by which
-            # `min_events` events have arrived (the physics is deterministic, so the
-            # real step below reproduces the look-ahead up to that point).
-            arrived = jnp.cumsum(probe(state, action).info["substep_events"], axis=-1) >= c.min_events
-            first = jnp.where(jnp.any(arrived, axis=-1), jnp.argmax(arrived, axis=-1) + 1, n_max)
-            return jnp.clip(first, c.min_substeps, n_max)
         return jnp.full(state.reward.shape, n_max, jnp.int32)
 
     def observe(params, obs, view=vview):
@@ -424,9 +427,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         out, action = act(
             params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"]
         )
-        state = jax.vmap(lambda s, a, m: eval_env.env.step(s, a, num_substeps=m))(
-            state, action, interval(state, action, k_interval)
-        )
+        state = jax.vmap(eval_env.step_one)(state, action, interval(state, action, k_interval))
         return state, out, action
 
     @jax.jit

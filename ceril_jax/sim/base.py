@@ -269,10 +269,13 @@ class SubsteppedEnv(FrameEnv):
             info=info,
         )
 
-    def step(self, state: State, action: jax.Array, params=None, num_substeps=None) -> State:
+    def step(self, state: State, action: jax.Array, params=None, num_substeps=None, frames=None) -> State:
         """Hold `action` for N sub-steps, or for the first `num_substeps` (traced int,
         1..N) of them: an irregular decision interval, the rest of the frames repeating
-        the last one and marked invalid. Shapes never change."""
+        the last one and marked invalid. Shapes never change. `frames`: the N frames of
+        the whole step from the same state and action (a look-ahead), reused instead of
+        rendering again: the step's frames are their first `num_substeps`, the last one
+        repeated (the frames the render would give)."""
         params = self.params if params is None else params
         action = self.prepare_action(action, params)
         ps: PhysicsState = state.pipeline_state
@@ -305,9 +308,13 @@ class SubsteppedEnv(FrameEnv):
         info = self._info(ps, qs, rewards, valid, counts, truncated)
         if disturbed:
             info.update(disturbance_key=schedule[0], next_impulse=schedule[1], frame_impulse=impulses)
+        if frames is None or self.obs_kind == "state":
+            obs = self._observe(qs, mu, params)
+        else:
+            obs = frames[jnp.minimum(jnp.arange(n), active - 1)]
         return state.replace(
             pipeline_state=ps,
-            obs=self._observe(qs, mu, params),
+            obs=obs,
             reward=jnp.sum(rewards),
             done=(ps.terminated | truncated).astype(jnp.float32),
             # Keep keys that wrappers put in info (brax's EpisodeWrapper does).
