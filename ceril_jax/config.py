@@ -47,7 +47,7 @@ class SimConfig:
     width: int = 64
     """frame width in pixels"""
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
-    """the part of gymnasium's screen drawn: (top, bottom, left, right) as fractions"""
+    """the part of gymnasium's screen drawn: (left, right, bottom, top) as fractions"""
     physics_index: tuple[int, ...] = ()
     """host-bridged envs: components of mu kept as the projection target (empty: all; Pong's labelled RAM `[49,54,51,50]`)"""
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)

@@ -17,9 +17,11 @@ physics of gymnasium's envs of the same names (tests/test_sim.py).
   (channel 0 ON, 1 OFF; counts above 255 saturate);
 - `event_frame`: its sum over the intervals (the paper's eq. 10), uint8 [H, W, 2].
 
-Every sim option (`substeps`, `resolution`, `crop`) and every `EventConfig` field
-(`threshold_pos`, `shot_noise_rate`, ...) is a keyword argument; `event_list=C` puts the
-step's events, at most C of them, in `info["events"]` (an `Events`: `.to_tonic()`).
+Every sim option (`substeps`, `resolution`, `crop`; impulses at random times with
+`disturbance_rate`, `disturbance_magnitude`, `disturbance_target`, `sim.Disturbance`'s
+fields) and every `EventConfig` field (`threshold_pos`, `shot_noise_rate`, ...) is a
+keyword argument; `event_list=C` puts the step's events, at most C of them, in
+`info["events"]` (an `Events`: `.to_tonic()`).
 
 `CerilVectorEnv` steps all its envs in one jitted, vmapped call (numpy in, numpy out) and
 resets an env on the step after its episode ended, as gymnasium's own vector envs do
@@ -50,8 +52,9 @@ NAMESPACE = "ceril_jax"
 OBS = ("state", "pixels", "rgb", "events", "event_frame")
 SIM_OPTIONS = ("substeps", "resolution", "crop")
 EVENT_OPTIONS = tuple(f.name for f in dataclasses.fields(ev.EventConfig))
-OPTIONS = ("obs", *SIM_OPTIONS, *EVENT_OPTIONS, "event_list")
-INFO_KEYS = ("physics", "time", "n_events", "substep_events")  # numpy per step (`events` on request)
+DISTURBANCE_OPTIONS = ("disturbance_rate", "disturbance_magnitude", "disturbance_target")  # sim.Disturbance's fields
+OPTIONS = ("obs", *SIM_OPTIONS, *DISTURBANCE_OPTIONS, *EVENT_OPTIONS, "event_list")
+INFO_KEYS = ("physics", "time", "n_events", "substep_events", "frame_impulse")  # numpy per step (`events` on request)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +89,9 @@ def build(env: str, **options) -> Spec:
         raise ValueError(f"event_list={capacity!r} needs obs='events' or 'event_frame' (obs={obs!r})")
     sim_options = {k: options[k] for k in SIM_OPTIONS if options.get(k) is not None}
     sim_options.update(obs="state" if obs == "state" else "pixels", rgb=obs == "rgb")
+    disturbance = {k.removeprefix("disturbance_"): options[k] for k in DISTURBANCE_OPTIONS if k in options}
+    if disturbance:
+        sim_options["disturbance"] = sim.Disturbance(**disturbance)
     base = sim.make(name, **sim_options)
     event_options = {k: options[k] for k in EVENT_OPTIONS if k in options}
     if event_options and obs not in ("events", "event_frame"):

@@ -117,6 +117,7 @@ def test_seeds_reproduce_and_differ():
         ({"obs": "state", "threshold_pos": 0.1}, "['threshold_pos'] need obs='events'"),
         ({"obs": "events", "event_list": -2}, "event_list=-2"),
         ({"crop": (0.5, 0.4, 0.0, 1.0)}, "crop="),
+        ({"disturbance_rate": 1.0, "disturbance_magnitude": 0.1, "disturbance_target": "leg"}, "target='leg'"),
     ],
 )
 def test_a_bad_option_is_an_error_naming_it(options, named):
