@@ -25,7 +25,7 @@ CONTROL_MODES = ("fixed", "random", "events")
 
 
 # Each field's docstring (the string under it) is its `--help` text and its row in the
-# README's key table (`key_table()`; a test keeps the README equal to it).
+# docs/CONFIG.md's key table (`key_table()`; a test keeps the file equal to it).
 
 
 @dataclass(frozen=True)
@@ -432,7 +432,7 @@ def preset_values(key: str) -> list[str]:
 
 
 def key_table() -> str:
-    """The README's table of every key: default, what `preset=best` sets, meaning."""
+    """docs/CONFIG.md's table of every key: default, what `preset=best` sets, meaning."""
     lines = ["| key | default | preset=best sets | meaning |", "|---|---|---|---|"]
     for name, default, doc in keys():
         presets = "; ".join(preset_values(name)) or "-"
@@ -719,5 +719,5 @@ def from_dict(values: dict) -> TrainConfig:
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))
 
 
-if __name__ == "__main__":  # python -m ceril_jax.config: the README's key table
+if __name__ == "__main__":  # python -m ceril_jax.config: docs/CONFIG.md's key table
     print(key_table(), end="")

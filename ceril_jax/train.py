@@ -647,7 +647,7 @@ def check_devices(cfg: C.TrainConfig) -> None:
 
 
 def usage() -> str:
-    lines = [__doc__.strip(), "", "keys (key=value; `preset=best` sets some per env, see README):"]
+    lines = [__doc__.strip(), "", "keys (key=value; `preset=best` sets some per env, see docs/CONFIG.md):"]
     for name, default, doc in C.keys():
         lines.append(f"  {name}={C.show_value(default)}\n      {doc}")
     return "\n".join(lines)
