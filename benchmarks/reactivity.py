@@ -1,0 +1,266 @@
+"""Reactivity, measured: how soon each kind of controller decides after a disturbance, how
+often it decides at rest, and how its policy holds up, on CartPole and Pendulum.
+
+    python benchmarks/reactivity.py [--envs cartpole pendulum] [--budget 1.0] [--seed 0]
+                                    [--magnitudes ...] [--episodes 20] [--runs results/reactivity]
+                                    [--out docs/reactivity]
+
+Policies, `model=ceril` at each env's preset with N = 5 sub-steps per decision interval
+(trained once into `--runs/<env>/<policy>/`, reused when finished there):
+- `fixed5`: a decision every 5 sub-steps (`control.mode=fixed`);
+- `fixed1`: a decision every sub-step (`control.max_substeps=1`, five times the decisions);
+- `random`: after a uniform 1-5 sub-steps (`control.mode=random`);
+- `events`: once `control.min_events` events arrived, within 1-5 sub-steps
+  (`control.mode=events`, the one-step trigger).
+
+Each policy is then evaluated (greedy) under the same disturbance seeds at every
+magnitude (`sim.disturbance.*`: CartPole's pole angular velocity, Pendulum's torque
+impulse, at `--rate` impulses per simulated second), and at rest. Per policy and
+magnitude: the median and 90th-percentile latency from an impulse to the first
+decision after it, and to the first action that opposes it (CartPole: a push the way
+the kick turns the pole; Pendulum: a torque against it), in sub-steps and in simulated
+ms; decisions per simulated second; mean return and the share of episodes that lasted
+to the time limit. Finally the controller's own latency: wall time from one new event
+bin to an action, the EDeNN's streaming form (one bin, batch 1, the carry kept), median
+and p99 in microseconds on this machine.
+
+Writes `--out.md` (the tables, the commands, seeds and wall times) and `--out.png`
+(latency distributions; return against magnitude).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import OmegaConf
+
+from ceril_jax import config as C
+from ceril_jax.evaluate import load_run
+from ceril_jax.timing import machine
+
+POLICIES = {
+    "fixed5": [],
+    "fixed1": ["control.max_substeps=1"],
+    "random": ["control.mode=random", "control.min_substeps=1"],
+    "events": ["control.mode=events", "control.min_substeps=1"],
+}
+N = 5
+MAGNITUDES = {"cartpole": [0.5, 1.0, 2.0], "pendulum": [1.0, 2.0, 4.0]}  # rad/s kicks
+RATE = 0.5  # impulses per simulated second: one every 2 s on average
+
+
+def train(env: str, policy: str, seed: int, budget: float, folder: Path) -> None:
+    """Train (or resume) one policy into `folder`, unless it finished there."""
+    summary = folder / "eval.json"
+    if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
+        return
+    steps = int(C.preset(env, "ceril").get("total_steps", C.TrainConfig.total_steps) * budget)
+    argv = [f"env={env}", "model=ceril", f"seed={seed}", f"sim.substeps={N}", f"total_steps={steps}"]
+    argv += POLICIES[policy] + [f"out={folder}"]
+    if (folder / "config.yaml").exists():
+        argv = [f"resume={folder}"]
+    print(f"[reactivity] python -m ceril_jax.train {' '.join(argv)}", flush=True)
+    subprocess.run([sys.executable, "-m", "ceril_jax.train", *argv], check=True)
+
+
+def record(trainer, params, episodes: int, seed: int) -> dict:
+    """Greedy episodes of `trainer`'s evaluation envs (their disturbances included):
+    per decision the clock after it (sub-steps), the action, whether the episode was
+    alive, the per-sub-step impulses, the reward."""
+    max_decisions = trainer.max_decisions
+    n = episodes
+    model = trainer.model
+
+    @jax.jit
+    def run(key):
+        k_reset, k_run = jax.random.split(key)
+        state = jax.vmap(trainer.eval_env.reset)(jax.random.split(k_reset, n))
+
+        def body(c, key):
+            state, carry, reset, alive = c
+            state, out, action = trainer.eval_step(params, state, carry, reset, key)
+            row = dict(
+                clock=state.info["substep"],
+                action=action,
+                alive=alive,
+                impulse=state.info["frame_impulse"],
+                frame_clock=state.info["frame_substep"],
+                reward=state.reward * alive,
+                terminated=state.info["terminated"],
+            )
+            return (state, out.carry, jnp.zeros(n, bool), alive * (1.0 - state.done)), row
+
+        init = (state, model.initial_carry(n), jnp.ones(n, bool), jnp.ones(n))
+        return jax.lax.scan(body, init, jax.random.split(k_run, max_decisions))[1]
+
+    return jax.tree.map(np.asarray, run(jax.random.PRNGKey(seed)))
+
+
+def opposes(env: str, impulse: float, action) -> bool:
+    """Whether `action` pushes against an impulse of this sign."""
+    if env == "cartpole":  # a kick turning the pole right (+) is caught by pushing right (1)
+        return int(action) == (1 if impulse > 0 else 0)
+    return float(np.ravel(action)[0]) * impulse < 0
+
+
+def latencies(env: str, rows: dict) -> dict:
+    """Per impulse: sub-steps to the first decision after it and to the first opposing action."""
+    to_decision, to_opposing = [], []
+    decisions, episodes = rows["clock"].shape
+    for e in range(episodes):
+        clocks = rows["clock"][:, e]
+        for k in range(decisions):
+            if not rows["alive"][k, e]:
+                break
+            for j in np.flatnonzero(rows["impulse"][k, e]):
+                hit = rows["frame_clock"][k, e, j] - 1  # the impulse kicked the sub-step ending there
+                impulse = rows["impulse"][k, e, j]
+                # the decision taken when decision k ends sees it first
+                to_decision.append(clocks[k] - hit)
+                for later in range(k + 1, decisions):
+                    if not rows["alive"][later, e]:
+                        break
+                    if opposes(env, impulse, rows["action"][later, e]):
+                        to_opposing.append(clocks[later - 1] - hit)
+                        break
+    return {"decision": np.array(to_decision, float), "opposing": np.array(to_opposing, float)}
+
+
+def summary(env: str, rows: dict, substep_dt: float) -> dict:
+    lat = latencies(env, rows)
+    alive = rows["alive"] > 0
+    lived = rows["clock"].max(axis=0)  # sub-steps each episode lasted
+    q = lambda x, p: float(np.percentile(x, p)) if x.size else float("nan")  # noqa: E731
+    return dict(
+        impulses=int(lat["decision"].size),
+        decision_median=q(lat["decision"], 50),
+        decision_p90=q(lat["decision"], 90),
+        opposing_median=q(lat["opposing"], 50),
+        opposing_p90=q(lat["opposing"], 90),
+        decisions_per_s=float(alive.sum() / (lived.sum() * substep_dt)),
+        mean_return=float(rows["reward"].sum(axis=0).mean()),
+        survived=float(np.mean(~rows["terminated"].max(axis=0).astype(bool))),
+        latencies=lat,
+    )
+
+
+def controller_latency(trainer, params, repeats: int = 2000) -> tuple[float, float]:
+    """Wall time (us) from one event bin to an action: the agent on one bin, batch 1,
+    its carry kept (the streaming form), jitted; median and p99 of `repeats`."""
+    obs_shape = trainer.env.env.observation_size  # [N, H, W, 2]
+    one_bin = jnp.zeros((1, 1) + tuple(obs_shape[1:]), jnp.float32)
+    valid = jnp.ones((1, 1), bool)
+
+    @jax.jit
+    def act(carry, x):
+        out = trainer.model.module.apply(params, x, carry, jnp.zeros(1, bool), valid)
+        return out.carry, out.policy.mode()
+
+    carry = trainer.model.initial_carry(1)
+    carry, action = jax.block_until_ready(act(carry, one_bin))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        carry, action = jax.block_until_ready(act(carry, one_bin))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6), float(np.percentile(times, 99) * 1e6)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=["cartpole", "pendulum"])
+    parser.add_argument("--budget", type=float, default=1.0, help="fraction of each env's preset budget")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (tuning seeds only)")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--rate", type=float, default=RATE)
+    parser.add_argument("--runs", default="results/reactivity")
+    parser.add_argument("--out", default="docs/reactivity")
+    args = parser.parse_args(argv)
+    t_start = time.perf_counter()
+    lines = [f"# Reactivity\n\n`python benchmarks/{Path(__file__).name} {' '.join(sys.argv[1:])}`\n", machine(), ""]
+    figure = {}
+    for env in args.envs:
+        lines += [
+            f"## {env}\n",
+            "| policy | magnitude | impulses | to decision: median / p90 (sub-steps; ms) "
+            "| to opposing action: median / p90 (ms) | decisions per s | return | survived |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for policy in POLICIES:
+            folder = Path(args.runs) / env / policy
+            train(env, policy, args.seed, args.budget, folder)
+            for magnitude in [0.0] + MAGNITUDES[env]:
+                disturbance = C.DisturbanceConfig(rate=args.rate if magnitude else 0.0, magnitude=magnitude)
+                cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(folder / "config.yaml")))
+                trainer, runner = load_run(
+                    folder,
+                    "latest",
+                    eval_episodes=args.episodes,
+                    sim=dataclasses.replace(cfg.sim, disturbance=disturbance),
+                )
+                dt_ms = trainer.env.base.substep_dt * 1000
+                s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)
+                figure[(env, policy, magnitude)] = s
+                lat = (
+                    f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "
+                    f"{s['decision_median'] * dt_ms:.0f} / {s['decision_p90'] * dt_ms:.0f}"
+                )
+                opp = f"{s['opposing_median'] * dt_ms:.0f} / {s['opposing_p90'] * dt_ms:.0f}"
+                lines.append(
+                    f"| {policy} | {magnitude:g} | {s['impulses']} | {lat if magnitude else '-'} "
+                    f"| {opp if magnitude else '-'} | {s['decisions_per_s']:.1f} | {s['mean_return']:.1f} "
+                    f"| {s['survived']:.0%} |"
+                )
+            if policy == "events":
+                median, p99 = controller_latency(trainer, runner.params)
+                lines.append(
+                    f"\nController latency ({policy}, one bin, batch 1): median {median:.0f} us, p99 {p99:.0f} us"
+                )
+        lines.append("")
+    lines.append(f"Wall time: {(time.perf_counter() - t_start) / 60:.1f} min")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    plot(figure, args.envs, out.with_suffix(".png"))
+    print("\n".join(lines))
+
+
+def plot(figure: dict, envs: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(envs), figsize=(5.0 * len(envs), 7.0), dpi=110, squeeze=False)
+    for col, env in enumerate(envs):
+        for i, policy in enumerate(POLICIES):
+            mags = sorted(m for (e, p, m) in figure if e == env and p == policy)
+            if not mags:
+                continue
+            strongest = figure[(env, policy, mags[-1])]["latencies"]["decision"]
+            if strongest.size:
+                axes[0, col].hist(strongest, bins=np.arange(0, 12) - 0.5, histtype="step", color=f"C{i}", label=policy)
+            axes[1, col].plot(
+                mags, [figure[(env, policy, m)]["mean_return"] for m in mags], "o-", color=f"C{i}", label=policy
+            )
+        axes[0, col].set(title=f"{env}: impulse to next decision", xlabel="sub-steps", ylabel="impulses")
+        axes[1, col].set(title=f"{env}: return under disturbance", xlabel="impulse magnitude", ylabel="mean return")
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
