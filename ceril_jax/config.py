@@ -25,7 +25,17 @@ CONTROL_MODES = ("fixed", "random", "events")
 
 
 # Each field's docstring (the string under it) is its `--help` text and its row in the
-# README's key table (`key_table()`; a test keeps the README equal to it).
+# docs/CONFIG.md's key table (`key_table()`; a test keeps the file equal to it).
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    rate: float = 0.0
+    """pure-JAX envs: impulses per simulated second (MountainCar: per time unit) at random times, drawn from the episode's key; 0: none"""
+    magnitude: float = 0.0
+    """the size of each impulse (a random sign): a change of velocity, rad/s or m/s (CartPole, Pendulum), MountainCar's velocity units"""
+    target: str = ""
+    """what an impulse kicks: CartPole `pole` (angular velocity, the default) or `cart`; Pendulum `torque`; MountainCar `velocity`"""
 
 
 @dataclass(frozen=True)
@@ -37,9 +47,10 @@ class SimConfig:
     width: int = 64
     """frame width in pixels"""
     crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
-    """the part of gymnasium's screen drawn: (top, bottom, left, right) as fractions"""
+    """the part of gymnasium's screen drawn: (left, right, bottom, top) as fractions"""
     physics_index: tuple[int, ...] = ()
     """host-bridged envs: components of mu kept as the projection target (empty: all; Pong's labelled RAM `[49,54,51,50]`)"""
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
 @dataclass(frozen=True)
@@ -152,6 +163,8 @@ class PPOConfig:
     """`mse`, or `l1` (paper eq. 6)"""
     normalize_advantages: bool = True
     """advantages normalised per minibatch"""
+    time_weighting: bool = False
+    """each decision's policy, value and entropy terms weighted by its interval (normalised to mean 1 over the minibatch), the paper's integrals over time (eqs. 6-9); with equal intervals the unweighted losses"""
 
     def projection_minibatches(self) -> tuple[int, int]:
         """A projection epoch's (minibatches, decisions in each): `proj_fraction` of the
@@ -419,7 +432,7 @@ def preset_values(key: str) -> list[str]:
 
 
 def key_table() -> str:
-    """The README's table of every key: default, what `preset=best` sets, meaning."""
+    """docs/CONFIG.md's table of every key: default, what `preset=best` sets, meaning."""
     lines = ["| key | default | preset=best sets | meaning |", "|---|---|---|---|"]
     for name, default, doc in keys():
         presets = "; ".join(preset_values(name)) or "-"
@@ -663,14 +676,31 @@ def validate(cfg: TrainConfig) -> None:
     )
     # Event settings: EventConfig checks its own fields (naming them) at construction.
     from ceril_jax.events import EventConfig
+    from ceril_jax.sim import REGISTRY as ENV_CLASSES
     from ceril_jax.sim import validate_options
 
     EventConfig(**dataclasses.asdict(cfg.events))
     options = {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop}
+    d = s.disturbance
+    if disturbance_of(cfg) is not None:
+        _check(not is_bridged(cfg.env), "sim.disturbance.rate", d.rate, "0 for host-bridged envs")
+        _check(math.isfinite(d.rate) and d.rate >= 0, "sim.disturbance.rate", d.rate, ">= 0 (impulses per second)")
+        _check(math.isfinite(d.magnitude), "sim.disturbance.magnitude", d.magnitude, "finite numbers")
+        targets = list(ENV_CLASSES[cfg.env].DISTURBANCE_TARGETS)
+        _check(d.target in ("", *targets), "sim.disturbance.target", d.target, f"{targets} for env={cfg.env}")
+        options["disturbance"] = disturbance_of(cfg)
     _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
     if is_bridged(cfg.env):
         options["physics_index"] = s.physics_index
     validate_options(cfg.env, options)
+
+
+def disturbance_of(cfg: TrainConfig):
+    """The `sim.Disturbance` of `sim.disturbance.*` (None when off)."""
+    from ceril_jax.sim import Disturbance
+
+    d = cfg.sim.disturbance
+    return Disturbance(d.rate, d.magnitude, d.target) if d.rate or d.magnitude or d.target else None
 
 
 def to_dict(cfg: TrainConfig) -> dict:
@@ -689,5 +719,5 @@ def from_dict(values: dict) -> TrainConfig:
     return _to_dataclass(TrainConfig, OmegaConf.to_container(OmegaConf.merge(_schema(), values)))
 
 
-if __name__ == "__main__":  # python -m ceril_jax.config: the README's key table
+if __name__ == "__main__":  # python -m ceril_jax.config: docs/CONFIG.md's key table
     print(key_table(), end="")
