@@ -41,10 +41,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from omegaconf import OmegaConf
 
 from ceril_jax import config as C
 from ceril_jax.evaluate import load_run
+from ceril_jax.ppo.trainer import make_train
 from ceril_jax.timing import machine
 
 POLICIES = {
@@ -92,7 +92,7 @@ def record(trainer, params, episodes: int, seed: int) -> dict:
                 clock=state.info["substep"],
                 action=action,
                 alive=alive,
-                impulse=state.info["frame_impulse"],
+                impulse=state.info.get("frame_impulse", jnp.zeros(state.info["frame_substep"].shape)),  # none at rest
                 frame_clock=state.info["frame_substep"],
                 reward=state.reward * alive,
                 terminated=state.info["terminated"],
@@ -198,14 +198,13 @@ def main(argv=None) -> None:
         for policy in POLICIES:
             folder = Path(args.runs) / env / policy
             train(env, policy, args.seed, args.budget, folder)
+            # The trained parameters, then a trainer per magnitude (its envs disturbed).
+            trained, runner = load_run(folder, "latest", eval_episodes=args.episodes)
             for magnitude in [0.0] + MAGNITUDES[env]:
                 disturbance = C.DisturbanceConfig(rate=args.rate if magnitude else 0.0, magnitude=magnitude)
-                cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(folder / "config.yaml")))
-                trainer, runner = load_run(
-                    folder,
-                    "latest",
-                    eval_episodes=args.episodes,
-                    sim=dataclasses.replace(cfg.sim, disturbance=disturbance),
+                cfg = trained.config
+                trainer = make_train(
+                    dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance))
                 )
                 dt_ms = trainer.env.base.substep_dt * 1000
                 s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)

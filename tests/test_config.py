@@ -191,3 +191,17 @@ def test_benchmark_options_check_every_override_before_anything_is_timed(capsys)
     with pytest.raises(SystemExit):  # an override after --models is not taken for a model
         parser.parse_args(["--models", "ceril", "ppo.lr=1"])
     assert "invalid choice: 'ppo.lr=1'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["env=pong", "sim.disturbance.rate=1", "sim.disturbance.magnitude=1"], "sim.disturbance.rate=1.0"),
+        (["env=pendulum", "sim.disturbance.rate=1", "sim.disturbance.target=cart"], "sim.disturbance.target='cart'"),
+        (["sim.disturbance.rate=-2", "sim.disturbance.magnitude=1"], "sim.disturbance.rate=-2.0"),
+    ],
+)
+def test_bad_disturbances_are_named(args, named):
+    with pytest.raises(ValueError) as error:
+        C.parse(args)
+    assert named in str(error.value)
