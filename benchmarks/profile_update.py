@@ -85,7 +85,7 @@ def group(op_name: str) -> tuple[str, str]:
 def profile(cfg: C.TrainConfig, repeats: int, top: int) -> None:
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
-    chunk = trainer.train_chunk.lower(runner).compile()
+    chunk = jax.jit(trainer.train_chunk).lower(runner).compile()
     names = hlo_names(chunk.as_text())
     runner, _ = jax.block_until_ready(chunk(runner))  # from a state past init
     update_s, runner = median_seconds_chained(chunk, runner, 3)  # (a bridged env's state steps once)

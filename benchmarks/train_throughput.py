@@ -130,7 +130,7 @@ def time_ceril_jax(cfg: C.TrainConfig, repeats: int) -> dict:
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
-    compiled = trainer.train_chunk.lower(runner).compile()
+    compiled = jax.jit(trainer.train_chunk).lower(runner).compile()
     compile_s = time.perf_counter() - t0
     runner, metrics = jax.block_until_ready(compiled(runner))  # untimed: from a state past init
     seconds = median_seconds(compiled, runner, repeats=repeats, warmup=False)

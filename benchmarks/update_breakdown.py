@@ -37,7 +37,7 @@ EVAL_DECISIONS = 100
 def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: float) -> dict:
     trainer = make_train(cfg)
     runner = trainer.init(jax.random.PRNGKey(0))
-    chunk = trainer.train_chunk.lower(runner).compile()
+    chunk = jax.jit(trainer.train_chunk).lower(runner).compile()
     runner, _ = jax.block_until_ready(chunk(runner))  # time from a state past init
     update_s, runner = median_seconds_chained(chunk, runner, repeats)
     rollout = jax.jit(trainer.rollout)

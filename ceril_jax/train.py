@@ -444,7 +444,7 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
         def pick(tree, i):
             return jax.tree.map(lambda x: x[i], tree)
     else:
-        train_chunk, evaluate = trainer.train_chunk, trainer.evaluate
+        train_chunk, evaluate = jax.jit(trainer.train_chunk), trainer.evaluate
 
         def fresh_episodes(restored):
             """`restored` with new episodes: env states, carries and episode statistics

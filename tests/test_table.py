@@ -66,7 +66,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     )
     mean = sum(s["mean_return"] for s in summaries) / 2
     assert f"| {mean:,.1f} [" in row and "(2 seeds in one program)" in row
-    assert (tmp_path / "table.csv").read_text().startswith("env,model,seeds")
+    assert (tmp_path / "table.csv").read_text().startswith("env,model,seed_set,seed_list,seeds")
     assert (tmp_path / "cartpole.png").stat().st_size > 10_000
     # Again: nothing to train; a run whose settings no longer match the preset is left alone.
     config = tmp_path / "runs/cartpole/state/seed1/config.yaml"
@@ -81,7 +81,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "python -m ceril_jax.train" not in printed and "seed1: trained with other settings" in printed
     assert "seed0: trained with other settings" not in printed
     assert "ppo.gae_lambda" in printed and config.read_text() == before
-    assert "| tuning 0,1, 1 finished |" in (tmp_path / "table.md").read_text()
+    assert "| tuning 0,1, 1 finished" in (tmp_path / "table.md").read_text()
     # A larger budget: the state preset anneals its rate over the budget, so the finished
     # run is not extended (its schedule ended at the smaller one) and stays in the table.
     assert table.main(["envs=cartpole", "seeds=0", "budget=0.008", f"out={tmp_path}", "models=state"]) == 0
@@ -90,7 +90,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "| cartpole | state | " in printed and "not run" not in printed
     # train=false: the table only; naturecnn has no run and trains none.
     assert table.main(grid + ["models=state,naturecnn", "train=false"]) == 0
-    assert "| cartpole | naturecnn | not run |" in (tmp_path / "table.md").read_text()
+    assert "| cartpole | naturecnn | tuning 0,1, 0 finished | not run |" in (tmp_path / "table.md").read_text()
     assert not (tmp_path / "runs" / "cartpole" / "naturecnn").exists()
 
 

@@ -417,8 +417,6 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         """`chunk_until` with `until` (sub-steps) defaulting to the budget."""
         return chunk_until(runner, jnp.asarray(until, jnp.int32))
 
-    train_chunk.lower = lambda runner, until=budget: chunk_until.lower(runner, jnp.asarray(until, jnp.int32))
-
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
     eval_env = TrainEnv(cfg, model.input, observation_transform) if env.base.host_backed else env
