@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ceril_jax import config as C
+from ceril_jax import plots
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.timing import machine
@@ -256,9 +257,7 @@ def plot(figure: dict, envs: list[str], path: Path) -> None:
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    plots.write_png(fig, path)
 
 
 if __name__ == "__main__":

@@ -60,6 +60,13 @@ def curves_figure(path: Path, title: str, curves: list[dict], env: str | None = 
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="best")
+    write_png(fig, path)
+
+
+def write_png(fig, path: Path) -> None:
+    """Lay out `fig`, write it to `path` as a PNG atomically, and close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
@@ -94,8 +101,4 @@ def profile_figure(path: Path, thresholds, curves: list[tuple[str, np.ndarray]],
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, loc="lower left")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write(path, buf.getvalue())
+    write_png(fig, path)

@@ -122,7 +122,7 @@ def test_seeds_reproduce_and_differ():
 )
 def test_a_bad_option_is_an_error_naming_it(options, named):
     for make in (gym.make, lambda i, **o: gym.make_vec(i, num_envs=2, **o)):
-        with pytest.raises(ValueError, match=None) as error:
+        with pytest.raises(ValueError) as error:
             make("ceril_jax/CartPole-v1", **options)
         assert named in str(error.value)
     with pytest.raises(ValueError, match="num_envs=0"):

@@ -44,8 +44,8 @@ class TrainEnv:
     def __init__(self, cfg: TrainConfig, model_input: str, transform: Callable[[jax.Array], jax.Array] | None = None):
         s = cfg.sim
         options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
-        if disturbance_of(cfg) is not None:
-            options["disturbance"] = disturbance_of(cfg)
+        if (disturbance := disturbance_of(cfg)) is not None:
+            options["disturbance"] = disturbance
         if s.physics_index:
             options["physics_index"] = s.physics_index
         if model_input == "state":
