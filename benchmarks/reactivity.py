@@ -1,7 +1,8 @@
 """Reactivity, measured: how soon each kind of controller decides after a disturbance, how
 often it decides at rest, and how its policy holds up, on CartPole and Pendulum.
 
-    python benchmarks/reactivity.py [--envs cartpole pendulum] [--budget 1.0] [--seed 0]
+    python benchmarks/reactivity.py [--envs cartpole pendulum] [--policies fixed5 fixed1 random events]
+                                    [--budget 1.0] [--seed 0]
                                     [--magnitudes ...] [--episodes 20] [--runs results/reactivity]
                                     [--out docs/reactivity]
 
@@ -179,6 +180,7 @@ def controller_latency(trainer, params, repeats: int = 2000) -> tuple[float, flo
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", default=["cartpole", "pendulum"])
+    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     parser.add_argument("--budget", type=float, default=1.0, help="fraction of each env's preset budget")
     parser.add_argument("--seed", type=int, default=0, help="training seed (tuning seeds only)")
     parser.add_argument("--episodes", type=int, default=20)
@@ -196,7 +198,7 @@ def main(argv=None) -> None:
             "| to opposing action: median / p90 (ms) | decisions per s | return | survived |",
             "|---|---|---|---|---|---|---|---|",
         ]
-        for policy in POLICIES:
+        for policy in args.policies:
             folder = Path(args.runs) / env / policy
             train(env, policy, args.seed, args.budget, folder)
             # The trained parameters, then a trainer per magnitude (its envs disturbed).

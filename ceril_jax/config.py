@@ -17,6 +17,8 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from ceril_jax import cli
+from ceril_jax.cli import show_value
 from ceril_jax.nets.registry import MODELS as REGISTRY
 
 ENVS = ("cartpole", "pendulum", "mountaincar", "pong")  # and "gym:<gymnasium id>" (host bridge)
@@ -372,42 +374,10 @@ def next_evaluation_point(done: int, total: int, points: int) -> int:
     return min(total, -(-k * total // points))
 
 
-def field_docs(cls) -> dict[str, str]:
-    """A config dataclass's field docstrings (the string literal under each field)."""
-    import ast
-    import inspect
-    import textwrap
-
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
-    docs = {}
-    for node, after in zip(body, body[1:]):
-        is_doc = isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
-        if isinstance(node, ast.AnnAssign) and is_doc and isinstance(after.value.value, str):
-            docs[node.target.id] = " ".join(after.value.value.split())
-    return docs
-
-
 def keys(cls=None, prefix: str = "") -> list[tuple[str, Any, str | None]]:
-    """Every command-line key: (name as typed, e.g. `net.channels`; default; docstring)."""
-    cls = cls or TrainConfig
-    docs, rows = field_docs(cls), []
-    for f in dataclasses.fields(cls):
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        if dataclasses.is_dataclass(default):
-            rows += keys(type(default), f"{prefix}{f.name}.")
-        else:
-            rows.append((prefix + f.name, default, docs.get(f.name)))
-    return rows
-
-
-def show_value(value) -> str:
-    if value is None or isinstance(value, bool):
-        return "null" if value is None else str(value).lower()
-    if isinstance(value, (tuple, list)):
-        return "[" + ",".join(show_value(v) for v in value) + "]"
-    if isinstance(value, float):
-        return f"{value:g}"
-    return '""' if value == "" else str(value)
+    """Every command-line key of the trainer: (name as typed, e.g. `net.channels`;
+    default; docstring)."""
+    return cli.keys(cls or TrainConfig, prefix)
 
 
 def preset_values(key: str) -> list[str]:
@@ -504,9 +474,7 @@ def _allowed_keys(schema, key: str) -> list[str]:
     return sorted(f"{parent}.{k}" if parent else k for k in node.keys())
 
 
-def _check(cond: bool, key: str, value, allowed: str):
-    if not cond:
-        raise ValueError(f"{key}={value!r} is invalid: allowed values are {allowed}")
+_check = cli.check
 
 
 def _check_env(env) -> None:
@@ -517,6 +485,18 @@ def _check_env(env) -> None:
 
 
 def validate(cfg: TrainConfig) -> None:
+    """Named errors for bad options, section by section, before anything is built."""
+    _validate_run(cfg)
+    _validate_distributed(cfg.distributed)
+    _validate_frames(cfg.sim)
+    _validate_ppo(cfg)
+    _validate_control(cfg)
+    _validate_detached(cfg)
+    _validate_net(cfg)
+    _validate_env_options(cfg)
+
+
+def _validate_run(cfg: TrainConfig) -> None:
     _check_env(cfg.env)
     _check(cfg.model in MODELS, "model", cfg.model, str(list(MODELS)))
     _check(cfg.preset in PRESET_NAMES, "preset", cfg.preset, str(list(PRESET_NAMES)))
@@ -526,15 +506,22 @@ def validate(cfg: TrainConfig) -> None:
     _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
     _check(cfg.tb_video_decisions >= 0, "tb_video_decisions", cfg.tb_video_decisions, ">= 0")
     _check(cfg.devices >= 0, "devices", cfg.devices, "0 (all local devices) or a count >= 1")
-    d = cfg.distributed
+
+
+def _validate_distributed(d: DistributedConfig) -> None:
     if d.coordinator not in ("", "auto"):
         _check(":" in d.coordinator, "distributed.coordinator", d.coordinator, "'', 'auto' or host:port")
         _check(d.num_processes >= 1, "distributed.num_processes", d.num_processes, ">= 1 with a coordinator")
         allowed = f"0 to {d.num_processes - 1} with {d.num_processes} processes"
         _check(0 <= d.process_id < d.num_processes, "distributed.process_id", d.process_id, allowed)
-    s = cfg.sim
+
+
+def _validate_frames(s: SimConfig) -> None:
     _check(s.substeps >= 1, "sim.substeps", s.substeps, "integers >= 1")
     _check(s.height >= 8 and s.width >= 8, "sim.height/sim.width", (s.height, s.width), "integers >= 8")
+
+
+def _validate_ppo(cfg: TrainConfig) -> None:
     p = cfg.ppo
     for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
         _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
@@ -594,6 +581,10 @@ def validate(cfg: TrainConfig) -> None:
         p.normalize_targets,
         "false for model=state (it has no projection head; see ppo.normalize_obs)",
     )
+
+
+def _validate_control(cfg: TrainConfig) -> None:
+    s = cfg.sim
     c = cfg.control
     _check(c.mode in CONTROL_MODES, "control.mode", c.mode, str(list(CONTROL_MODES)))
     n_max = c.max_substeps or s.substeps
@@ -619,6 +610,11 @@ def validate(cfg: TrainConfig) -> None:
         c.mode,
         f"'fixed' or 'random' for host-bridged envs such as {cfg.env!r}",
     )
+
+
+def _validate_detached(cfg: TrainConfig) -> None:
+    """The options that need a detached encoder (the projection's own minibatches)."""
+    p = cfg.ppo
     m = cfg.net
     info = REGISTRY[cfg.model]
     detached = m.detach_encoder if m.detach_encoder is not None else info.detached
@@ -641,6 +637,10 @@ def validate(cfg: TrainConfig) -> None:
         p.proj_sequence,
         "1 unless model=ceril with a detached encoder",
     )
+
+
+def _validate_net(cfg: TrainConfig) -> None:
+    m = cfg.net
     _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
     _check(m.sparse_blocks >= 0, "net.sparse_blocks", m.sparse_blocks, "integers >= 0 (0: dense)")
@@ -674,6 +674,13 @@ def validate(cfg: TrainConfig) -> None:
         (m.channels, m.kernels, m.strides),
         "sequences of the same non-zero length",
     )
+
+
+def _validate_env_options(cfg: TrainConfig) -> None:
+    """The event camera's settings and the env's options, as the env itself checks them."""
+    from ceril_jax.sim import is_bridged
+
+    s = cfg.sim
     # Event settings: EventConfig checks its own fields (naming them) at construction.
     from ceril_jax.events import EventConfig
     from ceril_jax.sim import REGISTRY as ENV_CLASSES

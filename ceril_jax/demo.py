@@ -11,19 +11,36 @@ upscales every frame to 320 pixels on the short side.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 import jax
 import numpy as np
-from omegaconf import OmegaConf
 
+from ceril_jax import cli, sim, viz
 from ceril_jax import config as C
 from ceril_jax import events as ev
-from ceril_jax import sim, viz
+from ceril_jax.cli import check
 from ceril_jax.run_folder import atomic_write
 
-DEFAULTS = {"out": "outputs/demo.png", "decision": 10, "accumulate": 6, "seed": 0, "scale": 0}
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    out: str = "outputs/demo.png"
+    """the figure's path"""
+    decision: int = 10
+    """the decision shown, after this many random-action decisions"""
+    accumulate: int = 6
+    """decisions whose events the third column adds up"""
+    seed: int = 0
+    """the episodes' seed"""
+    scale: int = 0
+    """frames upscaled this many times (0: to 320 pixels on the short side)"""
+
+    def __post_init__(self):
+        for key, low in (("decision", 1), ("accumulate", 1), ("scale", 0)):
+            check(getattr(self, key) >= low, key, getattr(self, key), f"integers >= {low}")
 
 
 def decisions(name: str, count: int, seed: int):
@@ -74,14 +91,7 @@ def env_row(name: str, decision: int, accumulate: int, seed: int, scale: int) ->
     return viz.vstack([header, row, viz.legend(row.shape[1])])
 
 
-def main(argv: list[str]) -> None:
-    cfg = OmegaConf.merge(OmegaConf.create(DEFAULTS), OmegaConf.from_dotlist(argv))
-    unknown = set(cfg) - set(DEFAULTS)
-    if unknown:
-        raise SystemExit(f"unknown key(s) {sorted(unknown)}: allowed keys are {sorted(DEFAULTS)}")
-    for key, low in (("decision", 1), ("accumulate", 1), ("scale", 0)):
-        if isinstance(cfg[key], bool) or not isinstance(cfg[key], int) or cfg[key] < low:
-            raise SystemExit(f"{key}={cfg[key]!r} is invalid: allowed values are integers >= {low}")
+def demo(cfg: Options) -> None:
     rows = [env_row(n, cfg.decision, cfg.accumulate, cfg.seed, cfg.scale) for n in sim.REGISTRY]
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -89,5 +99,9 @@ def main(argv: list[str]) -> None:
     print(f"wrote {out}: {', '.join(sim.REGISTRY)}, decision {cfg.decision}, {cfg.accumulate} decisions accumulated")
 
 
+def main(argv: list[str]) -> int:
+    return cli.run(demo, Options, __doc__, argv)
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main(sys.argv[1:]))

@@ -27,23 +27,45 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
+from ceril_jax import cli, viz
 from ceril_jax import config as C
-from ceril_jax import viz
+from ceril_jax.cli import UsageError, check
 from ceril_jax.ppo import normalize as running
 from ceril_jax.run_folder import Checkpoints, RunFolderError, atomic_write
 
-DEFAULTS = {
-    "out": "",
-    "checkpoint": "best",
-    "episodes": 20,
-    "seed": 123,
-    "video": True,
-    "fps": 30,
-    "video_decisions": 100,
-    "video_format": "auto",
-    "scale": 0,
-    "deterministic": None,
-}
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    out: str = ""
+    """the run folder to evaluate (required: out=runs/NAME)"""
+    checkpoint: str = "best"
+    """`best` (the best evaluation's checkpoint; the latest where none was saved) or `latest`"""
+    episodes: int = 20
+    """evaluation episodes, on fresh envs with their own seeds"""
+    seed: int = 123
+    """the evaluation's seed"""
+    deterministic: bool | None = None
+    """greedy (true) or sampled (false) actions; null: the run's `eval_deterministic`"""
+    video: bool = True
+    """film one episode (episode.mp4 or episode.gif, and episode.png)"""
+    video_decisions: int = 100
+    """decisions filmed"""
+    video_format: str = "auto"
+    """`auto` (MP4 with imageio-ffmpeg installed, else GIF), `gif` or `mp4`"""
+    scale: int = 0
+    """video frames upscaled this many times (0: to 320 pixels on the short side)"""
+    fps: int = 30
+    """video frames per second"""
+
+    def __post_init__(self):
+        check(bool(self.out), "out", self.out, "a run folder (out=runs/NAME)")
+        check(self.checkpoint in ("best", "latest"), "checkpoint", self.checkpoint, "best or latest")
+        check(self.video_format in ("auto", "gif", "mp4"), "video_format", self.video_format, "auto, gif, mp4")
+        if self.video_format == "mp4" and not viz.has_ffmpeg():
+            raise ValueError("video_format=mp4 needs imageio's ffmpeg plugin: pip install imageio-ffmpeg")
+        for key in ("scale", "video_decisions", "episodes", "fps"):
+            low = int(key != "scale")
+            check(getattr(self, key) >= low, key, getattr(self, key), f"integers >= {low}")
 
 
 def load_run(out: Path, checkpoint: str = "best", **overrides):
@@ -143,47 +165,19 @@ def still(trainer, film: dict, scale=None) -> np.ndarray:
     return viz.vstack([viz.hstack(frames[i : i + 2]) for i in range(0, len(frames), 2)])
 
 
-def main(argv: list[str]) -> int:
-    cfg_cli = OmegaConf.merge(OmegaConf.create(DEFAULTS), OmegaConf.from_dotlist(argv))
-    unknown = set(cfg_cli) - set(DEFAULTS)
-    if unknown or not cfg_cli.out:
-        print(f"error: give out=runs/NAME; allowed keys are {sorted(DEFAULTS)}", file=sys.stderr)
-        return 2
-    if cfg_cli.checkpoint not in ("best", "latest"):
-        print("error: checkpoint must be 'best' or 'latest'", file=sys.stderr)
-        return 2
-    if cfg_cli.deterministic not in (None, True, False):
-        print("error: deterministic must be true or false", file=sys.stderr)
-        return 2
-    if cfg_cli.video_format not in ("auto", "gif", "mp4"):
-        print(
-            f"error: video_format={cfg_cli.video_format!r} is invalid: allowed values are auto, gif, mp4",
-            file=sys.stderr,
-        )
-        return 2
-    if cfg_cli.video_format == "mp4" and not viz.has_ffmpeg():
-        print("error: video_format=mp4 needs imageio's ffmpeg plugin: pip install imageio-ffmpeg", file=sys.stderr)
-        return 2
-    for key in ("scale", "video_decisions", "episodes", "fps"):
-        value = cfg_cli[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < (0 if key == "scale" else 1):
-            print(
-                f"error: {key}={value!r} is invalid: allowed values are integers >= {int(key != 'scale')}",
-                file=sys.stderr,
-            )
-            return 2
-    out = Path(cfg_cli.out)
-    overrides = {"eval_episodes": int(cfg_cli.episodes)}
-    if cfg_cli.deterministic is not None:
-        overrides["eval_deterministic"] = bool(cfg_cli.deterministic)
+def evaluate(options: Options) -> None:
+    out = Path(options.out)
+    overrides = {"eval_episodes": options.episodes}
+    if options.deterministic is not None:
+        overrides["eval_deterministic"] = options.deterministic
     try:
-        trainer, runner = load_run(out, cfg_cli.checkpoint, **overrides)
+        trainer, runner = load_run(out, options.checkpoint, **overrides)
     except RunFolderError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    returns = np.asarray(trainer.evaluate(runner.params, jax.random.PRNGKey(cfg_cli.seed)))
+        raise UsageError(e) from None
+    key = jax.random.PRNGKey(options.seed)
+    returns = np.asarray(trainer.evaluate(runner.params, key))
     result = {
-        "checkpoint": cfg_cli.checkpoint,
+        "checkpoint": options.checkpoint,
         "update": int(runner.update),
         "deterministic": trainer.config.eval_deterministic,
         "mean_return": float(returns.mean()),
@@ -192,14 +186,17 @@ def main(argv: list[str]) -> int:
         "returns": returns.tolist(),
     }
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
-    if cfg_cli.video:
-        film = film_episode(trainer, runner.params, jax.random.PRNGKey(cfg_cli.seed), int(cfg_cli.video_decisions))
-        frames = video_frames(trainer, film, int(cfg_cli.scale) or None)
-        suffix = "" if cfg_cli.video_format == "auto" else f".{cfg_cli.video_format}"
-        result["video"] = str(viz.write_video(out / f"episode{suffix}", frames, cfg_cli.fps))
-        atomic_write(out / "episode.png", viz.png_bytes(still(trainer, film, int(cfg_cli.scale) or None)))
+    if options.video:
+        film = film_episode(trainer, runner.params, key, options.video_decisions)
+        frames = video_frames(trainer, film, options.scale or None)
+        suffix = "" if options.video_format == "auto" else f".{options.video_format}"
+        result["video"] = str(viz.write_video(out / f"episode{suffix}", frames, options.fps))
+        atomic_write(out / "episode.png", viz.png_bytes(still(trainer, film, options.scale or None)))
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
-    return 0
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(evaluate, Options, __doc__, argv)
 
 
 if __name__ == "__main__":

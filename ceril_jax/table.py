@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ceril_jax import cli, plots, stats
 from ceril_jax import config as C
-from ceril_jax import plots, stats
 from ceril_jax.nets.registry import MODELS
 from ceril_jax.provenance import code_version
 from ceril_jax.sim import is_bridged
@@ -66,15 +66,52 @@ RANDOM_RETURN = {"cartpole": 23.7, "pendulum": -1207.6, "mountaincar": -200.0, "
 # on the held-out seeds: the presets were tuned on seeds 0-2, and the held-out rows say
 # how they do on seeds they never saw.
 SEED_SETS = {"tuning": (0, 1, 2), "held-out": (100, 101, 102, 103, 104)}
-DEFAULTS = {
-    "envs": "cartpole,pendulum,mountaincar",
-    "models": ",".join(C.MODELS),
-    "seeds": "tuning",
-    "budget": 1.0,
-    "out": "results",
-    "train": True,
-    "vmap_seeds": True,
-}
+
+
+@dataclass(frozen=True)
+class Options:
+    envs: str = "cartpole,pendulum,mountaincar"
+    """envs, comma-separated (`pong` and `gym:<id>` are opt-in)"""
+    models: str = ",".join(C.MODELS)
+    """models, comma-separated"""
+    seeds: str = "tuning"
+    """seeds, comma-separated: integers and the named sets `tuning` (0-2) and `held-out` (100-104)"""
+    budget: float = 1.0
+    """each preset's env-step budget times this (a quick look: 0.05)"""
+    out: str = "results"
+    """the folder of table.md, table.csv, the plots and runs/"""
+    train: bool = True
+    """train the missing runs (false: rebuild the table and plots from the run folders)"""
+    vmap_seeds: bool = True
+    """train the fresh seeds of `state` together, vmapped in one program"""
+
+    def __post_init__(self):
+        for env in self.env_list:
+            C._check_env(env)
+        for model in self.model_list:
+            C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
+        seeds = self.seed_list
+        C._check(bool(seeds) and len(set(seeds)) == len(seeds), "seeds", self.seeds, "each seed once")
+        C._check(self.budget > 0, "budget", self.budget, "> 0 (a fraction of each preset's env steps)")
+
+    @property
+    def env_list(self) -> list[str]:
+        return [e for e in self.envs.split(",") if e]
+
+    @property
+    def model_list(self) -> list[str]:
+        return [m for m in self.models.split(",") if m]
+
+    @property
+    def seed_list(self) -> list[int]:
+        seeds = []
+        for token in (t for t in str(self.seeds).split(",") if t):
+            if token in SEED_SETS:
+                seeds += SEED_SETS[token]
+            else:
+                C._check(token.lstrip("-").isdigit(), "seeds", token, f"integers or the seed sets {list(SEED_SETS)}")
+                seeds.append(int(token))
+        return seeds
 
 
 @dataclass(frozen=True)
@@ -421,54 +458,17 @@ def profile(rows: list[dict], path: Path) -> bool:
     return True
 
 
-def _parse(argv: list[str]) -> dict:
-    options = dict(DEFAULTS)
-    for arg in argv:
-        key, sep, value = arg.partition("=")
-        if not sep or key not in DEFAULTS:
-            raise ValueError(f"bad option {arg!r}: give key=value with key one of {sorted(DEFAULTS)}")
-        options[key] = value
-    envs = [e for e in str(options["envs"]).split(",") if e]
-    models = [m for m in str(options["models"]).split(",") if m]
-    for env in envs:
-        C._check_env(env)
-    for model in models:
-        C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
-    seeds = []
-    for token in (t for t in str(options["seeds"]).split(",") if t):
-        if token in SEED_SETS:
-            seeds += SEED_SETS[token]
-        else:
-            C._check(token.lstrip("-").isdigit(), "seeds", token, f"integers or the seed sets {list(SEED_SETS)}")
-            seeds.append(int(token))
-    C._check(bool(seeds) and len(set(seeds)) == len(seeds), "seeds", options["seeds"], "each seed once")
-    try:
-        budget = float(options["budget"])
-    except ValueError:
-        raise ValueError(f"budget={options['budget']!r} is invalid: allowed values are numbers > 0") from None
-    C._check(budget > 0, "budget", budget, "> 0 (a fraction of each preset's env steps)")
-    flags = {}
-    for name in ("train", "vmap_seeds"):
-        flags[name] = str(options[name]).lower()
-        C._check(flags[name] in ("true", "false"), name, options[name], "true or false")
-    return dict(
-        envs=envs,
-        models=models,
-        seeds=seeds,
-        budget=budget,
-        out=Path(options["out"]),
-        **{k: v == "true" for k, v in flags.items()},
-    )
-
-
 def main(argv: list[str]) -> int:
+    return cli.run(build, Options, __doc__, argv)
+
+
+def build(opts: Options) -> int:
+    """Train what is missing, then write the table, its CSV and the plots."""
     try:
-        opts = _parse(argv)
-        cells = grid(opts["envs"], opts["models"], opts["seeds"], opts["budget"], opts["out"])
+        cells = grid(opts.env_list, opts.model_list, opts.seed_list, opts.budget, Path(opts.out))
         stale = stale_cells(cells)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise cli.UsageError(e) from None
     states = {cell: status(cell, stale) for cell in cells}
     for cell in cells:
         if states[cell] == "stale":
@@ -485,7 +485,7 @@ def main(argv: list[str]) -> int:
                 flush=True,
             )
     failed = []  # (cells, their log)
-    for env, model in dict.fromkeys((c.env, c.model) for c in cells) if opts["train"] else ():
+    for env, model in dict.fromkeys((c.env, c.model) for c in cells) if opts.train else ():
         todo = [c for c in cells if (c.env, c.model) == (env, model) and states[c] in ("new", "resume", "extend")]
         fresh = [c for c in todo if states[c] == "new"]
         # Seeds vmapped in one program pay for small programs (the MLP on the state: 1.18x
@@ -493,19 +493,19 @@ def main(argv: list[str]) -> int:
         # as grouped convolutions (docs/BENCHMARKS.md).
         together = MODELS[model].encoder is None and not is_bridged(env)
         groups = []
-        if opts["vmap_seeds"] and together and len(fresh) > 1:
+        if opts.vmap_seeds and together and len(fresh) > 1:
             groups.append((fresh, train_together(fresh)))
             todo = [c for c in todo if c not in fresh]
         groups += [([cell], train(cell, states[cell])) for cell in todo]
         failed += [(group, log) for group, (code, log) in groups if code != 0]
     from ceril_jax.run_folder import atomic_write
 
-    out = opts["out"]
+    out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = collect(cells, stale)
     atomic_write(out / "table.md", markdown(rows))
     atomic_write(out / "table.csv", csv_text(rows))
-    for env in opts["envs"]:
+    for env in opts.env_list:
         plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
     profile(rows, out / "profile.png")
     print(markdown(rows))

@@ -29,8 +29,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ceril_jax import cli, plots, sim, viz
 from ceril_jax import config as C
-from ceril_jax import plots, sim, viz
 from ceril_jax.ppo.devices import check, mesh_devices
 from ceril_jax.provenance import code_version
 from ceril_jax.run_folder import (
@@ -89,15 +89,15 @@ def _coordinated(argv: list[str]) -> bool:
 def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
     """The CLI config, or for `resume=DIR` the saved one with the `C.RESUMABLE` overrides;
     without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (when `numbered`)."""
-    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
-    if not resume or not resume[0]:
+    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]  # the last one wins, as for any key
+    if not resume or not resume[-1]:
         cfg = C.parse(argv)
         if not cfg.out and numbered:
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
     from omegaconf import OmegaConf
 
-    folder = resume[0]
+    folder = resume[-1]
     path = Path(folder) / "config.yaml"
     if not path.exists():
         raise RunFolderError(f"resume={folder!r} is invalid: {path} does not exist")
@@ -412,190 +412,225 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
     their summaries. Each seed stops at its own `total_steps` (its env steps are its
     own). A seed's numbers are those of its run alone up to float reassociation. Several
     seeds start fresh; one may resume."""
-    from tqdm import tqdm
-
-    from ceril_jax.evaluate import film_episode, make_film, still
-    from ceril_jax.ppo.trainer import make_train
-
-    cfg = cfgs[0]
-    vmapped = len(cfgs) > 1
-    if vmapped:
+    if len(cfgs) > 1:
         check_group(cfgs)
     for c in cfgs:
         if not c.resume:
             check_fresh(Path(c.out))  # before anything is written or compiled
     # Several processes: each checks the folder, then process 0 alone writes the files
     # (orbax coordinates the checkpoints itself).
-    primary = jax.process_index() == 0
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        multihost_utils.sync_global_devices(f"ceril_jax: {cfg.out} checked")
-    trainer = make_train(cfg, observation_transform)
-    host = trainer.env.base if trainer.env.base.host_backed else None
-    records = [_Record(c, primary, host) for c in cfgs]
-    for record in records:
-        record.open()
-    keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
-    if vmapped:
-        train_chunk, evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
-        runner = init_seeds(trainer, keys)
-
-        def pick(tree, i):
-            return jax.tree.map(lambda x: x[i], tree)
-    else:
-        train_chunk, evaluate = jax.jit(trainer.train_chunk), trainer.evaluate
-
-        def fresh_episodes(restored):
-            """`restored` with new episodes: env states, carries and episode statistics
-            of a reset with the key folded with the update count."""
-            new = trainer.init(jax.random.fold_in(keys[0], int(restored.update)))
-            return restored.replace(env_state=new.env_state, carry=new.carry, reset=new.reset, stats=new.stats)
-
-        runner = records[0].restore(trainer.init(keys[0]), fresh_episodes)
-
-        def pick(tree, i):
-            return tree
-
-    devices = {
-        "backend": jax.default_backend(),
-        "devices": [str(d) for d in mesh_devices(cfg.devices)],
-        "processes": jax.process_count(),
-    }
-    if vmapped:
-        devices["program_seeds"] = [c.seed for c in cfgs]
-    print(f"training on {devices['backend']}: {', '.join(devices['devices'])}", file=sys.stderr)
-    film = (
-        make_film(trainer, cfg.tb_video_decisions)
-        if cfg.tb_video_decisions and not trainer.env.base.host_backed
-        else None
-    )
-
-    def eval_keys():
-        folded = [jax.random.fold_in(r.eval_key, r.update) for r in records]
-        return jax.numpy.stack(folded) if vmapped else folded[0]
-
+        multihost_utils.sync_global_devices(f"ceril_jax: {cfgs[0].out} checked")
+    program = _Program(cfgs, observation_transform)
     stop = {"signal": None}
 
     def on_signal(signum, _frame):
         stop["signal"] = signum
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    bar = tqdm(
-        total=cfg.total_steps,
-        initial=int(min(r.env_steps for r in records)),
-        unit="step",
-        disable=not (progress and primary),
-        dynamic_ncols=True,
-    )
-    t0 = time.perf_counter()
-    for record in records:
-        record.start(t0)
-    # Compiled here, outside the handlers below: a tracing or shape error is a
-    # programming error and keeps its traceback.
-    # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
-    # last at its end: each chunk stops at the next point, so every run evaluates at the
-    # same fractions of its budget, and a resumed run where an uninterrupted one does.
-    budget = cfg.total_steps * cfg.sim.substeps
-
-    def reached(record) -> int:
-        return C.evaluation_points_reached(record.substeps, budget, cfg.eval_points)
-
-    def untils():
-        ends = [C.next_evaluation_point(r.substeps, budget, cfg.eval_points) for r in records]
-        return np.asarray(ends if vmapped else ends[0], np.int32)
-
-    train_chunk = train_chunk.lower(runner, untils()).compile()
-    evaluate = evaluate.lower(runner.params, eval_keys()).compile()
-    finiteness = jax.jit(partial(leaf_finiteness, seeds=vmapped)).lower(_learnt(runner)).compile()
-    training = [i for i, r in enumerate(records) if r.training]
     try:
-        while training:
-            t_chunk = time.perf_counter()
-            before = [reached(r) for r in records]
-            try:
-                new_runner, metrics = train_chunk(runner, untils())
-                metrics = jax.device_get(metrics)
-            except jax.errors.JaxRuntimeError as e:
-                if not host_env_failed(e):
-                    raise
-                for i in training:  # the host env raised: keep what was learnt
-                    records[i].stop_on_error(e, pick(runner, i))
-                break
-            elapsed = time.perf_counter() - t_chunk
-            finite = np.asarray(jax.device_get(finiteness(_learnt(new_runner))))
-            for i in list(training):
-                record, mine = records[i], pick(metrics, i)
-                fault = nonfinite(mine, finite[:, i] if vmapped else finite, _learnt(new_runner))
-                if fault is not None:
-                    bad, what = fault
-                    kept = (
-                        f"the last finite checkpoint (update {record.saved}) is kept"
-                        if record.saved is not None
-                        else "no checkpoint had been written"
-                    )
-                    record.fail(f"stopped: non-finite values at update {record.update + bad + 1} ({what}); {kept}")
-                    training.remove(i)
-                    continue
-                record.log_chunk(mine, elapsed)
-            if not training:  # every run stopped on non-finite values
-                break
-            runner = new_runner
-            due = [i for i in training if reached(records[i]) > before[i] or not records[i].training]
-            if due:
-                try:
-                    returns = np.asarray(evaluate(runner.params, eval_keys()))
-                except jax.errors.JaxRuntimeError as e:
-                    if not host_env_failed(e):
-                        raise
-                    for i in training:
-                        records[i].stop_on_error(e, pick(runner, i))
-                    break
-                for i in due:
-                    records[i].log_evaluation(pick(returns, i), pick(runner, i))
-                    if film is not None:
-                        record = records[i]
-                        key = jax.random.fold_in(record.eval_key, record.update)
-                        filmed = film_episode(trainer, pick(runner.params, i), key, film=film)
-                        picture = still(trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
-                        record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
-            for i in training:
-                records[i].save(pick(runner, i))
-            shown = [records[i] for i in training]
-            bar.update(int(min(r.env_steps for r in shown)) - bar.n)
-            recent = [
-                row["episode_return"] for r in shown for row in r.rows[-cfg.updates_per_chunk :] if row["episodes"] > 0
-            ]
-            bar.set_postfix(
-                ret=f"{np.mean(recent):.1f}" if recent else "-",
-                sps=f"{np.sum([r.rows[-1]['steps_per_s'] for r in shown]):.0f}",
-                eval=f"{np.mean([r.evals[-1]['mean_return'] for r in shown if r.evals]):.1f}"
-                if any(r.evals for r in shown)
-                else "-",
-            )
-            training = [i for i in training if records[i].training]
-            if stop["signal"] is not None:
-                for i in training:
-                    records[i].fail(
-                        f"interrupted by signal {stop['signal']}: checkpoint saved at update {records[i].update}"
-                    )
-                break
-    except DiskFullError as e:
-        for i in training:
-            records[i].disk_full(e)
+        program.train(progress, stop)
     finally:
-        bar.close()
         for s, h in old_handlers.items():
             signal.signal(s, h)
-    summaries = []
-    for i, record in enumerate(records):
-        final = lambda i=i, record=record: np.asarray(  # noqa: E731
-            trainer.evaluate(pick(runner.params, i), jax.random.fold_in(record.eval_key, record.update))
+    return program.summaries()
+
+
+class _Program:
+    """The one compiled program of `run_seeds`: its trainer, its runs' `_Record`s and
+    runner (a leading seed axis when several seeds are vmapped)."""
+
+    def __init__(self, cfgs: list[C.TrainConfig], observation_transform=None):
+        from ceril_jax.evaluate import make_film
+        from ceril_jax.ppo.trainer import make_train
+
+        self.cfg = cfg = cfgs[0]
+        self.vmapped = len(cfgs) > 1
+        trainer = self.trainer = make_train(cfg, observation_transform)
+        host = trainer.env.base if trainer.env.base.host_backed else None
+        primary = jax.process_index() == 0
+        self.records = [_Record(c, primary, host) for c in cfgs]
+        for record in self.records:
+            record.open()
+        keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
+        if self.vmapped:
+            self.train_chunk, self.evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
+            self.runner = init_seeds(trainer, keys)
+        else:
+            self.train_chunk, self.evaluate = jax.jit(trainer.train_chunk), trainer.evaluate
+
+            def fresh_episodes(restored):
+                """`restored` with new episodes: env states, carries and episode statistics
+                of a reset with the key folded with the update count."""
+                new = trainer.init(jax.random.fold_in(keys[0], int(restored.update)))
+                return restored.replace(env_state=new.env_state, carry=new.carry, reset=new.reset, stats=new.stats)
+
+            self.runner = self.records[0].restore(trainer.init(keys[0]), fresh_episodes)
+        self.devices = {
+            "backend": jax.default_backend(),
+            "devices": [str(d) for d in mesh_devices(cfg.devices)],
+            "processes": jax.process_count(),
+        }
+        if self.vmapped:
+            self.devices["program_seeds"] = [c.seed for c in cfgs]
+        print(f"training on {self.devices['backend']}: {', '.join(self.devices['devices'])}", file=sys.stderr)
+        filmed = cfg.tb_video_decisions and not trainer.env.base.host_backed
+        self.film = make_film(trainer, cfg.tb_video_decisions) if filmed else None
+        # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
+        # last at its end: each chunk stops at the next point, so every run evaluates at the
+        # same fractions of its budget, and a resumed run where an uninterrupted one does.
+        self.budget = cfg.total_steps * cfg.sim.substeps
+
+    def pick(self, tree, i: int):
+        """Run `i`'s part of a tree of the program (the whole tree for one run)."""
+        return jax.tree.map(lambda x: x[i], tree) if self.vmapped else tree
+
+    def eval_keys(self):
+        folded = [jax.random.fold_in(r.eval_key, r.update) for r in self.records]
+        return jax.numpy.stack(folded) if self.vmapped else folded[0]
+
+    def reached(self, record) -> int:
+        return C.evaluation_points_reached(record.substeps, self.budget, self.cfg.eval_points)
+
+    def untils(self):
+        ends = [C.next_evaluation_point(r.substeps, self.budget, self.cfg.eval_points) for r in self.records]
+        return np.asarray(ends if self.vmapped else ends[0], np.int32)
+
+    def compile(self) -> None:
+        """Compiled here, outside the run's error handling: a tracing or shape error is
+        a programming error and keeps its traceback."""
+        runner = self.runner
+        self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
+        self.evaluate = self.evaluate.lower(runner.params, self.eval_keys()).compile()
+        self.finiteness = jax.jit(partial(leaf_finiteness, seeds=self.vmapped)).lower(_learnt(runner)).compile()
+
+    def train(self, progress: bool, stop: dict) -> None:
+        """Chunks until every run is done or stopped (a signal in `stop["signal"]`)."""
+        from tqdm import tqdm
+
+        records, cfg = self.records, self.cfg
+        primary = jax.process_index() == 0
+        bar = tqdm(
+            total=cfg.total_steps,
+            initial=int(min(r.env_steps for r in records)),
+            unit="step",
+            disable=not (progress and primary),
+            dynamic_ncols=True,
         )
-        summaries.append(record.summary(final, devices))
-        record.writer.close()
-        print(json.dumps(summaries[-1]))
-    return summaries
+        t0 = time.perf_counter()
+        for record in records:
+            record.start(t0)
+        self.compile()
+        training = [i for i, r in enumerate(records) if r.training]
+        try:
+            while training and self._chunk(training):
+                for i in training:
+                    records[i].save(self.pick(self.runner, i))
+                self._show(bar, [records[i] for i in training])
+                training = [i for i in training if records[i].training]
+                if stop["signal"] is not None:
+                    for i in training:
+                        records[i].fail(
+                            f"interrupted by signal {stop['signal']}: checkpoint saved at update {records[i].update}"
+                        )
+                    break
+        except DiskFullError as e:
+            for i in training:
+                records[i].disk_full(e)
+        finally:
+            bar.close()
+
+    def _guarded(self, training: list[int], compute):
+        """`compute()`, or None where a host env raised (then the runs stop, saving)."""
+        try:
+            return compute()
+        except jax.errors.JaxRuntimeError as e:
+            if not host_env_failed(e):
+                raise
+            for i in training:  # the host env raised: keep what was learnt
+                self.records[i].stop_on_error(e, self.pick(self.runner, i))
+            return None
+
+    def _chunk(self, training: list[int]) -> bool:
+        """One chunk of updates, its logs and the evaluations it reaches (`training`
+        loses the runs that stopped on non-finite values); whether to go on."""
+        records = self.records
+        t_chunk = time.perf_counter()
+        before = [self.reached(r) for r in records]
+
+        def chunk():
+            new_runner, metrics = self.train_chunk(self.runner, self.untils())
+            return new_runner, jax.device_get(metrics)
+
+        result = self._guarded(training, chunk)
+        if result is None:
+            return False
+        new_runner, metrics = result
+        elapsed = time.perf_counter() - t_chunk
+        finite = np.asarray(jax.device_get(self.finiteness(_learnt(new_runner))))
+        for i in list(training):
+            record, mine = records[i], self.pick(metrics, i)
+            fault = nonfinite(mine, finite[:, i] if self.vmapped else finite, _learnt(new_runner))
+            if fault is None:
+                record.log_chunk(mine, elapsed)
+                continue
+            bad, what = fault
+            kept = (
+                f"the last finite checkpoint (update {record.saved}) is kept"
+                if record.saved is not None
+                else "no checkpoint had been written"
+            )
+            record.fail(f"stopped: non-finite values at update {record.update + bad + 1} ({what}); {kept}")
+            training.remove(i)
+        if not training:  # every run stopped on non-finite values
+            return False
+        self.runner = new_runner
+        due = [i for i in training if self.reached(records[i]) > before[i] or not records[i].training]
+        return not due or self._evaluate(training, due)
+
+    def _evaluate(self, training: list[int], due: list[int]) -> bool:
+        """The evaluations of the runs `due`; whether to go on."""
+        from ceril_jax.evaluate import film_episode, still
+
+        runner, cfg = self.runner, self.cfg
+        returns = self._guarded(training, lambda: np.asarray(self.evaluate(runner.params, self.eval_keys())))
+        if returns is None:
+            return False
+        for i in due:
+            record = self.records[i]
+            record.log_evaluation(self.pick(returns, i), self.pick(runner, i))
+            if self.film is not None:
+                key = jax.random.fold_in(record.eval_key, record.update)
+                filmed = film_episode(self.trainer, self.pick(runner.params, i), key, film=self.film)
+                picture = still(self.trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
+                record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
+        return True
+
+    def _show(self, bar, shown: list[_Record]) -> None:
+        """The progress bar: the slowest run's env steps, recent returns, speed, evaluation."""
+        bar.update(int(min(r.env_steps for r in shown)) - bar.n)
+        chunk = self.cfg.updates_per_chunk
+        recent = [row["episode_return"] for r in shown for row in r.rows[-chunk:] if row["episodes"] > 0]
+        evals = [r.evals[-1]["mean_return"] for r in shown if r.evals]
+        bar.set_postfix(
+            ret=f"{np.mean(recent):.1f}" if recent else "-",
+            sps=f"{np.sum([r.rows[-1]['steps_per_s'] for r in shown]):.0f}",
+            eval=f"{np.mean(evals):.1f}" if evals else "-",
+        )
+
+    def summaries(self) -> list[dict]:
+        """Each run's eval.json (the final policy evaluated where no evaluation was made
+        at its last update), printed."""
+        summaries = []
+        for i, record in enumerate(self.records):
+            params, key = self.pick(self.runner.params, i), jax.random.fold_in(record.eval_key, record.update)
+            final = lambda params=params, key=key: np.asarray(self.trainer.evaluate(params, key))  # noqa: E731
+            summaries.append(record.summary(final, self.devices))
+            record.writer.close()
+            print(json.dumps(summaries[-1]))
+        return summaries
 
 
 def check_group(cfgs: list[C.TrainConfig]) -> None:
@@ -647,10 +682,7 @@ def check_devices(cfg: C.TrainConfig) -> None:
 
 
 def usage() -> str:
-    lines = [__doc__.strip(), "", "keys (key=value; `preset=best` sets some per env, see docs/CONFIG.md):"]
-    for name, default, doc in C.keys():
-        lines.append(f"  {name}={C.show_value(default)}\n      {doc}")
-    return "\n".join(lines)
+    return cli.help_text(__doc__, C.keys(), "keys (key=value; `preset=best` sets some per env, see docs/CONFIG.md):")
 
 
 def main(argv: list[str]) -> int:

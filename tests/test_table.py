@@ -4,8 +4,8 @@ import json
 
 import pytest
 
+from ceril_jax import cli, plots, table
 from ceril_jax import config as C
-from ceril_jax import plots, table
 
 # The CERiL authors' PPO settings (their stable-baselines3 configuration), written out:
 # n_envs, n_steps, lr, gamma, gae_lambda, n_epochs, clip, ent_coef, batch size.
@@ -174,8 +174,8 @@ def test_best_is_read_at_the_scheduled_points():
 
 
 def test_seed_sets_by_name(tmp_path, capsys):
-    assert table._parse(["seeds=tuning,held-out"])["seeds"] == [0, 1, 2, 100, 101, 102, 103, 104]
-    assert table._parse(["seeds=held-out,7"])["seeds"] == [100, 101, 102, 103, 104, 7]
+    assert cli.parse(table.Options, ["seeds=tuning,held-out"]).seed_list == [0, 1, 2, 100, 101, 102, 103, 104]
+    assert cli.parse(table.Options, ["seeds=held-out,7"]).seed_list == [100, 101, 102, 103, 104, 7]
     for bad in ("seeds=heldout", "seeds=0,0", "seeds=tuning,1"):
         assert table.main([bad, f"out={tmp_path}"]) == 2
         assert "seeds=" in capsys.readouterr().err

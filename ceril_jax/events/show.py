@@ -11,29 +11,47 @@ frame. `scale=0` upscales to 320 pixels on the short side.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
 
 import jax
 import numpy as np
-from omegaconf import OmegaConf
 
+from ceril_jax import cli, sim, viz
 from ceril_jax import events as ev
-from ceril_jax import sim, viz
+from ceril_jax.cli import check
 from ceril_jax.run_folder import atomic_write
 
-DEFAULTS = {
-    "env": "cartpole",
-    "steps": 60,
-    "substeps": 5,
-    "resolution": 96,
-    "seed": 0,
-    "fps": 30,
-    "threshold": 0.2,
-    "scale": 0,
-    "out": "outputs/events",
-}
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    env: str = "cartpole"
+    """a pure-JAX env: cartpole, pendulum or mountaincar"""
+    steps: int = 60
+    """random-action decisions filmed"""
+    substeps: int = 5
+    """sub-steps (frames, event bins) per decision"""
+    resolution: int = 96
+    """frame height and width in pixels"""
+    seed: int = 0
+    """the episode's seed"""
+    fps: int = 30
+    """video frames per second"""
+    threshold: float = 0.2
+    """the camera's contrast threshold C (ON and OFF)"""
+    scale: int = 0
+    """frames upscaled this many times (0: to 320 pixels on the short side)"""
+    out: str = "outputs/events"
+    """the video's path: no suffix (MP4 with imageio-ffmpeg installed, else GIF), `.gif` or `.mp4`"""
+
+    def __post_init__(self):
+        check(self.env in sim.REGISTRY, "env", self.env, str(sorted(sim.REGISTRY)))
+        for key, low in (("steps", 1), ("substeps", 1), ("resolution", 8), ("fps", 1), ("scale", 0)):
+            check(getattr(self, key) >= low, key, getattr(self, key), f"integers >= {low}")
+        suffix = os.path.splitext(self.out)[1]
+        check(suffix in ("", ".gif", ".mp4"), "out", self.out, "paths ending in .gif, .mp4 or no suffix")
 
 
 def rollout(cfg):
@@ -79,20 +97,8 @@ def video(volumes, frames, times, actions, base, scale):
         yield viz.vstack([panel, text, bar])
 
 
-def main(argv: list[str]) -> None:
-    cfg = OmegaConf.merge(OmegaConf.create(DEFAULTS), OmegaConf.from_dotlist(argv))
-    unknown = set(cfg) - set(DEFAULTS)
-    if unknown:
-        raise SystemExit(f"unknown key(s) {sorted(unknown)}: allowed keys are {sorted(DEFAULTS)}")
-    if cfg.env not in sim.REGISTRY:
-        raise SystemExit(f"env={cfg.env!r} is invalid: allowed values are {sorted(sim.REGISTRY)}")
-    if not isinstance(cfg.scale, int) or cfg.scale < 0:
-        raise SystemExit(f"scale={cfg.scale!r} is invalid: allowed values are integers >= 0")
-    stem, suffix = os.path.splitext(cfg.out)
-    if suffix not in ("", ".gif", ".mp4"):
-        raise SystemExit(
-            f"out={cfg.out!r} is invalid: allowed suffixes are .gif, .mp4 or none (MP4 if imageio-ffmpeg is installed)"
-        )
+def show(cfg: Options) -> None:
+    stem = os.path.splitext(cfg.out)[0]
     volumes, frames, times, actions, base = rollout(cfg)
     scale = cfg.scale or viz.scale_for(frames.shape[1:])
     path = viz.write_video(cfg.out, video(volumes, frames, times, actions, base, scale), cfg.fps)
@@ -102,5 +108,9 @@ def main(argv: list[str]) -> None:
     print(f"wrote {path} ({len(volumes)} sub-step frames, {int(volumes.sum())} events) and {png}")
 
 
+def main(argv: list[str]) -> int:
+    return cli.run(show, Options, __doc__, argv)
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main(sys.argv[1:]))

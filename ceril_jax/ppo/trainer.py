@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import Mesh
 
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
@@ -27,7 +28,18 @@ from ceril_jax.ppo.gae import continuous_gae, decision_substeps, interval_reward
 from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_params, split_params
 from ceril_jax.sim.env_api import State
 
-__all__ = ["ProjectionBatch", "Runner", "Trainer", "TrainEnv", "make_train", "join_params", "split_params"]
+__all__ = [
+    "ProjectionBatch",
+    "Runner",
+    "Setup",
+    "Trainer",
+    "TrainEnv",
+    "join_params",
+    "make_policy",
+    "make_setup",
+    "make_train",
+    "split_params",
+]
 
 
 # ----------------------------------------------------------------------------- envs
@@ -158,6 +170,8 @@ class EvalCarry(NamedTuple):
 
 
 class Trainer(NamedTuple):
+    """A run's pieces, bound to its `Setup` by `make_train`."""
+
     config: TrainConfig
     model: nets.ModelSpec
     env: TrainEnv
@@ -175,6 +189,7 @@ class Trainer(NamedTuple):
     # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
     projection_loss: Callable[[Params, Transition], jax.Array]
     evaluate: Callable[[Params, jax.Array], jax.Array]  # (params, key) -> per-episode returns [eval_episodes]
+    setup: Setup  # what the pieces are bound to
 
 
 def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
@@ -199,21 +214,50 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     )
 
 
-def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Trainer:
-    """The jitted pieces of a run (see `Trainer`); `observation_transform` as `TrainEnv`'s."""
-    p = cfg.ppo
+# ----------------------------------------------------------------------------- setup
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What every piece of a run reads, built once by `make_setup`: the config, the env
+    stacks, the model and its optimisers, and the device mesh. The pieces below are pure
+    functions of it (bound with `functools.partial` by `make_train`, as brax's PPO does)."""
+
+    config: TrainConfig
+    env: TrainEnv
+    eval_env: TrainEnv  # the same object for pure-JAX envs; own host envs when bridged
+    model: nets.ModelSpec
+    optimisers: losses.Optimisers
+    mesh: Mesh
+    obs_storage: Any  # the dtype the rollout stores the model's inputs in (None: as computed)
+    vstep: Callable  # the batched env step (per device shard for bridged envs on a mesh)
+    vreset: Callable
+    max_decisions: int  # decisions that cover the longest episode
+
+    @property
+    def agent(self):
+        return self.model.module
+
+    @property
+    def num_envs(self) -> int:
+        return self.config.ppo.num_envs
+
+    @property
+    def substeps(self) -> int:
+        return self.config.sim.substeps
+
+    @property
+    def batch(self) -> int:
+        return self.config.ppo.num_envs * self.config.ppo.num_steps
+
+    @property
+    def budget(self) -> int:
+        """The run's sub-steps."""
+        return self.config.total_steps * self.config.sim.substeps
+
+
+def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Setup:
+    """The envs, model, optimisers and mesh of a run (nothing traced or compiled)."""
     env = TrainEnv(cfg, nets.MODELS[cfg.model].input, observation_transform)
     model = _model_spec(cfg, env)
-    agent = model.module
-    E, T, N = p.num_envs, p.num_steps, cfg.sim.substeps
-    budget = cfg.total_steps * N  # sub-steps
-    batch = E * T
-    num_minibatches = batch // p.minibatch_size
-
-    split_mode = model.module.separate_encoder_update
-
-    optimisers = losses.optimisers(p)
-    obs_storage = storage_dtype(cfg, env)
     # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
     # replicated, in and out of every jitted program that carries the runner.
     mesh = data_mesh(cfg.devices)
@@ -223,270 +267,346 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         # in a host vector of its own: each process steps the emulators of its share.
         env.base.shard_axis = DATA
         vstep, vreset = per_shard(vstep, mesh), per_shard(vreset, mesh)
-    vview = jax.vmap(env.view)
-
-    def init(key) -> Runner:
-        k_params, k_env, key = jax.random.split(key, 3)
-        params = model.init(k_params, 1)
-        if p.normalize_obs:
-            params = {**params, running.OBSERVATIONS: running.init_stats(env.base.state_size)}
-        if p.normalize_targets:
-            params = {**params, running.TARGETS: running.init_stats(env.base.state_size)}
-        if p.normalize_reward:
-            params = {**params, running.RETURNS: running.init_stats(1)}
-        heads, body = split_params(params)
-        env_state = vreset(jax.random.split(k_env, E))
-        return Runner(
-            params=params,
-            opt_state=(optimisers.heads.init(heads), optimisers.body.init(body)),
-            env_state=env_state,
-            carry=model.initial_carry(E),
-            reset=jnp.ones(E, bool),
-            stats=Stats(jnp.zeros(E), jnp.zeros(E), jnp.zeros(E)),
-            key=key,
-            update=jnp.int32(0),
-            substeps=jnp.int32(0),
-        )
-
-    c = cfg.control
-    n_max = c.max_substeps or N
-
-    def interval(state, action, key):
-        """Sub-steps each env's decision holds for (the continuous-time control; the
-        event trigger decides inside the env's step: `TrainEnv.step_one`)."""
-        if c.mode == "random":
-            return jax.random.randint(key, (state.reward.shape[0],), c.min_substeps, n_max + 1)
-        return jnp.full(state.reward.shape, n_max, jnp.int32)
-
-    def observe(params, obs, view=vview):
-        """The model's input for a batch of env observations, normalised by the running
-        statistics where the variables hold them."""
-        obs = view(obs)
-        return running.normalize(params[running.OBSERVATIONS], obs) if running.OBSERVATIONS in params else obs
-
-    def act(params, obs, carry, reset, key, greedy=False, valid=None):
-        out = agent.apply(params, obs, carry, reset, valid)
-        action = out.policy.mode() if greedy else out.policy.sample(key)
-        return out, action
-
-    def rollout_step(runner: Runner, _):
-        key, k_act, k_reset, k_interval = jax.random.split(runner.key, 4)
-        state = runner.env_state
-        params = runner.params
-        if p.normalize_obs:  # the statistics take each batch before normalising it (as VecNormalize)
-            params = {
-                **params,
-                running.OBSERVATIONS: running.update_stats(params[running.OBSERVATIONS], vview(state.obs)),
-            }
-        if p.normalize_targets:
-            params = {
-                **params,
-                running.TARGETS: running.update_stats(params[running.TARGETS], state.info["physics"]),
-            }
-        obs, valid = observe(params, state.obs), state.info["frame_valid"]
-        out, action = act(params, obs, runner.carry, runner.reset, k_act, valid=valid)
-        merged, after = vstep(state, action, jax.random.split(k_reset, E), interval(state, action, k_interval))
-        info = after.info
-        reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], N, p.gamma)
-        terminated = info["terminated"].astype(jnp.float32)
-        done = after.done
-        truncated = done * (1.0 - terminated)
-        # Bootstrap value of the observation after this decision, with the carry the
-        # decision produced. Where an episode was truncated, that is its final
-        # observation; evaluated only when some env was truncated, and on its own
-        # (the carry is not advanced by it: no observation is processed twice).
-        next_obs_final = observe(params, after.obs)
-        final_value = jax.lax.cond(
-            jnp.any(truncated > 0),
-            lambda: agent.apply(params, next_obs_final, out.carry, jnp.zeros(E, bool), info["frame_valid"]).value,
-            lambda: jnp.zeros(E),
-        )
-        ep_return = runner.stats.episode_return + after.reward
-        discounted = runner.stats.discounted_return * p.gamma**delta + reward
-        if p.normalize_reward:
-            # SB3's VecNormalize reward scaling: divided by the running std of the
-            # discounted return (continuous time: gamma^Delta per decision), not centred.
-            returns_stats = running.update_stats(params[running.RETURNS], discounted[:, None])
-            params = {**params, running.RETURNS: returns_stats}
-            reward = running.scale(returns_stats, reward)
-        ep_length = runner.stats.episode_length + delta
-        transition = Transition(
-            obs=obs if obs_storage is None else obs.astype(obs_storage),
-            valid=valid,
-            carry=runner.carry,
-            reset=runner.reset,
-            action=action,
-            log_prob=out.policy.log_prob(action),
-            value=out.value,
-            final_value=final_value,
-            reward=reward,
-            delta=delta,
-            substeps=decision_substeps(info["frame_valid"]),
-            terminated=terminated,
-            done=done,
-            physics=state.info["physics"],
-            episode_return=ep_return * done,
-            episode_length=ep_length * done,
-            events=info.get("n_events", jnp.zeros(E)).astype(jnp.float32),
-            head_input=out.head_input,
-            dropped=info.get("n_dropped", jnp.zeros(E, jnp.int32)).astype(jnp.float32),
-        )
-        stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
-        runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
-        return runner, transition
-
-    def rollout(runner: Runner):
-        return jax.lax.scan(rollout_step, runner, None, length=T)
-
-    def targets(runner: Runner, traj: Transition):
-        """Advantages and returns of the rollout `traj` that left `runner`: bootstrapped
-        from the value after the rollout's last decision, from each truncated episode's
-        final observation, and not at all where an episode terminated."""
-        last = runner.env_state
-        last_value = agent.apply(
-            runner.params, observe(runner.params, last.obs), runner.carry, runner.reset, last.info["frame_valid"]
-        ).value
-        following = next_values(traj.value, last_value, traj.final_value, traj.done)
-        return continuous_gae(
-            traj.reward, traj.value, following, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
-        )
-
-    def update_step(runner: Runner, _):
-        runner, traj = rollout(runner)
-        advantages, returns = targets(runner, traj)
-        flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), (traj, advantages, returns))
-        key, k_heads, k_body = jax.random.split(runner.key, 3)
-        heads, body = split_params(runner.params)
-        opt_state = runner.opt_state
-        target_stats = runner.params.get(running.TARGETS)
-        if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
-            remaining = jnp.clip(1.0 - runner.substeps / budget, 0.0, 1.0)
-            opt_state = losses.scale_learning_rates(p, opt_state, remaining)
-
-        if split_mode:
-            warm = runner.update < p.warmup_updates
-            heads, body, opt_state, metrics = losses.detached_update(
-                agent, p, N, optimisers, num_minibatches, heads, body, opt_state, flat, traj, target_stats, warm,
-                (k_heads, k_body),
-            )  # fmt: skip
-        else:
-            heads, body, opt_state, metrics = losses.joint_update(
-                agent, p, optimisers, num_minibatches, heads, body, opt_state, flat, target_stats, k_heads,
-            )  # fmt: skip
-        params = {**runner.params, **join_params(heads, body)}
-        ended = jnp.sum(traj.done)
-        floats = [x for x in jax.tree.leaves((params, opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact)]
-        metrics.update(
-            # 1 while every parameter and optimiser value is finite (the run stops at the first 0)
-            finite_state=jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats])).astype(jnp.float32),
-            episodes=ended,
-            episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
-            episode_length=jnp.sum(traj.episode_length) / jnp.maximum(ended, 1),
-            events_per_frame=jnp.mean(traj.events) / N,
-            dropped_events=jnp.sum(traj.dropped),
-            substeps=jnp.sum(traj.substeps),
-            env_steps=jnp.sum(traj.substeps) / N,
-            decisions=jnp.float32(batch),
-            performed=jnp.float32(1.0),
-        )
-        runner = runner.replace(
-            params=params,
-            opt_state=opt_state,
-            key=key,
-            update=runner.update + 1,
-            substeps=runner.substeps + metrics["substeps"],
-        )
-        return runner, metrics
-
-    def update_until(until, runner: Runner, _):
-        """An update while fewer than `until` sub-steps are done, else nothing (its
-        metrics zero, `performed` 0): a chunk stops at the budget or at the next
-        evaluation point, not at its end."""
-        shapes = jax.eval_shape(lambda r: update_step(r, None)[1], runner)
-        skipped = lambda r: (r, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))  # noqa: E731
-        return jax.lax.cond(runner.substeps < until, lambda r: update_step(r, None), skipped, runner)
-
-    shardings = runner_shardings(jax.eval_shape(init, jax.random.PRNGKey(0)), mesh)
-
-    @partial(jax.jit, in_shardings=(shardings, replicated(mesh)), out_shardings=(shardings, replicated(mesh)))
-    def chunk_until(runner: Runner, until):
-        until = jnp.minimum(until, budget)
-        return jax.lax.scan(partial(update_until, until), runner, None, length=cfg.updates_per_chunk)
-
-    def train_chunk(runner: Runner, until=budget):
-        """`chunk_until` with `until` (sub-steps) defaulting to the budget."""
-        return chunk_until(runner, jnp.asarray(until, jnp.int32))
-
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
     eval_env = TrainEnv(cfg, model.input, observation_transform) if env.base.host_backed else env
-    max_decisions = episode_decisions(cfg, env.base.max_steps)
+    return Setup(
+        config=cfg,
+        env=env,
+        eval_env=eval_env,
+        model=model,
+        optimisers=losses.optimisers(cfg.ppo),
+        mesh=mesh,
+        obs_storage=storage_dtype(cfg, env),
+        vstep=vstep,
+        vreset=vreset,
+        max_decisions=episode_decisions(cfg, env.base.max_steps),
+    )
 
-    def eval_step(params, state, carry, reset, key):
-        """One decision of a batch of evaluation envs (no auto-reset), greedy unless
-        `eval_deterministic=false`, at the configured decision intervals: (next state,
-        agent output, action)."""
+
+# ----------------------------------------------------------------------------- acting
+def observe(setup: Setup, params: Params, obs, env: TrainEnv | None = None):
+    """The model's input for a batch of observations of `env` (default: the training
+    env), normalised by the running statistics where the variables hold them."""
+    obs = jax.vmap((env or setup.env).view)(obs)
+    return running.normalize(params[running.OBSERVATIONS], obs) if running.OBSERVATIONS in params else obs
+
+
+def act(setup: Setup, params: Params, obs, carry, reset, key, greedy=False, valid=None):
+    """The agent's output on a batch of model inputs, and its sampled (or modal) action."""
+    out = setup.agent.apply(params, obs, carry, reset, valid)
+    action = out.policy.mode() if greedy else out.policy.sample(key)
+    return out, action
+
+
+def decision_interval(setup: Setup, state: State, key) -> jax.Array:
+    """Sub-steps each env's decision holds for (the continuous-time control; the event
+    trigger decides inside the env's step: `TrainEnv.step_one`)."""
+    c = setup.config.control
+    n_max = c.max_substeps or setup.substeps
+    if c.mode == "random":
+        return jax.random.randint(key, (state.reward.shape[0],), c.min_substeps, n_max + 1)
+    return jnp.full(state.reward.shape, n_max, jnp.int32)
+
+
+def make_policy(setup: Setup, params: Params, deterministic: bool = True):
+    """`policy(state, carry, reset, key) -> (next state, AgentOutput, action)`: one
+    decision of a batch of evaluation envs (no auto-reset) at the configured decision
+    intervals, greedy or sampled; needs no trainer (brax's `make_policy`)."""
+
+    def policy(state, carry, reset, key):
         k_act, k_interval = jax.random.split(key)
-        obs = observe(params, state.obs, jax.vmap(eval_env.view))
+        obs = observe(setup, params, state.obs, setup.eval_env)
         out, action = act(
-            params, obs, carry, reset, k_act, greedy=cfg.eval_deterministic, valid=state.info["frame_valid"]
+            setup, params, obs, carry, reset, k_act, greedy=deterministic, valid=state.info["frame_valid"]
         )
-        state = jax.vmap(eval_env.step_one)(state, action, interval(state, action, k_interval))
+        state = jax.vmap(setup.eval_env.step_one)(state, action, decision_interval(setup, state, k_interval))
         return state, out, action
 
-    @jax.jit
-    def evaluate(params, key):
-        """The policy on `eval_episodes` fresh envs with their own seeds, until every
-        episode has ended (at most `max_decisions` decisions)."""
-        n = cfg.eval_episodes
-        k_reset, k_run = jax.random.split(key)
+    return policy
 
-        def running(c: EvalCarry):
-            return jnp.any(c.alive > 0) & (c.decisions < max_decisions)
 
-        def body(c: EvalCarry):
-            k_step, key = jax.random.split(c.key)
-            state, out, _ = eval_step(params, c.state, c.carry, c.reset, k_step)
-            return EvalCarry(
-                state=state,
-                carry=out.carry,
-                reset=jnp.zeros(n, bool),
-                episode_return=c.episode_return + c.alive * state.reward,
-                alive=c.alive * (1.0 - state.done),
-                decisions=c.decisions + 1,
-                key=key,
-            )
+# ----------------------------------------------------------------------------- training
+def init_runner(setup: Setup, key) -> Runner:
+    """A new run's state: parameters, optimiser states, envs reset, counters at 0."""
+    p, n = setup.config.ppo, setup.num_envs
+    k_params, k_env, key = jax.random.split(key, 3)
+    params = setup.model.init(k_params, 1)
+    state_size = setup.env.base.state_size
+    if p.normalize_obs:
+        params = {**params, running.OBSERVATIONS: running.init_stats(state_size)}
+    if p.normalize_targets:
+        params = {**params, running.TARGETS: running.init_stats(state_size)}
+    if p.normalize_reward:
+        params = {**params, running.RETURNS: running.init_stats(1)}
+    heads, body = split_params(params)
+    return Runner(
+        params=params,
+        opt_state=(setup.optimisers.heads.init(heads), setup.optimisers.body.init(body)),
+        env_state=setup.vreset(jax.random.split(k_env, n)),
+        carry=setup.model.initial_carry(n),
+        reset=jnp.ones(n, bool),
+        stats=Stats(jnp.zeros(n), jnp.zeros(n), jnp.zeros(n)),
+        key=key,
+        update=jnp.int32(0),
+        substeps=jnp.int32(0),
+    )
 
-        init = EvalCarry(
-            state=jax.vmap(eval_env.reset)(jax.random.split(k_reset, n)),
-            carry=model.initial_carry(n),
-            reset=jnp.ones(n, bool),
-            episode_return=jnp.zeros(n),
-            alive=jnp.ones(n),
-            decisions=jnp.int32(0),
-            key=k_run,
+
+def _observed_statistics(setup: Setup, params: Params, state: State) -> Params:
+    """The running statistics after this batch's observations and projection targets
+    (they take each batch before normalising it, as SB3's VecNormalize)."""
+    p = setup.config.ppo
+    if p.normalize_obs:
+        stats = running.update_stats(params[running.OBSERVATIONS], jax.vmap(setup.env.view)(state.obs))
+        params = {**params, running.OBSERVATIONS: stats}
+    if p.normalize_targets:
+        params = {**params, running.TARGETS: running.update_stats(params[running.TARGETS], state.info["physics"])}
+    return params
+
+
+def _final_value(setup: Setup, params: Params, after: State, carry, truncated):
+    """V of each truncated episode's final observation, with the carry its decision
+    produced; evaluated only when some env was truncated, and on its own (the carry is
+    not advanced by it: no observation is processed twice)."""
+    n = setup.num_envs
+    final_obs = observe(setup, params, after.obs)
+    return jax.lax.cond(
+        jnp.any(truncated > 0),
+        lambda: setup.agent.apply(params, final_obs, carry, jnp.zeros(n, bool), after.info["frame_valid"]).value,
+        lambda: jnp.zeros(n),
+    )
+
+
+def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transition]:
+    """One decision of every env: act, step (auto-reset), and the transition it makes."""
+    p, n, substeps = setup.config.ppo, setup.num_envs, setup.substeps
+    key, k_act, k_reset, k_interval = jax.random.split(runner.key, 4)
+    state = runner.env_state
+    params = _observed_statistics(setup, runner.params, state)
+    obs, valid = observe(setup, params, state.obs), state.info["frame_valid"]
+    out, action = act(setup, params, obs, runner.carry, runner.reset, k_act, valid=valid)
+    merged, after = setup.vstep(
+        state, action, jax.random.split(k_reset, n), decision_interval(setup, state, k_interval)
+    )
+    info = after.info
+    reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], substeps, p.gamma)
+    terminated = info["terminated"].astype(jnp.float32)
+    done = after.done
+    final_value = _final_value(setup, params, after, out.carry, done * (1.0 - terminated))
+    ep_return = runner.stats.episode_return + after.reward
+    discounted = runner.stats.discounted_return * p.gamma**delta + reward
+    if p.normalize_reward:
+        # SB3's VecNormalize reward scaling: divided by the running std of the
+        # discounted return (continuous time: gamma^Delta per decision), not centred.
+        returns_stats = running.update_stats(params[running.RETURNS], discounted[:, None])
+        params = {**params, running.RETURNS: returns_stats}
+        reward = running.scale(returns_stats, reward)
+    ep_length = runner.stats.episode_length + delta
+    transition = Transition(
+        obs=obs if setup.obs_storage is None else obs.astype(setup.obs_storage),
+        valid=valid,
+        carry=runner.carry,
+        reset=runner.reset,
+        action=action,
+        log_prob=out.policy.log_prob(action),
+        value=out.value,
+        final_value=final_value,
+        reward=reward,
+        delta=delta,
+        substeps=decision_substeps(info["frame_valid"]),
+        terminated=terminated,
+        done=done,
+        physics=state.info["physics"],
+        episode_return=ep_return * done,
+        episode_length=ep_length * done,
+        events=info.get("n_events", jnp.zeros(n)).astype(jnp.float32),
+        head_input=out.head_input,
+        dropped=info.get("n_dropped", jnp.zeros(n, jnp.int32)).astype(jnp.float32),
+    )
+    stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
+    runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
+    return runner, transition
+
+
+def rollout(setup: Setup, runner: Runner) -> tuple[Runner, Transition]:
+    """`ppo.num_steps` decisions of every env: the runner after them and their
+    transitions [T, E] (no update)."""
+    return jax.lax.scan(partial(rollout_step, setup), runner, None, length=setup.config.ppo.num_steps)
+
+
+def targets(setup: Setup, runner: Runner, traj: Transition):
+    """Advantages and returns of the rollout `traj` that left `runner`: bootstrapped
+    from the value after the rollout's last decision, from each truncated episode's
+    final observation, and not at all where an episode terminated."""
+    p, last = setup.config.ppo, runner.env_state
+    last_obs = observe(setup, runner.params, last.obs)
+    last_value = setup.agent.apply(runner.params, last_obs, runner.carry, runner.reset, last.info["frame_valid"]).value
+    following = next_values(traj.value, last_value, traj.final_value, traj.done)
+    return continuous_gae(
+        traj.reward, traj.value, following, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
+    )
+
+
+def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, keys):
+    """The PPO epochs on one rollout (`keys`: the heads' and the body's): (params,
+    optimiser states, metrics)."""
+    p, batch = setup.config.ppo, setup.batch
+    flat = jax.tree.map(lambda x: x.reshape((batch,) + x.shape[2:]), (traj, advantages, returns))
+    k_heads, k_body = keys
+    heads, body = split_params(runner.params)
+    opt_state = runner.opt_state
+    target_stats = runner.params.get(running.TARGETS)
+    if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
+        remaining = jnp.clip(1.0 - runner.substeps / setup.budget, 0.0, 1.0)
+        opt_state = losses.scale_learning_rates(p, opt_state, remaining)
+    minibatches = batch // p.minibatch_size
+    if setup.agent.separate_encoder_update:
+        warm = runner.update < p.warmup_updates
+        heads, body, opt_state, metrics = losses.detached_update(
+            setup.agent, p, setup.substeps, setup.optimisers, minibatches, heads, body, opt_state, flat, traj,
+            target_stats, warm, (k_heads, k_body),
+        )  # fmt: skip
+    else:
+        heads, body, opt_state, metrics = losses.joint_update(
+            setup.agent, p, setup.optimisers, minibatches, heads, body, opt_state, flat, target_stats, k_heads,
+        )  # fmt: skip
+    return {**runner.params, **join_params(heads, body)}, opt_state, metrics
+
+
+def _rollout_metrics(setup: Setup, traj: Transition, params: Params, opt_state) -> dict[str, jax.Array]:
+    """An update's counters and episode statistics, and whether its state is finite."""
+    ended = jnp.sum(traj.done)
+    floats = [x for x in jax.tree.leaves((params, opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return dict(
+        # 1 while every parameter and optimiser value is finite (the run stops at the first 0)
+        finite_state=jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats])).astype(jnp.float32),
+        episodes=ended,
+        episode_return=jnp.sum(traj.episode_return) / jnp.maximum(ended, 1),
+        episode_length=jnp.sum(traj.episode_length) / jnp.maximum(ended, 1),
+        events_per_frame=jnp.mean(traj.events) / setup.substeps,
+        dropped_events=jnp.sum(traj.dropped),
+        substeps=jnp.sum(traj.substeps),
+        env_steps=jnp.sum(traj.substeps) / setup.substeps,
+        decisions=jnp.float32(setup.batch),
+        performed=jnp.float32(1.0),
+    )
+
+
+def update(setup: Setup, runner: Runner, _=None) -> tuple[Runner, dict[str, jax.Array]]:
+    """One PPO update: a rollout, its targets and the epochs on it."""
+    runner, traj = rollout(setup, runner)
+    advantages, returns = targets(setup, runner, traj)
+    key, k_heads, k_body = jax.random.split(runner.key, 3)
+    params, opt_state, metrics = _learn(setup, runner, traj, advantages, returns, (k_heads, k_body))
+    metrics.update(_rollout_metrics(setup, traj, params, opt_state))
+    runner = runner.replace(
+        params=params,
+        opt_state=opt_state,
+        key=key,
+        update=runner.update + 1,
+        substeps=runner.substeps + metrics["substeps"],
+    )
+    return runner, metrics
+
+
+def update_until(setup: Setup, until, runner: Runner, _=None):
+    """An update while fewer than `until` sub-steps are done, else nothing (its metrics
+    zero, `performed` 0): a chunk stops at the budget or at the next evaluation point,
+    not at its end."""
+    shapes = jax.eval_shape(lambda r: update(setup, r)[1], runner)
+    skipped = lambda r: (r, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))  # noqa: E731
+    return jax.lax.cond(runner.substeps < until, lambda r: update(setup, r), skipped, runner)
+
+
+def chunk_until(setup: Setup, runner: Runner, until):
+    """Up to `updates_per_chunk` updates, stopping once `until` sub-steps are done."""
+    until = jnp.minimum(until, setup.budget)
+    return jax.lax.scan(partial(update_until, setup, until), runner, None, length=setup.config.updates_per_chunk)
+
+
+def projection_loss(setup: Setup, params: Params, traj: Transition) -> jax.Array:
+    """The encoder's projection loss on a rollout (detached encoder)."""
+    p = setup.config.ppo
+    heads, body = split_params(params)
+    sequences = decision_sequences(traj, p.proj_sequence)
+    _, metrics = losses.body_loss(setup.agent, p, setup.substeps, body, heads, sequences, params.get(running.TARGETS))
+    return metrics["projection_loss"]
+
+
+# ----------------------------------------------------------------------------- evaluation
+def eval_step(setup: Setup, params: Params, state: State, carry, reset, key):
+    """One decision of a batch of evaluation envs (no auto-reset), greedy unless
+    `eval_deterministic=false`: (next state, agent output, action)."""
+    return make_policy(setup, params, setup.config.eval_deterministic)(state, carry, reset, key)
+
+
+def evaluate(setup: Setup, params: Params, key) -> jax.Array:
+    """The policy's returns on `eval_episodes` fresh envs with their own seeds, run
+    until every episode has ended (at most `max_decisions` decisions)."""
+    n = setup.config.eval_episodes
+    policy = make_policy(setup, params, setup.config.eval_deterministic)
+    k_reset, k_run = jax.random.split(key)
+
+    def going(c: EvalCarry):
+        return jnp.any(c.alive > 0) & (c.decisions < setup.max_decisions)
+
+    def body(c: EvalCarry):
+        k_step, key = jax.random.split(c.key)
+        state, out, _ = policy(c.state, c.carry, c.reset, k_step)
+        return EvalCarry(
+            state=state,
+            carry=out.carry,
+            reset=jnp.zeros(n, bool),
+            episode_return=c.episode_return + c.alive * state.reward,
+            alive=c.alive * (1.0 - state.done),
+            decisions=c.decisions + 1,
+            key=key,
         )
-        return jax.lax.while_loop(running, body, init).episode_return
 
-    def projection_loss(params, traj: Transition):
-        heads, body = split_params(params)
-        sequences = decision_sequences(traj, p.proj_sequence)
-        _, metrics = losses.body_loss(agent, p, N, body, heads, sequences, params.get(running.TARGETS))
-        return metrics["projection_loss"]
+    start = EvalCarry(
+        state=jax.vmap(setup.eval_env.reset)(jax.random.split(k_reset, n)),
+        carry=setup.model.initial_carry(n),
+        reset=jnp.ones(n, bool),
+        episode_return=jnp.zeros(n),
+        alive=jnp.ones(n),
+        decisions=jnp.int32(0),
+        key=k_run,
+    )
+    return jax.lax.while_loop(going, body, start).episode_return
+
+
+# ----------------------------------------------------------------------------- the trainer
+def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Trainer:
+    """A run's pieces bound to its `Setup` (see `Trainer`): `init`, `train_chunk` and
+    `evaluate` jitted, the rest plain functions; `observation_transform` as `TrainEnv`'s."""
+    setup = make_setup(cfg, observation_transform)
+    mesh = setup.mesh
+    shardings = runner_shardings(jax.eval_shape(partial(init_runner, setup), jax.random.PRNGKey(0)), mesh)
+    chunk = jax.jit(
+        partial(chunk_until, setup),
+        in_shardings=(shardings, replicated(mesh)),
+        out_shardings=(shardings, replicated(mesh)),
+    )
+
+    def train_chunk(runner: Runner, until=setup.budget):
+        """`chunk_until` with `until` (sub-steps) defaulting to the budget."""
+        return chunk(runner, jnp.asarray(until, jnp.int32))
 
     return Trainer(
         config=cfg,
-        model=model,
-        env=env,
-        eval_env=eval_env,
-        max_decisions=max_decisions,
-        init=jax.jit(init, out_shardings=shardings),
-        rollout=rollout,
-        targets=targets,
+        model=setup.model,
+        env=setup.env,
+        eval_env=setup.eval_env,
+        max_decisions=setup.max_decisions,
+        init=jax.jit(partial(init_runner, setup), out_shardings=shardings),
+        rollout=partial(rollout, setup),
+        targets=partial(targets, setup),
         train_chunk=train_chunk,
-        eval_step=eval_step,
-        projection_loss=projection_loss,
-        evaluate=evaluate,
+        eval_step=partial(eval_step, setup),
+        projection_loss=partial(projection_loss, setup),
+        evaluate=jax.jit(partial(evaluate, setup)),
+        setup=setup,
     )
 
 

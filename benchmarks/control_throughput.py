@@ -1,0 +1,120 @@
+"""Training throughput of event-triggered against fixed-interval control, optionally beside another checkout.
+
+    python benchmarks/control_throughput.py [key=value ...] [--env cartpole] [--repeats 5] [--rounds 2] [--baseline DIR]
+
+`model=ceril` at the env's preset with N = 5 sub-steps per decision interval (as
+benchmarks/reactivity.py trains it) and the overrides given, one update per chunk, for
+each control mode: `control.mode=fixed` (a decision every N sub-steps) and
+`control.mode=events` (a decision once `control.min_events` events arrived, within 1-N
+sub-steps). The chunk is compiled and run once, then timed `--repeats` times, each call
+from the runner the last one returned. Printed per mode: decisions/s and env steps/s of
+the update (an event-triggered decision holds for fewer sub-steps, so it covers fewer env
+steps), their medians, and events / fixed.
+
+With `--baseline DIR` (a checkout of another commit, e.g. the one before the one-step
+trigger: `git worktree add /tmp/pretrigger 1e770db^`), each mode is timed in
+subprocesses, this tree and DIR in turn for `--rounds` rounds, so both see the same
+state of the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MODES = {"fixed": ["control.mode=fixed"], "events": ["control.mode=events", "control.min_substeps=1"]}
+N = 5
+
+
+def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
+    """Decisions/s and env steps/s of one mode's update in this process's ceril_jax."""
+    import jax
+    import numpy as np
+
+    from ceril_jax import config as C
+    from ceril_jax.ppo.trainer import make_train
+
+    argv = [f"env={env}", "model=ceril", f"sim.substeps={N}", "updates_per_chunk=1", *MODES[mode], *overrides]
+    trainer = make_train(C.parse(argv))
+    runner = jax.block_until_ready(trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0])  # compiled
+    times, steps = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        runner, metrics = jax.block_until_ready(trainer.train_chunk(runner))
+        times.append(time.perf_counter() - t0)
+        steps.append(float(np.sum(metrics["env_steps"])))
+    decisions = trainer.config.ppo.num_envs * trainer.config.ppo.num_steps
+    return dict(
+        mode=mode,
+        decisions_per_s=float(np.median([decisions / t for t in times])),
+        env_steps_per_s=float(np.median([s / t for s, t in zip(steps, times)])),
+        substeps_per_decision=float(np.median(steps)) * N / decisions,
+    )
+
+
+def worker(tree: Path, env: str, mode: str, overrides: list[str], repeats: int) -> dict:
+    environ = dict(os.environ, PYTHONPATH=str(tree))
+    command = [sys.executable, __file__, "--worker", mode, "--env", env, "--repeats", str(repeats), *overrides]
+    out = subprocess.run(command, env=environ, cwd=tree, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"{tree}: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="cartpole")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=2, help="alternations of the modes (and trees)")
+    parser.add_argument("--baseline", type=Path, help="another checkout, timed in turn with this tree")
+    parser.add_argument("--worker", choices=list(MODES), help=argparse.SUPPRESS)
+    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for both modes")
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(time_mode(args.env, args.worker, args.overrides, args.repeats)))
+        return
+    import numpy as np
+
+    from ceril_jax.timing import machine
+
+    print(machine())
+    print(
+        f"# {args.env} / ceril, N = {N}, {' '.join(args.overrides)} medians of {args.repeats} updates x {args.rounds}"
+    )
+    print("| tree | mode | decisions/s | env steps/s | sub-steps per decision |")
+    print("|---|---|---|---|---|")
+    trees = (
+        {"this tree": ROOT}
+        if args.baseline is None
+        else {f"{args.baseline}": args.baseline.resolve(), "this tree": ROOT}
+    )
+    results = {(t, m): [] for t in trees for m in MODES}
+    for _ in range(args.rounds):
+        for tree, path in trees.items():
+            for mode in MODES:
+                results[(tree, mode)].append(worker(path, args.env, mode, args.overrides, args.repeats))
+    for tree in trees:
+        medians = {}
+        for mode in MODES:
+            rs = results[(tree, mode)]
+            medians[mode] = {k: float(np.median([r[k] for r in rs])) for k in rs[0] if k != "mode"}
+            m = medians[mode]
+            print(
+                f"| {tree} | {mode} | {m['decisions_per_s']:,.0f} | {m['env_steps_per_s']:,.0f} "
+                f"| {m['substeps_per_decision']:.2f} |"
+            )
+        e, f = medians["events"], medians["fixed"]
+        print(
+            f"| {tree} | events / fixed | {e['decisions_per_s'] / f['decisions_per_s']:.2f}x "
+            f"| {e['env_steps_per_s'] / f['env_steps_per_s']:.2f}x | |"
+        )
+
+
+if __name__ == "__main__":
+    main()
