@@ -195,6 +195,8 @@ class TrainConfig:
     """`best`: the best recipe measured per env and model; `paper`: the authors' PPO table"""
     seed: int = 0
     """PRNG seed (the same seed gives the same numbers on CPU)"""
+    seeds: tuple[int, ...] = ()
+    """train these seeds (e.g. `seeds=0,1,2`, instead of `seed`) in one program, vmapped, each into `out/seed<S>/` (pure-JAX envs, one device); each seed's folder resumes on its own"""
     total_steps: int = 300_000
     """env steps to train (decisions x their intervals, over all envs)"""
     out: str = ""
@@ -233,7 +235,7 @@ SAME_SUMS = ("net.sparse_blocks",)
 # `eval_deterministic` changes the evaluations' numbers, not the learning: a resumed run
 # may change it, and the table compares it.
 RESUMABLE = RUN_LENGTH_AND_LOGGING + PLACEMENT + ("eval_deterministic",)
-NOT_COMPARED = ("out", "resume") + RUN_LENGTH_AND_LOGGING + PLACEMENT + SAME_SUMS
+NOT_COMPARED = ("out", "resume", "seeds") + RUN_LENGTH_AND_LOGGING + PLACEMENT + SAME_SUMS
 
 # Per env, shared by every preset: the frame geometry and the env-step budget (the same
 # for every model, so that the models compare at one budget). CartPole frames are cropped
@@ -432,9 +434,9 @@ def _dotlist(argv: list[str], schema) -> list[str]:
         if "=" not in arg:
             raise ValueError(f"argument {arg!r} is not key=value")
         key, value = arg.split("=", 1)
-        # A list option also takes `a,b` (as `seeds=` does), not only OmegaConf's `[a,b]`.
+        # A list option also takes `a,b` and a single `a`, not only OmegaConf's `[a,b]`.
         node = OmegaConf.select(schema, key, default=None)
-        if "," in value and value[:1] not in "[(" and OmegaConf.is_config(node) and not OmegaConf.is_dict(node):
+        if value[:1] not in "[(" and OmegaConf.is_config(node) and not OmegaConf.is_dict(node):
             value = f"[{value}]"
         dotlist.append(f"{key}={value}")
     return dotlist
@@ -458,12 +460,26 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
         merged = OmegaConf.merge(schema, start, cli)
     except OmegaConfBaseException as e:
         key = getattr(e, "full_key", None) or ""
-        allowed = _allowed_keys(schema, key)
         reason = str(e).splitlines()[0].replace("'ModelConfig'", "'net'")
-        raise ValueError(f"bad option {key!r}: {reason}. Allowed keys: {allowed}") from None
+        if not key or "$VALUE" in reason:  # OmegaConf names no key for a list's bad element
+            key, reason = _offending(schema, dotlist)
+        raise ValueError(f"bad option {key!r}: {reason}. Allowed keys: {_allowed_keys(schema, key)}") from None
     cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
     validate(cfg)
     return cfg
+
+
+def _offending(schema, dotlist: list[str]) -> tuple[str, str]:
+    """The first `key=value` of `dotlist` that the schema refuses on its own, and why."""
+    for word in dotlist:
+        try:
+            OmegaConf.merge(schema, OmegaConf.from_dotlist([word]))
+        except OmegaConfBaseException:
+            key, value = word.split("=", 1)
+            node = OmegaConf.select(schema, key, default=None)
+            default = OmegaConf.to_container(node) if OmegaConf.is_config(node) else node
+            return key, f"{value!r} is not of the kind of its default, {show_value(default)}"
+    return "", "the values do not fit together"
 
 
 def _allowed_keys(schema, key: str) -> list[str]:

@@ -80,19 +80,18 @@ def _csv_text(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def _coordinated(argv: list[str]) -> bool:
+def _coordinated(cfg: C.TrainConfig) -> bool:
     """Whether this process is one of several (then the run folder is never numbered)."""
-    given = [a.split("=", 1)[1] for a in argv if a.startswith("distributed.coordinator=")]
-    return bool((given and given[-1]) or os.environ.get("JAX_COORDINATOR_ADDRESS"))
+    return bool(cfg.distributed.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS"))
 
 
-def load_config(argv: list[str], numbered: bool = True) -> C.TrainConfig:
+def load_config(argv: list[str]) -> C.TrainConfig:
     """The CLI config, or for `resume=DIR` the saved one with the `C.RESUMABLE` overrides;
-    without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (when `numbered`)."""
+    without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (one process only)."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]  # the last one wins, as for any key
     if not resume or not resume[-1]:
         cfg = C.parse(argv)
-        if not cfg.out and numbered:
+        if not cfg.out and not _coordinated(cfg):
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
     from omegaconf import OmegaConf
@@ -696,7 +695,7 @@ def main(argv: list[str]) -> int:
             check_devices(cfgs[0])
             check_group(cfgs)
         else:
-            cfgs = [load_config(argv, numbered=not _coordinated(argv))]
+            cfgs = [load_config(argv)]
             start_processes(cfgs[0])
             check_devices(cfgs[0])
     except ValueError as e:
@@ -713,25 +712,18 @@ def main(argv: list[str]) -> int:
 
 def seed_configs(argv: list[str]) -> list[C.TrainConfig] | None:
     """For `seeds=S1,S2,...`: one config per seed, into `out/seed<S>` (`out` numbered
-    under runs/ when not given); None without `seeds=`."""
-    given = [a.split("=", 1)[1] for a in argv if a.startswith("seeds=")]
-    if not given:
+    under runs/ when not given); None without `seeds`."""
+    if not any(a.startswith("seeds=") for a in argv):  # the cheap case: no second parse
         return None
-    try:
-        seeds = [int(s) for s in given[-1].split(",") if s.strip()]
-    except ValueError:
-        seeds = []
-    if not seeds:
-        raise ValueError(f"seeds={given[-1]!r} is invalid: give integers separated by commas, e.g. seeds=0,1,2")
-    rest = [a for a in argv if not a.startswith("seeds=")]
-    for key in ("seed", "resume"):
-        if any(a.startswith(f"{key}=") for a in rest):
-            raise ValueError(f"{key}= cannot be given with seeds= (resume each seed's folder on its own)")
-    if _coordinated(rest):
+    base = C.parse(argv)
+    if not base.seeds:
+        return None
+    if any(a.startswith("seed=") for a in argv) or base.resume:
+        raise ValueError("seed= cannot be given with seeds=, nor resume= (resume each seed's folder on its own)")
+    if _coordinated(base):
         raise ValueError("seeds= trains in one process: give no distributed.coordinator")
-    base = C.parse(rest)
     parent = Path(base.out) if base.out else numbered_folder(Path("runs"), f"{base.env}_{base.model}")
-    return [dataclasses.replace(base, seed=s, out=str(parent / f"seed{s}")) for s in seeds]
+    return [dataclasses.replace(base, seed=s, seeds=(), out=str(parent / f"seed{s}")) for s in base.seeds]
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ OTHER_VALUES = {
     "env": ("pendulum", []),
     "model": ("state", []),
     "seed": (7, []),
+    "seeds": ((3, 4), []),
     "total_steps": (12345, []),
     "out": ("runs/elsewhere", []),
     "updates_per_chunk": (3, []),
@@ -129,12 +130,12 @@ def test_each_key_is_taken_by_the_command_line(name):
 def test_one_list_of_keys_that_leave_a_runs_numbers_unchanged():
     """config.py's lists, which train.py (resumable keys) and table.py (uncompared keys)
     read: every name in them is a key, and they differ only where they should (the table
-    ignores the folder and the sparse layer's budget; a resume may change how the
+    ignores the folder, the seed list and the sparse layer's budget; a resume may change how the
     evaluation acts, which the table compares)."""
     names = {n for n, _, _ in C.keys()}
     assert set(C.RESUMABLE) <= names and set(C.NOT_COMPARED) <= names
     assert set(C.RESUMABLE) - set(C.NOT_COMPARED) == {"eval_deterministic"}
-    assert set(C.NOT_COMPARED) - set(C.RESUMABLE) == {"out", "resume", "net.sparse_blocks"}
+    assert set(C.NOT_COMPARED) - set(C.RESUMABLE) == {"out", "resume", "seeds", "net.sparse_blocks"}
 
 
 def test_help_lists_every_key(capsys):

@@ -273,7 +273,7 @@ def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
 @pytest.mark.parametrize(
     "args,needle",
     [
-        ("seeds=0,x", "seeds='0,x' is invalid"),
+        ("seeds=0,x", "bad option 'seeds'"),
         ("seeds=0,0", "each seed once"),
         ("seeds=0,1 seed=2", "seed= cannot be given with seeds="),
         ("seeds=0,1 env=pong", "host-bridged"),

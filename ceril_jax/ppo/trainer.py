@@ -53,13 +53,21 @@ class TrainEnv:
     `TransformObservation`; experiments/noisy_state.py adds noise to the true state).
     """
 
-    def __init__(self, cfg: TrainConfig, model_input: str, transform: Callable[[jax.Array], jax.Array] | None = None):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        model_input: str,
+        transform: Callable[[jax.Array], jax.Array] | None = None,
+        shard_axis: str | None = None,
+    ):
         s = cfg.sim
         options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
         if (disturbance := disturbance_of(cfg)) is not None:
             options["disturbance"] = disturbance
         if s.physics_index:
             options["physics_index"] = s.physics_index
+        if shard_axis is not None:  # a bridged env on a mesh: each shard steps its own host envs
+            options["shard_axis"] = shard_axis
         if model_input == "state":
             base = sim.make(cfg.env, obs="state", **options)
             self.env = base
@@ -256,16 +264,19 @@ class Setup:
 
 def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Setup:
     """The envs, model, optimisers and mesh of a run (nothing traced or compiled)."""
-    env = TrainEnv(cfg, nets.MODELS[cfg.model].input, observation_transform)
-    model = _model_spec(cfg, env)
     # Data parallel (ppo/devices.py): the env batch split over the mesh, the rest
     # replicated, in and out of every jitted program that carries the runner.
     mesh = data_mesh(cfg.devices)
+    # A bridged env on several devices: each device's shard of the env batch calls the
+    # host with its own envs, kept in a host vector of its own (each process steps the
+    # emulators of its share).
+    sharded_host = sim.is_bridged(cfg.env) and mesh.size > 1
+    model_input = nets.MODELS[cfg.model].input
+    env = TrainEnv(cfg, model_input, observation_transform, DATA if sharded_host else None)
+    # The model's shapes are traced outside the mesh, where the shard axis is unbound.
+    model = _model_spec(cfg, TrainEnv(cfg, model_input, observation_transform) if sharded_host else env)
     vstep, vreset = env.step, jax.vmap(env.reset)
-    if env.base.host_backed and mesh.size > 1:
-        # Each device's shard of the env batch calls the host with its own envs, kept
-        # in a host vector of its own: each process steps the emulators of its share.
-        env.base.shard_axis = DATA
+    if sharded_host:
         vstep, vreset = per_shard(vstep, mesh), per_shard(vreset, mesh)
     # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
     # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.

@@ -22,7 +22,7 @@ REGISTRY: dict[str, type[SubsteppedEnv]] = {
     "mountaincar": MountainCar,
 }
 OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params", "disturbance")
-BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs", "physics_index")
+BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs", "physics_index", "shard_axis")
 
 
 def is_bridged(name: str) -> bool:
@@ -77,6 +77,10 @@ def validate_options(name: str, options: dict[str, Any]) -> dict[str, Any]:
                 f"gym_kwargs={out['gym_kwargs']!r} is invalid: allowed values are a dict of gymnasium.make options"
             )
         out["physics_index"] = tuple(out.get("physics_index", ()) or ())
+        if not isinstance(out.get("shard_axis") or "", str):
+            raise ValueError(
+                f"shard_axis={out['shard_axis']!r} is invalid: allowed values are None or a mesh axis name"
+            )
         gym_bridge.probe(name, out.get("gym_kwargs"), out["physics_index"])  # the id exists and renders rgb_array
         return out
     params_cls = REGISTRY[name].params_cls
@@ -108,7 +112,8 @@ def make(name: str, **options) -> FrameEnv:
     "state"), rgb (False: grey frames), crop ((left, right, bottom, top) fractions of
     the screen), params (pure-JAX physics), disturbance (pure-JAX: impulses at random
     times, a `Disturbance`) or, bridged, gym_kwargs (`gymnasium.make`
-    options) and physics_index (the components of mu to keep, e.g. `PONG_LABELS`)."""
+    options), physics_index (the components of mu to keep, e.g. `PONG_LABELS`) and
+    shard_axis (a mesh axis whose shards each step their own host envs)."""
     options = validate_options(name, options)
     if is_bridged(name):
         return GymBridge(name, **options)

@@ -448,6 +448,7 @@ class GymBridge(FrameEnv):
         crop: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0),
         gym_kwargs: dict | None = None,
         physics_index: tuple[int, ...] = (),
+        shard_axis: str | None = None,
     ):
         spec = probe(name, gym_kwargs, physics_index)
         self.name, self.spec = name, spec
@@ -458,7 +459,8 @@ class GymBridge(FrameEnv):
         # Atari's grey frames come from the emulator (ALE's own grey, one byte a pixel).
         self.host_grey = spec.atari and not rgb and obs != "state"
         self.hosts: dict[int, HostVector] = {}  # per shard (see HostState.vector)
-        self.shard_axis: str | None = None  # set by a trainer that shards the env batch
+        # The mesh axis a trainer shards the env batch over (each shard its own host vector).
+        self.shard_axis = shard_axis
         self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = spec.discrete, spec.num_actions
         self.max_steps = -(-spec.max_episode_steps // substeps)
