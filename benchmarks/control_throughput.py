@@ -35,18 +35,22 @@ N = 5
 def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
     """Decisions/s and env steps/s of one mode's update in this process's ceril_jax."""
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from ceril_jax import config as C
     from ceril_jax.ppo.trainer import make_train
 
     argv = [f"env={env}", "model=ceril", f"sim.substeps={N}", "updates_per_chunk=1", *MODES[mode], *overrides]
-    trainer = make_train(C.parse(argv))
-    runner = jax.block_until_ready(trainer.train_chunk(trainer.init(jax.random.PRNGKey(0)))[0])  # compiled
+    cfg = C.parse(argv)
+    trainer = make_train(cfg)
+    # `until` given: the default of a checkout before it was fixed did not reach the program.
+    chunk = lambda runner: trainer.train_chunk(runner, jnp.int32(cfg.total_steps * cfg.sim.substeps))  # noqa: E731
+    runner = jax.block_until_ready(chunk(trainer.init(jax.random.PRNGKey(0)))[0])  # compiled
     times, steps = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        runner, metrics = jax.block_until_ready(trainer.train_chunk(runner))
+        runner, metrics = jax.block_until_ready(chunk(runner))
         times.append(time.perf_counter() - t0)
         steps.append(float(np.sum(metrics["env_steps"])))
     decisions = trainer.config.ppo.num_envs * trainer.config.ppo.num_steps

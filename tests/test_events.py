@@ -392,6 +392,9 @@ def test_one_step_trigger_decides_at_the_first_sub_step_with_enough_events(confi
     per_substep = np.asarray(whole.info["substep_events"])
     assert per_substep.sum() > 0
     lo, hi = 2, 4
+    # One program each for every threshold (a traced count).
+    trigger = jax.jit(jax.vmap(lambda s, a, m: env.step_triggered(s, a, m, lo, hi), in_axes=(0, 0, None)))
+    cut_step = jax.jit(jax.vmap(lambda s, a, m: env.step(s, a, num_substeps=m)))
     for threshold in (1, int(np.median(per_substep.sum(axis=1)) // 2) + 1, 10**6):
         expected = []
         for counts in per_substep:
@@ -402,9 +405,9 @@ def test_one_step_trigger_decides_at_the_first_sub_step_with_enough_events(confi
                     k = j + 1
                     break
             expected.append(min(max(k, lo), hi))
-        triggered, k = jax.jit(jax.vmap(lambda s, a, m=threshold: env.step_triggered(s, a, m, lo, hi)))(states, actions)
+        triggered, k = trigger(states, actions, jnp.int32(threshold))
         np.testing.assert_array_equal(np.asarray(k), expected)
-        cut = jax.vmap(lambda s, a, m: env.step(s, a, num_substeps=m))(states, actions, jnp.asarray(expected))
+        cut = cut_step(states, actions, jnp.asarray(expected))
         np.testing.assert_array_equal(np.asarray(triggered.obs), np.asarray(cut.obs))
         for name in ("frame_valid", "substep", "terminated", "substep_events", "n_events"):
             np.testing.assert_array_equal(np.asarray(triggered.info[name]), np.asarray(cut.info[name]), err_msg=name)
