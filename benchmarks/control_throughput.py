@@ -21,9 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -63,12 +60,9 @@ def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
 
 
 def worker(tree: Path, env: str, mode: str, overrides: list[str], repeats: int) -> dict:
-    environ = dict(os.environ, PYTHONPATH=str(tree))
-    command = [sys.executable, __file__, "--worker", mode, "--env", env, "--repeats", str(repeats), *overrides]
-    out = subprocess.run(command, env=environ, cwd=tree, capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"{tree}: {out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    from ceril_jax.timing import run_in_checkout
+
+    return run_in_checkout(tree, [__file__, "--worker", mode, "--env", env, "--repeats", str(repeats), *overrides])
 
 
 def main():

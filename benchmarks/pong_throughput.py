@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -59,12 +56,9 @@ def time_model(model: str, overrides: list[str], repeats: int) -> dict:
 
 
 def worker(tree: Path, model: str, overrides: list[str], repeats: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    command = [sys.executable, __file__, "--worker", "--models", model, "--repeats", str(repeats), *overrides]
-    out = subprocess.run(command, env=env, cwd=tree, capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"{tree}: {out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    from ceril_jax.timing import run_in_checkout
+
+    return run_in_checkout(tree, [__file__, "--worker", "--models", model, "--repeats", str(repeats), *overrides])
 
 
 def row(name: str, results: list[dict]) -> tuple[float, float]:

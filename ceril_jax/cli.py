@@ -87,13 +87,45 @@ def parse(cls: type[T], argv: list[str]) -> T:
     """`key=value` words -> an instance of the options dataclass `cls` (its field types
     checked, then its own `__post_init__`): a ValueError naming the bad key otherwise."""
     schema = OmegaConf.structured(cls)
+    dotlist = words(argv)
     try:
-        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(words(argv)))
+        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(dotlist))
     except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None) or ""
-        reason = str(e).splitlines()[0]
-        raise ValueError(f"bad option {key!r}: {reason}. Allowed keys: {sorted(k for k, _, _ in keys(cls))}") from None
+        raise option_error(e, schema, dotlist) from None
     return cls(**OmegaConf.to_container(merged))
+
+
+def option_error(error: OmegaConfBaseException, schema, dotlist: list[str]) -> ValueError:
+    """OmegaConf's `error` merging the `key=value` words `dotlist` into `schema`, as one
+    line naming the key and the keys allowed beside it. OmegaConf names no key for a
+    list's bad element: the word is then found by merging each alone."""
+    key = getattr(error, "full_key", None) or ""
+    reason = str(error).splitlines()[0]
+    if not key or "$VALUE" in reason:
+        key, reason = _offending(schema, dotlist)
+    return ValueError(f"bad option {key!r}: {reason}. Allowed keys: {_allowed_keys(schema, key)}")
+
+
+def _offending(schema, dotlist: list[str]) -> tuple[str, str]:
+    """The first `key=value` of `dotlist` that the schema refuses on its own, and why."""
+    for word in dotlist:
+        try:
+            OmegaConf.merge(schema, OmegaConf.from_dotlist([word]))
+        except OmegaConfBaseException:
+            key, value = word.split("=", 1)
+            node = OmegaConf.select(schema, key, default=None)
+            default = OmegaConf.to_container(node) if OmegaConf.is_config(node) else node
+            return key, f"{value!r} is not of the kind of its default, {show_value(default)}"
+    return "", "the values do not fit together"
+
+
+def _allowed_keys(schema, key: str) -> list[str]:
+    """The keys beside `key` (its parent's; the top level's for an unknown parent)."""
+    parent = key.rsplit(".", 1)[0] if "." in key else ""
+    node = OmegaConf.select(schema, parent) if parent else schema
+    if node is None or not OmegaConf.is_config(node):
+        node = schema
+    return sorted(f"{parent}.{k}" if parent else k for k in node.keys())
 
 
 def run(main: Callable[[T], int | None], cls: type[T], doc: str, argv: list[str]) -> int:

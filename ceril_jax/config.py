@@ -430,9 +430,7 @@ def _to_dataclass(cls, values: dict):
 
 def _dotlist(argv: list[str], schema) -> list[str]:
     dotlist = []
-    for arg in argv:
-        if "=" not in arg:
-            raise ValueError(f"argument {arg!r} is not key=value")
+    for arg in cli.words(argv):
         key, value = arg.split("=", 1)
         # A list option also takes `a,b` and a single `a`, not only OmegaConf's `[a,b]`.
         node = OmegaConf.select(schema, key, default=None)
@@ -448,46 +446,21 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     schema = _schema()
     dotlist = _dotlist(argv, schema)
     try:
-        cli = OmegaConf.from_dotlist(dotlist)
-        env = cli.get("env", TrainConfig.env if base is None else base.env)
+        given = OmegaConf.from_dotlist(dotlist)
+        env = given.get("env", TrainConfig.env if base is None else base.env)
         _check_env(env)
         if base is None:
-            name = cli.get("preset", TrainConfig.preset)
+            name = given.get("preset", TrainConfig.preset)
             _check(name in PRESET_NAMES, "preset", name, str(list(PRESET_NAMES)))
-            start = OmegaConf.create(preset(env, cli.get("model", TrainConfig.model), name))
+            start = OmegaConf.create(preset(env, given.get("model", TrainConfig.model), name))
         else:
             start = OmegaConf.create(to_dict(base))
-        merged = OmegaConf.merge(schema, start, cli)
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None) or ""
-        reason = str(e).splitlines()[0].replace("'ModelConfig'", "'net'")
-        if not key or "$VALUE" in reason:  # OmegaConf names no key for a list's bad element
-            key, reason = _offending(schema, dotlist)
-        raise ValueError(f"bad option {key!r}: {reason}. Allowed keys: {_allowed_keys(schema, key)}") from None
+        merged = OmegaConf.merge(schema, start, given)
+    except OmegaConfBaseException as e:  # the config's section class named as the key is typed
+        raise ValueError(str(cli.option_error(e, schema, dotlist)).replace("'ModelConfig'", "'net'")) from None
     cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
     validate(cfg)
     return cfg
-
-
-def _offending(schema, dotlist: list[str]) -> tuple[str, str]:
-    """The first `key=value` of `dotlist` that the schema refuses on its own, and why."""
-    for word in dotlist:
-        try:
-            OmegaConf.merge(schema, OmegaConf.from_dotlist([word]))
-        except OmegaConfBaseException:
-            key, value = word.split("=", 1)
-            node = OmegaConf.select(schema, key, default=None)
-            default = OmegaConf.to_container(node) if OmegaConf.is_config(node) else node
-            return key, f"{value!r} is not of the kind of its default, {show_value(default)}"
-    return "", "the values do not fit together"
-
-
-def _allowed_keys(schema, key: str) -> list[str]:
-    parent = key.rsplit(".", 1)[0] if "." in key else ""
-    node = OmegaConf.select(schema, parent) if parent else schema
-    if node is None or not OmegaConf.is_config(node):
-        node = schema
-    return sorted(f"{parent}.{k}" if parent else k for k in node.keys())
 
 
 _check = cli.check

@@ -5,9 +5,13 @@ trainer."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -39,6 +43,16 @@ def median_seconds_chained(fn, state, repeats: int) -> tuple[float, object]:
         state = jax.block_until_ready(fn(state))[0]
         times.append(time.perf_counter() - t0)
     return float(np.median(times)), state
+
+
+def run_in_checkout(tree: Path, argv: list[str]) -> dict:
+    """`python *argv` with the checkout `tree`'s ceril_jax (another commit, timed beside
+    this one): the JSON object its output ends with."""
+    environ = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, *argv], env=environ, cwd=tree, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"{tree}: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def trainer_parser(description: str, models: list[str], raw: bool = True) -> argparse.ArgumentParser:

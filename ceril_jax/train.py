@@ -480,7 +480,7 @@ class _Program:
         # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
         # last at its end: each chunk stops at the next point, so every run evaluates at the
         # same fractions of its budget, and a resumed run where an uninterrupted one does.
-        self.budget = cfg.total_steps * cfg.sim.substeps
+        self.budget = trainer.setup.budget  # sub-steps
 
     def pick(self, tree, i: int):
         """Run `i`'s part of a tree of the program (the whole tree for one run)."""

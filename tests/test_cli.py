@@ -11,7 +11,15 @@ import pytest
 from ceril_jax import cli
 from ceril_jax import config as C
 
-ENTRY_POINTS = ("ceril_jax.train", "ceril_jax.evaluate", "ceril_jax.table", "ceril_jax.demo", "ceril_jax.events.show")
+# Each entry point and a key it must list, written out here (not read from the code).
+KNOWN_KEY = {
+    "ceril_jax.train": "ppo.gae_lambda",
+    "ceril_jax.evaluate": "checkpoint",
+    "ceril_jax.table": "vmap_seeds",
+    "ceril_jax.demo": "accumulate",
+    "ceril_jax.events.show": "threshold",
+}
+ENTRY_POINTS = tuple(KNOWN_KEY)
 
 
 def _keys(name: str) -> list[str]:
@@ -25,7 +33,7 @@ def test_help_lists_the_keys_and_a_bad_key_is_named(name, capsys):
     assert module.main(["--help"]) == 0
     printed = capsys.readouterr().out
     keys = _keys(name)
-    assert keys and all(f"\n  {key}=" in printed for key in keys)
+    assert KNOWN_KEY[name] in keys and all(f"\n  {key}=" in printed for key in keys)
     assert module.main(["no_such_key=1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "no_such_key" in err and len(err.splitlines()) == 1

@@ -392,7 +392,7 @@ def test_one_step_trigger_decides_at_the_first_sub_step_with_enough_events(confi
     per_substep = np.asarray(whole.info["substep_events"])
     assert per_substep.sum() > 0
     lo, hi = 2, 4
-    # One program each for every threshold (a traced count).
+    # One program for all thresholds (the count is traced).
     trigger = jax.jit(jax.vmap(lambda s, a, m: env.step_triggered(s, a, m, lo, hi), in_axes=(0, 0, None)))
     cut_step = jax.jit(jax.vmap(lambda s, a, m: env.step(s, a, num_substeps=m)))
     for threshold in (1, int(np.median(per_substep.sum(axis=1)) // 2) + 1, 10**6):

@@ -178,13 +178,9 @@ class EvalCarry(NamedTuple):
 
 
 class Trainer(NamedTuple):
-    """A run's pieces, bound to its `Setup` by `make_train`."""
+    """A run's pieces, bound to its `Setup` by `make_train` (its config, model and envs
+    read through it)."""
 
-    config: TrainConfig
-    model: nets.ModelSpec
-    env: TrainEnv
-    eval_env: TrainEnv  # the same object for pure-JAX envs; own host envs when bridged
-    max_decisions: int  # decisions that cover the longest episode
     init: Callable[[jax.Array], Runner]  # key -> Runner
     rollout: Callable[[Runner], tuple[Runner, Transition]]  # one rollout [T, E], no update
     # (Runner after the rollout, its Transition [T, E]) -> (advantages, returns) [T, E]
@@ -198,6 +194,26 @@ class Trainer(NamedTuple):
     projection_loss: Callable[[Params, Transition], jax.Array]
     evaluate: Callable[[Params, jax.Array], jax.Array]  # (params, key) -> per-episode returns [eval_episodes]
     setup: Setup  # what the pieces are bound to
+
+    @property
+    def config(self) -> TrainConfig:
+        return self.setup.config
+
+    @property
+    def model(self) -> nets.ModelSpec:
+        return self.setup.model
+
+    @property
+    def env(self) -> TrainEnv:
+        return self.setup.env
+
+    @property
+    def eval_env(self) -> TrainEnv:
+        return self.setup.eval_env
+
+    @property
+    def max_decisions(self) -> int:
+        return self.setup.max_decisions
 
 
 def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
@@ -273,14 +289,15 @@ def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     sharded_host = sim.is_bridged(cfg.env) and mesh.size > 1
     model_input = nets.MODELS[cfg.model].input
     env = TrainEnv(cfg, model_input, observation_transform, DATA if sharded_host else None)
-    # The model's shapes are traced outside the mesh, where the shard axis is unbound.
-    model = _model_spec(cfg, TrainEnv(cfg, model_input, observation_transform) if sharded_host else env)
+    # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
+    # seeds. A host-bridged env owns host state, so evaluation gets its own (unsharded)
+    # envs there, on which the model's shapes are also traced (outside the mesh, where
+    # the shard axis is unbound).
+    eval_env = TrainEnv(cfg, model_input, observation_transform) if env.base.host_backed else env
+    model = _model_spec(cfg, eval_env)
     vstep, vreset = env.step, jax.vmap(env.reset)
     if sharded_host:
         vstep, vreset = per_shard(vstep, mesh), per_shard(vreset, mesh)
-    # The pure-JAX envs are pure functions: evaluation uses the same stack with its own
-    # seeds. A host-bridged env owns host state, so evaluation gets its own envs there.
-    eval_env = TrainEnv(cfg, model.input, observation_transform) if env.base.host_backed else env
     return Setup(
         config=cfg,
         env=env,
@@ -605,11 +622,6 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         return chunk(runner, jnp.asarray(until, jnp.int32))
 
     return Trainer(
-        config=cfg,
-        model=setup.model,
-        env=setup.env,
-        eval_env=setup.eval_env,
-        max_decisions=setup.max_decisions,
         init=jax.jit(partial(init_runner, setup), out_shardings=shardings),
         rollout=partial(rollout, setup),
         targets=partial(targets, setup),
