@@ -1,18 +1,21 @@
 """Reactivity, measured: how soon each kind of controller decides after a disturbance, how
 often it decides at rest, and how its policy holds up, on CartPole and Pendulum.
 
-    python benchmarks/reactivity.py [--envs cartpole pendulum] [--policies fixed5 fixed1 random events]
-                                    [--budget 1.0] [--seed 0]
+    python benchmarks/reactivity.py [--envs cartpole pendulum] [--policies fixed5 fixed1 random events random_tw events_tw]
+                                    [--budget 1.0] [--seeds 0 ...]
                                     [--magnitudes ...] [--episodes 20] [--runs results/reactivity]
                                     [--out docs/reactivity]
 
 Policies, `model=ceril` at each env's preset with N = 5 sub-steps per decision interval
 (trained once into `--runs/<env>/<policy>/`, reused when finished there):
 - `fixed5`: a decision every 5 sub-steps (`control.mode=fixed`);
-- `fixed1`: a decision every sub-step (`control.max_substeps=1`, five times the decisions);
+- `fixed1`: a decision every sub-step (`control.max_substeps=1`), trained for 1/5 of the
+  env steps so that it makes as many decisions (and updates) as `fixed5`;
 - `random`: after a uniform 1-5 sub-steps (`control.mode=random`);
 - `events`: once `control.min_events` events arrived, within 1-5 sub-steps
-  (`control.mode=events`, the one-step trigger).
+  (`control.mode=events`, the one-step trigger);
+- `random_tw`, `events_tw`: the same with `ppo.time_weighting=true` (each decision's
+  loss terms weighted by its interval).
 
 Each policy is then evaluated (greedy) under the same disturbance seeds at every
 magnitude (`sim.disturbance.*`: CartPole's pole angular velocity, Pendulum's torque
@@ -25,8 +28,8 @@ to the time limit. Finally the controller's own latency: wall time from one new 
 bin to an action, the EDeNN's streaming form (one bin, batch 1, the carry kept), median
 and p99 in microseconds on this machine.
 
-Writes `--out.md` (the tables, the commands, seeds and wall times) and `--out.png`
-(latency distributions; return against magnitude).
+Writes, per env, `<--out>_<env>.md` (the tables, the command, seeds and wall times) and
+`<--out>_<env>.png` (latency distributions; return against magnitude).
 """
 
 from __future__ import annotations
@@ -44,18 +47,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax import plots
+from ceril_jax import plots, stats
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo.trainer import make_train
+from ceril_jax.table import SEED_SETS
 from ceril_jax.timing import machine
 
-POLICIES = {
-    "fixed5": [],
-    "fixed1": ["control.max_substeps=1"],
-    "random": ["control.mode=random", "control.min_substeps=1"],
-    "events": ["control.mode=events", "control.min_substeps=1"],
-}
 N = 5
+# Each policy's options, and the share of `--budget` it trains for: `fixed1` decides N
+# times as often, so 1/N of the env steps gives it fixed5's decisions (and updates).
+POLICIES = {
+    "fixed5": ([], 1.0),
+    "fixed1": (["control.max_substeps=1"], 1.0 / N),
+    "random": (["control.mode=random", "control.min_substeps=1"], 1.0),
+    "events": (["control.mode=events", "control.min_substeps=1"], 1.0),
+    "random_tw": (["control.mode=random", "control.min_substeps=1", "ppo.time_weighting=true"], 1.0),
+    "events_tw": (["control.mode=events", "control.min_substeps=1", "ppo.time_weighting=true"], 1.0),
+}
 MAGNITUDES = {"cartpole": [0.5, 1.0, 2.0], "pendulum": [1.0, 2.0, 4.0]}  # rad/s kicks
 RATE = 0.5  # impulses per simulated second: one every 2 s on average
 
@@ -65,13 +73,48 @@ def train(env: str, policy: str, seed: int, budget: float, folder: Path) -> None
     summary = folder / "eval.json"
     if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
         return
-    steps = int(C.preset(env, "ceril").get("total_steps", C.TrainConfig.total_steps) * budget)
+    options, share = POLICIES[policy]
+    steps = int(C.preset(env, "ceril").get("total_steps", C.TrainConfig.total_steps) * budget * share)
     argv = [f"env={env}", "model=ceril", f"seed={seed}", f"sim.substeps={N}", f"total_steps={steps}"]
-    argv += POLICIES[policy] + [f"out={folder}"]
+    argv += options + [f"out={folder}"]
     if (folder / "config.yaml").exists():
         argv = [f"resume={folder}"]
     print(f"[reactivity] python -m ceril_jax.train {' '.join(argv)}", flush=True)
     subprocess.run([sys.executable, "-m", "ceril_jax.train", *argv], check=True)
+
+
+def run_folder(runs: Path, env: str, policy: str, seed: int, first_seed: int) -> Path:
+    """`runs/<env>/<policy>` for the seed whose reactivity is measured, `<policy>-seed<n>` beside it."""
+    return runs / env / (policy if seed == first_seed else f"{policy}-seed{seed}")
+
+
+def training_row(policy: str, folders: list[Path]) -> dict:
+    """A policy's training over its seeds: final and best evaluation, decisions, env steps, wall."""
+    runs = [json.loads((f / "eval.json").read_text()) for f in folders]
+    final = [r["mean_return"] for r in runs]
+    return dict(
+        policy=policy,
+        final=stats.mean_ci(final),
+        finals=final,
+        best=float(np.mean([r["best_mean_return"] for r in runs])),
+        updates=float(np.mean([r["updates"] for r in runs])),
+        env_steps=float(np.mean([r["env_steps"] for r in runs])),
+        wall_min=float(np.mean([r["wall_s"] for r in runs])) / 60,
+    )
+
+
+def training_table(rows: list[dict]) -> list[str]:
+    lines = [
+        "| policy | final return: mean [95% CI] | finals | best evaluation (mean) | updates | env steps | wall per run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        mean, low, high = r["final"]
+        lines.append(
+            f"| {r['policy']} | {mean:.1f} [{low:.1f}, {high:.1f}] | {', '.join(f'{v:.1f}' for v in r['finals'])} "
+            f"| {r['best']:.1f} | {r['updates']:.0f} | {r['env_steps'] / 1e3:.0f}k | {r['wall_min']:.1f} min |"
+        )
+    return lines
 
 
 def record(trainer, params, episodes: int, seed: int) -> dict:
@@ -182,58 +225,72 @@ def main(argv=None) -> None:
     parser.add_argument("--envs", nargs="+", default=["cartpole", "pendulum"])
     parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
     parser.add_argument("--budget", type=float, default=1.0, help="fraction of each env's preset budget")
-    parser.add_argument("--seed", type=int, default=0, help="training seed (tuning seeds only)")
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="training seeds (tuning seeds only): each policy is trained on every one (the training table), "
+        "its reactivity measured on the first",
+    )
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--rate", type=float, default=RATE)
     parser.add_argument("--runs", default="results/reactivity")
     parser.add_argument("--out", default="docs/reactivity")
     args = parser.parse_args(argv)
-    t_start = time.perf_counter()
-    lines = [f"# Reactivity\n\n`python benchmarks/{Path(__file__).name} {' '.join(sys.argv[1:])}`\n", machine(), ""]
-    figure = {}
+    if set(args.seeds) & set(SEED_SETS["held-out"]):
+        parser.error(f"--seeds: {args.seeds} includes held-out seeds {SEED_SETS['held-out']}, kept for Table 1")
     for env in args.envs:
-        lines += [
-            f"## {env}\n",
-            "| policy | magnitude | impulses | to decision: median / p90 (sub-steps; ms) "
-            "| to opposing action: median / p90 (ms) | decisions per s | return | survived |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for policy in args.policies:
-            folder = Path(args.runs) / env / policy
-            train(env, policy, args.seed, args.budget, folder)
-            # The trained parameters, then a trainer per magnitude (its envs disturbed).
-            trained, runner = load_run(folder, "latest", eval_episodes=args.episodes)
-            for magnitude in [0.0] + MAGNITUDES[env]:
-                disturbance = C.DisturbanceConfig(rate=args.rate if magnitude else 0.0, magnitude=magnitude)
-                cfg = trained.config
-                trainer = make_train(
-                    dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance))
-                )
-                dt_ms = trainer.env.base.substep_dt * 1000
-                s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)
-                figure[(env, policy, magnitude)] = s
-                lat = (
-                    f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "
-                    f"{s['decision_median'] * dt_ms:.0f} / {s['decision_p90'] * dt_ms:.0f}"
-                )
-                opp = f"{s['opposing_median'] * dt_ms:.0f} / {s['opposing_p90'] * dt_ms:.0f}"
-                lines.append(
-                    f"| {policy} | {magnitude:g} | {s['impulses']} | {lat if magnitude else '-'} "
-                    f"| {opp if magnitude else '-'} | {s['decisions_per_s']:.1f} | {s['mean_return']:.1f} "
-                    f"| {s['survived']:.0%} |"
-                )
-            if policy == "events":
-                median, p99 = controller_latency(trainer, runner.params)
-                lines.append(
-                    f"\nController latency ({policy}, one bin, batch 1): median {median:.0f} us, p99 {p99:.0f} us"
-                )
-        lines.append("")
-    lines.append(f"Wall time: {(time.perf_counter() - t_start) / 60:.1f} min")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    plot(figure, args.envs, out.with_suffix(".png"))
-    print("\n".join(lines))
+        t_start = time.perf_counter()
+        lines, figure = measure(env, args)
+        lines.append(f"Wall time: {(time.perf_counter() - t_start) / 60:.1f} min")
+        out = Path(f"{args.out}_{env}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+        plot(figure, [env], out.with_suffix(".png"))
+        print("\n".join(lines))
+
+
+def measure(env: str, args) -> tuple[list[str], dict]:
+    """Train what is missing, then one env's reactivity table (the first seed's policies
+    under every magnitude), its controller latency and its training table."""
+    lines = [f"# Reactivity: {env}\n\n`python benchmarks/{Path(__file__).name} {' '.join(sys.argv[1:])}`\n"]
+    lines += [machine(), ""]
+    lines += [
+        "| policy | magnitude | impulses | to decision: median / p90 (sub-steps; ms) "
+        "| to opposing action: median / p90 (ms) | decisions per s | return | survived |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    figure, training, latency = {}, [], []
+    for policy in args.policies:
+        folders = [run_folder(Path(args.runs), env, policy, seed, args.seeds[0]) for seed in args.seeds]
+        for seed, folder in zip(args.seeds, folders):
+            train(env, policy, seed, args.budget, folder)
+        training.append(training_row(policy, folders))
+        # The trained parameters, then a trainer per magnitude (its envs disturbed).
+        trained, runner = load_run(folders[0], "latest", eval_episodes=args.episodes)
+        for magnitude in [0.0] + MAGNITUDES[env]:
+            disturbance = C.DisturbanceConfig(rate=args.rate if magnitude else 0.0, magnitude=magnitude)
+            cfg = trained.config
+            trainer = make_train(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance)))
+            dt_ms = trainer.env.base.substep_dt * 1000
+            s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)
+            figure[(env, policy, magnitude)] = s
+            lat = (
+                f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "
+                f"{s['decision_median'] * dt_ms:.0f} / {s['decision_p90'] * dt_ms:.0f}"
+            )
+            opp = f"{s['opposing_median'] * dt_ms:.0f} / {s['opposing_p90'] * dt_ms:.0f}"
+            lines.append(
+                f"| {policy} | {magnitude:g} | {s['impulses']} | {lat if magnitude else '-'} "
+                f"| {opp if magnitude else '-'} | {s['decisions_per_s']:.1f} | {s['mean_return']:.1f} "
+                f"| {s['survived']:.0%} |"
+            )
+        if policy == "events":
+            median, p99 = controller_latency(trainer, runner.params)
+            latency.append(f"Controller latency ({policy}, one bin, batch 1): median {median:.0f} us, p99 {p99:.0f} us")
+    lines += [""] + latency + ["", f"Training, seeds {', '.join(map(str, args.seeds))}:", ""]
+    return lines + training_table(training) + [""], figure
 
 
 def plot(figure: dict, envs: list[str], path: Path) -> None:
