@@ -1,6 +1,6 @@
 """brax's own PPO trainer on a ceril_jax env (`obs="state"`), where the installed JAX allows.
 
-    python benchmarks/brax_ppo.py [--env pendulum] [--timesteps 200000]
+    python benchmarks/brax_ppo.py [env=pendulum] [timesteps=200000]
 
 brax's training wrappers run on ceril_jax's envs (tested). Its PPO trainer calls
 `jax.device_put_replicated`, which JAX 0.10 removed: with such a JAX this script says so
@@ -10,14 +10,16 @@ continuous actions in [-1, 1], so it runs on Pendulum (torque = 2 x action).
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from dataclasses import dataclass
 
 import brax
 import jax
 from brax.envs.base import Wrapper
 
-from ceril_jax import sim
+from ceril_jax import cli, sim
+from ceril_jax.cli import check
 from ceril_jax.timing import machine
 
 
@@ -32,11 +34,23 @@ class ScaleAction(Wrapper):
         return self.env.step(state, self.scale * action)
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="pendulum", choices=["pendulum"])
-    parser.add_argument("--timesteps", type=int, default=200_000)
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options:
+    env: str = "pendulum"
+    """the env: `pendulum` (brax's PPO acts in [-1, 1], scaled to its torque)"""
+    timesteps: int = 200_000
+    """brax PPO's env steps"""
+
+    def __post_init__(self):
+        check(self.env == "pendulum", "env", self.env, "['pendulum']")
+        check(self.timesteps >= 1, "timesteps", self.timesteps, "integers >= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     print(machine())
     print(f"# brax {brax.__version__}")
     if not hasattr(jax, "device_put_replicated"):
@@ -71,4 +85,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

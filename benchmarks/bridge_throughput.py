@@ -1,26 +1,28 @@
 """Frames per second through the gymnasium host bridge, against plain gymnasium.
 
-    python benchmarks/bridge_throughput.py [--env pong] [--num-envs 8 16 32]
+    python benchmarks/bridge_throughput.py [env=pong] [num_envs=8,16,32] [decisions=100] [repeats=3]
 
 Plain gymnasium: the same `num_envs` envs (`ALE/Pong-v5`, `frameskip=1`), each frame
 stepped and rendered (`rgb_array`) in a Python loop: the emulator's own cost. Bridge:
 `jax.jit(jax.vmap(env.step))` of `ceril_jax.sim.make(env)` (N = 4 frames per decision,
 84 x 84 grey frames), inside one `lax.scan`, with and without the event camera on top.
-Random actions. Figures are medians of `--repeats` timings taken in this run.
+Random actions. Figures are medians of `repeats` timings taken in this run.
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from dataclasses import dataclass
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ceril_jax import cli, sim
 from ceril_jax import events as ev
-from ceril_jax import sim
+from ceril_jax.cli import check
 from ceril_jax.sim.gym_bridge import resolve
 from ceril_jax.timing import machine, median_seconds
 
@@ -67,13 +69,29 @@ def time_bridge(env, num_envs, decisions, repeats):
     return num_envs * decisions * base.substeps / float(np.median(times[1:]))
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="pong")
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[8, 16, 32])
-    parser.add_argument("--decisions", type=int, default=100, help="decisions (N frames each) per env per timing")
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options:
+    env: str = "pong"
+    """a host-bridged env: `pong` or `gym:<gymnasium id>`"""
+    num_envs: tuple[int, ...] = (8, 16, 32)
+    """the vector sizes timed, comma-separated"""
+    decisions: int = 100
+    """decisions (N frames each) per env per timing"""
+    repeats: int = 3
+    """timings per vector size (their median is printed)"""
+
+    def __post_init__(self):
+        check(sim.is_bridged(self.env), "env", self.env, "'pong' or 'gym:<gymnasium id>'")
+        for key in ("decisions", "repeats"):
+            check(getattr(self, key) >= 1, key, getattr(self, key), "integers >= 1")
+        check(bool(self.num_envs) and min(self.num_envs) >= 1, "num_envs", self.num_envs, "integers >= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     env_id, kwargs, _ = resolve(args.env)
     print(machine())
     print(f"# {args.env} ({env_id}, {kwargs}): frames per second, medians of {args.repeats}")
@@ -93,4 +111,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -1,32 +1,41 @@
 """Training throughput of event-triggered against fixed-interval control, optionally beside another checkout.
 
-    python benchmarks/control_throughput.py [key=value ...] [--env cartpole] [--repeats 5] [--rounds 2] [--baseline DIR]
+    python benchmarks/control_throughput.py [env=cartpole] [repeats=5] [rounds=2] [baseline=DIR] [trainer key=value ...]
 
 `model=ceril` at the env's preset with N = 5 sub-steps per decision interval (as
 benchmarks/reactivity.py trains it) and the overrides given, one update per chunk, for
 each control mode: `control.mode=fixed` (a decision every N sub-steps) and
 `control.mode=events` (a decision once `control.min_events` events arrived, within 1-N
-sub-steps). The chunk is compiled and run once, then timed `--repeats` times, each call
+sub-steps). The chunk is compiled and run once, then timed `repeats` times, each call
 from the runner the last one returned. Printed per mode: decisions/s and env steps/s of
 the update (an event-triggered decision holds for fewer sub-steps, so it covers fewer env
 steps), their medians, and events / fixed.
 
-With `--baseline DIR` (a checkout of another commit, e.g. the one before the one-step
+With `baseline=DIR` (a checkout of another commit, e.g. the one before the one-step
 trigger: `git worktree add /tmp/pretrigger 1e770db^`), each mode is timed in
-subprocesses, this tree and DIR in turn for `--rounds` rounds, so both see the same
+subprocesses, this tree and DIR in turn for `rounds` rounds, so both see the same
 state of the machine.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+
+from ceril_jax import cli
+from ceril_jax.cli import check
 
 ROOT = Path(__file__).resolve().parent.parent
 MODES = {"fixed": ["control.mode=fixed"], "events": ["control.mode=events", "control.min_substeps=1"]}
 N = 5
+WORKER = "--worker"
+
+
+def config_words(env: str, mode: str, overrides: list[str]) -> list[str]:
+    return [f"env={env}", "model=ceril", f"sim.substeps={N}", "updates_per_chunk=1", *MODES[mode], *overrides]
 
 
 def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
@@ -38,8 +47,7 @@ def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
     from ceril_jax import config as C
     from ceril_jax.ppo.trainer import make_train
 
-    argv = [f"env={env}", "model=ceril", f"sim.substeps={N}", "updates_per_chunk=1", *MODES[mode], *overrides]
-    cfg = C.parse(argv)
+    cfg = C.parse(config_words(env, mode, overrides))
     trainer = make_train(cfg)
     # `until` given: the default of a checkout before it was fixed did not reach the program.
     chunk = lambda runner: trainer.train_chunk(runner, jnp.int32(cfg.total_steps * cfg.sim.substeps))  # noqa: E731
@@ -62,21 +70,36 @@ def time_mode(env: str, mode: str, overrides: list[str], repeats: int) -> dict:
 def worker(tree: Path, env: str, mode: str, overrides: list[str], repeats: int) -> dict:
     from ceril_jax.timing import run_in_checkout
 
-    return run_in_checkout(tree, [__file__, "--worker", mode, "--env", env, "--repeats", str(repeats), *overrides])
+    return run_in_checkout(tree, [__file__, WORKER, mode, env, str(repeats), *overrides])
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="cartpole")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--rounds", type=int, default=2, help="alternations of the modes (and trees)")
-    parser.add_argument("--baseline", type=Path, help="another checkout, timed in turn with this tree")
-    parser.add_argument("--worker", choices=list(MODES), help=argparse.SUPPRESS)
-    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for both modes")
-    args = parser.parse_args()
-    if args.worker:
-        print(json.dumps(time_mode(args.env, args.worker, args.overrides, args.repeats)))
-        return
+@dataclass(frozen=True)
+class Options:
+    env: str = "cartpole"
+    """the env (`model=ceril` at its preset, N = 5)"""
+    repeats: int = 5
+    """timed updates per mode and round"""
+    rounds: int = 2
+    """alternations of the modes (and trees)"""
+    baseline: str = ""
+    """another checkout, timed in turn with this tree ("": this tree alone)"""
+    overrides: tuple[str, ...] = ()
+    """any `python -m ceril_jax.train` key=value, for both modes (checked on this tree before anything is timed)"""
+
+    def __post_init__(self):
+        from ceril_jax import config as C
+
+        for mode in MODES:
+            C.parse(config_words(self.env, mode, list(self.overrides)))
+        check(self.repeats >= 1 and self.rounds >= 1, "repeats/rounds", (self.repeats, self.rounds), ">= 1")
+        check(not self.baseline or Path(self.baseline).is_dir(), "baseline", self.baseline, "a checkout's folder")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
     import numpy as np
 
     from ceril_jax.timing import machine
@@ -88,9 +111,7 @@ def main():
     print("| tree | mode | decisions/s | env steps/s | sub-steps per decision |")
     print("|---|---|---|---|---|")
     trees = (
-        {"this tree": ROOT}
-        if args.baseline is None
-        else {f"{args.baseline}": args.baseline.resolve(), "this tree": ROOT}
+        {"this tree": ROOT} if not args.baseline else {args.baseline: Path(args.baseline).resolve(), "this tree": ROOT}
     )
     results = {(t, m): [] for t in trees for m in MODES}
     for _ in range(args.rounds):
@@ -115,4 +136,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == [WORKER]:  # one mode timed in this process (the parent reads its last line)
+        print(json.dumps(time_mode(sys.argv[3], sys.argv[2], sys.argv[5:], int(sys.argv[4]))))
+    else:
+        sys.exit(main(sys.argv[1:]))

@@ -1,28 +1,32 @@
 """Physics + render + event synthesis throughput: ceril_jax against gymnasium + NumPy ESIM.
 
-    python benchmarks/event_throughput.py [--env cartpole] [--num-envs 64 256 1024 4096]
+    python benchmarks/event_throughput.py [envs=cartpole] [num_envs=64,256,1024,4096] [capacity=2048]
 
 ceril_jax: `num_envs` event-camera envs (`ceril_jax.events.wrap`) stepped together, N = 5
 sub-steps of 64 x 64 grey frames each, giving the count volume (what the EDeNN reads),
 and optionally the time-sorted event list too. The reference pipeline: gymnasium
 `render_mode="rgb_array"`, PIL grey + box resize, and a vectorised NumPy simulator with
 ESIM's rule (every threshold crossing an event, times interpolated, sorted) written
-below. Medians of `--repeats` timings in this run.
+below. Medians of `repeats` timings in this run.
 """
 
 from __future__ import annotations
 
+import sys
 import time
+from dataclasses import dataclass
 
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
+import sim_throughput
 from PIL import Image
-from sim_throughput import GYM_IDS, random_actions, throughput_parser, time_jax
+from sim_throughput import GYM_IDS, random_actions, time_jax
 
+from ceril_jax import cli, sim
 from ceril_jax import events as ev
-from ceril_jax import sim
+from ceril_jax.cli import check
 from ceril_jax.timing import machine
 
 
@@ -94,17 +98,28 @@ def make_event_run(env, num_envs, steps):
     return run
 
 
-def main():
-    parser = throughput_parser(__doc__.splitlines()[0])
-    parser.add_argument("--capacity", type=int, default=2048, help="event-list slots per env step (0: volume only)")
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options(sim_throughput.Options):
+    capacity: int = 2048
+    """event-list slots per env step (0: volume only)"""
+
+    def __post_init__(self):
+        super().__post_init__()
+        check(self.capacity >= 0, "capacity", self.capacity, "integers >= 0")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
 
     res = (args.resolution, args.resolution)
     print(machine())
     print(f"# {res[0]}x{res[1]} grey frames, N = {args.substeps}, C = 0.2; medians of {args.repeats}")
     print("| env | pipeline | num_envs | frames/s | ratio to reference |")
     print("|---|---|---|---|---|")
-    for name in args.env:
+    for name in args.envs:
         ref_fps = time_reference(name, res, args.gym_seconds, args.repeats)
         print(f"| {name} | gymnasium render + PIL resize + NumPy ESIM | 1 | {ref_fps:,.0f} | 1.0 |", flush=True)
         base = sim.make(name, substeps=args.substeps, resolution=res)
@@ -122,4 +137,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

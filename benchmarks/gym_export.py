@@ -1,7 +1,7 @@
 """What the JAX envs buy a gymnasium user: event frames of CartPole from `ceril_jax.gym`
 against the same frames made the conventional way, side by side in one run.
 
-    python benchmarks/gym_export.py [--envs 1 64] [--decisions 2000] [--repeats 3] [--sb3-updates 0]
+    python benchmarks/gym_export.py [envs=1,64] [decisions=2000] [repeats=3] [sb3_updates=0]
 
 (a) the CPU pipeline of `benchmarks/train_throughput.py` (`GymEventFrames`: gymnasium's
 CartPole-v1 at N sub-steps of tau / N, each rendered by pygame, cropped, greyed and
@@ -11,19 +11,22 @@ geometry, N and thresholds (the `naturecnn_e` preset at the `ceril` preset's N),
 jitted, vmapped step for all envs.
 
 The env side alone: random actions, decisions/s (all envs together), medians of
-`--repeats` timings after a warm-up. With stable-baselines3 installed and
-`--sb3-updates U`, SB3's PPO with its NatureCNN learns U updates on each pipeline
+`repeats` timings after a warm-up. With stable-baselines3 installed and
+`sb3_updates=U`, SB3's PPO with its NatureCNN learns U updates on each pipeline
 (`train_throughput.sb3_ppo`'s settings, the single envs in SB3's DummyVecEnv), decisions/s.
 """
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+
+from ceril_jax import cli
+from ceril_jax.cli import check
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygame draws off-screen
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -95,13 +98,28 @@ def sb3_rate(cfg: C.TrainConfig, make_env, updates: int) -> float:
     return updates * per_update / (time.perf_counter() - t0)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", type=int, nargs="+", default=[1, 64], help="vector sizes of the env-side timing")
-    parser.add_argument("--decisions", type=int, default=2000, help="decisions per timing (all envs)")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--sb3-updates", type=int, default=0, help="SB3 PPO updates per pipeline (0: none)")
-    args = parser.parse_args(argv)
+@dataclass(frozen=True)
+class Options:
+    envs: tuple[int, ...] = (1, 64)
+    """vector sizes of the env-side timing, comma-separated"""
+    decisions: int = 2000
+    """decisions per timing (all envs)"""
+    repeats: int = 3
+    """timings per pipeline (their median is printed)"""
+    sb3_updates: int = 0
+    """SB3 PPO updates per pipeline (0: none)"""
+
+    def __post_init__(self):
+        check(bool(self.envs) and min(self.envs) >= 1, "envs", self.envs, "integers >= 1")
+        for key, low in (("decisions", 1), ("repeats", 1), ("sb3_updates", 0)):
+            check(getattr(self, key) >= low, key, getattr(self, key), f"integers >= {low}")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     cfg = settings()
     s = cfg.sim
     print(machine())
@@ -129,4 +147,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -1,23 +1,25 @@
 """Forward and forward+backward throughput of every registered model.
 
-    python benchmarks/nets_throughput.py [--batch 256] [--resolution 64] [--bins 5]
+    python benchmarks/nets_throughput.py [models=ceril,state] [batch=256] [resolution=64] [bins=5] [repeats=5]
 
 A sample is one decision's input: the count volume [bins, H, W, 2] (ceril, snn), the
 event frame [H, W, 2] (naturecnn_e), an RGB frame [H, W, 3] (naturecnn), or mu (state).
 frames/s counts the sub-step frames a sample stands for (bins per sample). The backward
 pass is the gradient of a PPO-like loss (value, log-prob, projection) and runs inside a
 `lax.scan` over minibatches, as in a PPO update, where XLA CPU's `lax.conv` gradients
-are slow (the models use patches + matmul instead). Medians of --repeats.
+are slow (the models use patches + matmul instead). Medians of `repeats`.
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
-from ceril_jax import nets
+from ceril_jax import cli, nets
+from ceril_jax.cli import check
 from ceril_jax.timing import machine, median_seconds
 
 COMPACT = {"channels": (16, 32, 32), "features": 128}
@@ -29,15 +31,33 @@ def obs_shape(name, bins, res):
     ]
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", nargs="+", default=sorted(nets.MODEL_INPUTS), choices=sorted(nets.MODEL_INPUTS))
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--minibatches", type=int, default=4, help="scanned gradient steps per timed call")
-    parser.add_argument("--resolution", type=int, default=64)
-    parser.add_argument("--bins", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options:
+    models: tuple[str, ...] = tuple(sorted(nets.MODEL_INPUTS))
+    """the models timed, comma-separated"""
+    batch: int = 256
+    """samples per minibatch"""
+    minibatches: int = 4
+    """scanned gradient steps per timed call"""
+    resolution: int = 64
+    """frame height and width"""
+    bins: int = 5
+    """time bins per sample (the event volume's)"""
+    repeats: int = 5
+    """timed calls per model (their median is printed)"""
+
+    def __post_init__(self):
+        for model in self.models:
+            check(model in nets.MODEL_INPUTS, "models", model, str(sorted(nets.MODEL_INPUTS)))
+        for key in ("batch", "minibatches", "resolution", "bins", "repeats"):
+            check(getattr(self, key) >= 1, key, getattr(self, key), "integers >= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     print(machine())
     print(f"# batch {args.batch}, {args.resolution}x{args.resolution}, {args.bins} bins; medians of {args.repeats}")
     print("| model | params | forward samples/s | forward frames/s | fwd+bwd samples/s | fwd+bwd frames/s |")
@@ -82,4 +102,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

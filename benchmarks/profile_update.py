@@ -1,9 +1,9 @@
 """Where one PPO update's time goes, op by op: a `jax.profiler` trace of the trainer's chunk.
 
-    python benchmarks/profile_update.py [key=value ...] [--env cartpole] [--models ceril] [--repeats 2] [--top 25]
+    python benchmarks/profile_update.py [env=cartpole] [models=ceril] [repeats=2] [top=25] [trainer key=value ...]
 
 At each model's preset (with the overrides given), one update per chunk is compiled and
-run twice, then traced `--repeats` times. Each XLA op's self time (its span less the ops
+run twice, then traced `repeats` times. Each XLA op's self time (its span less the ops
 nested in it, summed over threads) is attributed from the optimized HLO's `op_name` to a
 pass (`forward` / `backward`: the training passes, from JAX's `jvp` / `transpose`
 names; `rollout`: everything outside autodiff, which is the rollout, GAE and the
@@ -19,14 +19,17 @@ import collections
 import gzip
 import json
 import re
+import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 
+from ceril_jax import cli
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds_chained, trainer_configs, trainer_parser
+from ceril_jax.timing import TrainerOptions, machine, median_seconds_chained
 
 # (pattern in the JAX name, whether the op's last name is kept beside it), first match wins.
 PARTS = (
@@ -112,12 +115,22 @@ def profile(cfg: C.TrainConfig, repeats: int, top: int) -> None:
         print(f"{t:7.1f}  {op[:34]:<34} {shape[:36]:<36} {op_name[-80:]}")
 
 
-def main():
-    parser = trainer_parser(__doc__, ["ceril"])
-    parser.add_argument("--repeats", type=int, default=2, help="traced updates")
-    parser.add_argument("--top", type=int, default=25, help="groups and ops printed")
-    args = parser.parse_args()
-    configs = trainer_configs(parser, args, "updates_per_chunk=1")
+@dataclass(frozen=True)
+class Options(TrainerOptions):
+    models: tuple[str, ...] = ("ceril",)
+    """the models profiled, comma-separated"""
+    repeats: int = 2
+    """traced updates"""
+    top: int = 25
+    """groups and ops printed"""
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
+    configs = args.configs("updates_per_chunk=1")
     print(machine())
     for model, cfg in configs.items():
         print(f"\n# {args.env} / {model} at its preset {' '.join(args.overrides)}")
@@ -125,4 +138,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

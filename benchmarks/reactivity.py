@@ -1,13 +1,12 @@
 """Reactivity, measured: how soon each kind of controller decides after a disturbance, how
 often it decides at rest, and how its policy holds up, on CartPole and Pendulum.
 
-    python benchmarks/reactivity.py [--envs cartpole pendulum] [--policies fixed5 fixed1 random events random_tw events_tw]
-                                    [--budget 1.0] [--seeds 0 ...]
-                                    [--magnitudes ...] [--episodes 20] [--runs results/reactivity]
-                                    [--out docs/reactivity]
+    python benchmarks/reactivity.py [envs=cartpole,pendulum] [policies=fixed5,fixed1,random,events,random_tw,events_tw]
+                                    [budget=1.0] [seeds=0,...] [episodes=20] [rate=0.5]
+                                    [runs=results/reactivity] [out=docs/reactivity]
 
 Policies, `model=ceril` at each env's preset with N = 5 sub-steps per decision interval
-(trained once into `--runs/<env>/<policy>/`, reused when finished there):
+(trained once into `<runs>/<env>/<policy>/`, reused when finished there):
 - `fixed5`: a decision every 5 sub-steps (`control.mode=fixed`);
 - `fixed1`: a decision every sub-step (`control.max_substeps=1`), trained for 1/5 of the
   env steps so that it makes as many decisions (and updates) as `fixed5`;
@@ -19,7 +18,7 @@ Policies, `model=ceril` at each env's preset with N = 5 sub-steps per decision i
 
 Each policy is then evaluated (greedy) under the same disturbance seeds at every
 magnitude (`sim.disturbance.*`: CartPole's pole angular velocity, Pendulum's torque
-impulse, at `--rate` impulses per simulated second), and at rest. Per policy and
+impulse, at `rate` impulses per simulated second), and at rest. Per policy and
 magnitude: the median and 90th-percentile latency from an impulse to the first
 decision after it, and to the first action that opposes it (CartPole: a push the way
 the kick turns the pole; Pendulum: a torque against it), in sub-steps and in simulated
@@ -28,33 +27,34 @@ to the time limit. Finally the controller's own latency: wall time from one new 
 bin to an action, the EDeNN's streaming form (one bin, batch 1, the carry kept), median
 and p99 in microseconds on this machine.
 
-Writes, per env, `<--out>_<env>.md` (the tables, the command, seeds and wall times) and
-`<--out>_<env>.png` (latency distributions; return against magnitude).
+Writes, per env, `<out>_<env>.md` (the tables, the command, seeds and wall times) and
+`<out>_<env>.png` (latency distributions; return against magnitude).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ceril_jax import cli, plots, stats
 from ceril_jax import config as C
-from ceril_jax import plots, stats
+from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.table import SEED_SETS
 from ceril_jax.timing import machine
 
 N = 5
-# Each policy's options, and the share of `--budget` it trains for: `fixed1` decides N
+# Each policy's options, and the share of `budget` it trains for: `fixed1` decides N
 # times as often, so 1/N of the env steps gives it fixed5's decisions (and updates).
 POLICIES = {
     "fixed5": ([], 1.0),
@@ -220,26 +220,50 @@ def controller_latency(trainer, params, repeats: int = 2000) -> tuple[float, flo
     return float(np.median(times) * 1e6), float(np.percentile(times, 99) * 1e6)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", nargs="+", default=["cartpole", "pendulum"])
-    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
-    parser.add_argument("--budget", type=float, default=1.0, help="fraction of each env's preset budget")
-    parser.add_argument(
-        "--seeds",
-        type=int,
-        nargs="+",
-        default=[0],
-        help="training seeds (tuning seeds only): each policy is trained on every one (the training table), "
-        "its reactivity measured on the first",
-    )
-    parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--rate", type=float, default=RATE)
-    parser.add_argument("--runs", default="results/reactivity")
-    parser.add_argument("--out", default="docs/reactivity")
-    args = parser.parse_args(argv)
-    if set(args.seeds) & set(SEED_SETS["held-out"]):
-        parser.error(f"--seeds: {args.seeds} includes held-out seeds {SEED_SETS['held-out']}, kept for Table 1")
+@dataclass(frozen=True)
+class Options:
+    envs: tuple[str, ...] = ("cartpole", "pendulum")
+    """the envs, comma-separated: a report each"""
+    policies: tuple[str, ...] = tuple(POLICIES)
+    """the policies, comma-separated"""
+    budget: float = 1.0
+    """each policy's env steps: this fraction of its env's preset budget (times its own share)"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds (tuning seeds only): each policy is trained on every one (the training table), its reactivity measured on the first"""
+    episodes: int = 20
+    """greedy episodes per policy and magnitude"""
+    rate: float = RATE
+    """impulses per simulated second under disturbance"""
+    runs: str = "results/reactivity"
+    """the run folders, `<runs>/<env>/<policy>`"""
+    out: str = "docs/reactivity"
+    """the reports' prefix: `<out>_<env>.md` and `.png`"""
+
+    def __post_init__(self):
+        for env in self.envs:
+            check(env in MAGNITUDES, "envs", env, str(list(MAGNITUDES)))
+        for policy in self.policies:
+            check(policy in POLICIES, "policies", policy, str(list(POLICIES)))
+        held = set(SEED_SETS["held-out"])
+        check(
+            bool(self.seeds) and not held & set(self.seeds),
+            "seeds",
+            self.seeds,
+            f"seeds other than the held-out {sorted(held)}",
+        )
+        check(
+            self.budget > 0 and self.rate > 0 and self.episodes >= 1,
+            "budget/rate/episodes",
+            (self.budget, self.rate, self.episodes),
+            "> 0",
+        )
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     for env in args.envs:
         t_start = time.perf_counter()
         lines, figure = measure(env, args)
@@ -320,4 +344,4 @@ def plot(figure: dict, envs: list[str], path: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

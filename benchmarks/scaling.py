@@ -1,6 +1,6 @@
 """Data-parallel scaling: decisions/s of the training program on 1, 2 and 4 devices.
 
-    python benchmarks/scaling.py [--models state ceril] [--devices 1 2 4] [--updates 2] [key=value ...]
+    python benchmarks/scaling.py [models=state,ceril] [devices=1,2,4] [updates=2] [trainer key=value ...]
 
 Each device count runs in its own process on forced host devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=4`, CPU), at the CartPole preset with
@@ -13,11 +13,15 @@ on it (all of its devices), with the device named.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
+
+from ceril_jax import cli
+from ceril_jax.cli import check
+from ceril_jax.timing import TrainerOptions
 
 WORKER = "--worker"
 
@@ -56,16 +60,29 @@ def run_worker(model, devices, updates, overrides, env) -> dict | None:
     return json.loads(done.stdout.split("RESULT ", 1)[1])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--models", nargs="+", default=["state", "ceril"])
-    parser.add_argument("--devices", nargs="+", type=int, default=[1, 2, 4])
-    parser.add_argument("--updates", type=int, default=2, help="PPO updates per timed chunk")
-    parser.add_argument("overrides", nargs="*", help="config overrides, key=value")
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options(TrainerOptions):
+    models: tuple[str, ...] = ("state", "ceril")
+    """the models timed, comma-separated"""
+    devices: tuple[int, ...] = (1, 2, 4)
+    """the device counts, comma-separated (forced host devices)"""
+    updates: int = 2
+    """PPO updates per timed chunk"""
+
+    def __post_init__(self):
+        super().__post_init__()
+        check(bool(self.devices) and min(self.devices) >= 1, "devices", self.devices, "integers >= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
     from ceril_jax.timing import machine
 
     print(machine())
+    overrides = [f"env={args.env}", *args.overrides]
     here = os.path.dirname(os.path.abspath(__file__))
     flags = f"--xla_force_host_platform_device_count={max(args.devices)}"
     base = {**os.environ, "PYTHONPATH": here + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -79,7 +96,7 @@ def main() -> None:
     for model in args.models:
         one = None
         for n in args.devices:
-            r = run_worker(model, n, args.updates, args.overrides, cpu)
+            r = run_worker(model, n, args.updates, overrides, cpu)
             if r is None:
                 continue
             one = one or (r["decisions_per_s"] if n == 1 else None)
@@ -90,7 +107,7 @@ def main() -> None:
                 f"{efficiency:>10.2f} {r['compile_s']:>10.1f}"
             )
         if accelerator:
-            r = run_worker(model, 0, args.updates, args.overrides, base)
+            r = run_worker(model, 0, args.updates, overrides, base)
             if r is not None:
                 ratio = r["decisions_per_s"] / one if one else float("nan")
                 print(
@@ -102,4 +119,4 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == WORKER:
         worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5:])
     else:
-        main()
+        sys.exit(main(sys.argv[1:]))

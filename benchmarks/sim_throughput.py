@@ -1,17 +1,18 @@
 """Physics + render throughput: ceril_jax (vmapped, jitted) against gymnasium + resize.
 
-    python benchmarks/sim_throughput.py [--env cartpole] [--num-envs 64 256 1024 4096]
+    python benchmarks/sim_throughput.py [envs=cartpole,pendulum] [num_envs=64,256,1024,4096] [substeps=5]
 
 Both sides produce grey 64 x 64 frames. ceril_jax: `num_envs` envs stepped together with
 N = 5 sub-steps, each sub-step rendered. gymnasium: one env, `render_mode="rgb_array"`
 (pygame), then PIL's box resize and grey conversion, one frame per step: the pipeline a
-user would write today. Figures are medians of `--repeats` timings taken in this run.
+user would write today. Figures are medians of `repeats` timings taken in this run.
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from dataclasses import dataclass
 
 import gymnasium as gym
 import jax
@@ -19,7 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
-from ceril_jax import sim
+from ceril_jax import cli, sim
+from ceril_jax.cli import check
 from ceril_jax.timing import machine, median_seconds
 
 GYM_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1", "mountaincar": "MountainCar-v0"}
@@ -75,28 +77,46 @@ def time_gym(name, resolution, seconds, repeats):
     return float(np.median(rates))
 
 
-def throughput_parser(description: str) -> argparse.ArgumentParser:
+@dataclass(frozen=True)
+class Options:
     """The options the env throughput benchmarks share."""
-    parser = argparse.ArgumentParser(description=description)
-    parser.add_argument("--env", nargs="+", default=["cartpole", "pendulum", "mountaincar"], choices=sorted(GYM_IDS))
-    parser.add_argument("--num-envs", nargs="+", type=int, default=[64, 256, 1024, 4096])
-    parser.add_argument("--substeps", type=int, default=5)
-    parser.add_argument("--resolution", type=int, default=64)
-    parser.add_argument("--frames", type=int, default=200_000, help="frames per timed JAX call (approx.)")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--gym-seconds", type=float, default=2.0, help="seconds per timed gymnasium repeat")
-    return parser
+
+    envs: tuple[str, ...] = ("cartpole", "pendulum", "mountaincar")
+    """the envs timed, comma-separated"""
+    num_envs: tuple[int, ...] = (64, 256, 1024, 4096)
+    """the vector sizes timed, comma-separated"""
+    substeps: int = 5
+    """sub-steps N per env step (a frame each)"""
+    resolution: int = 64
+    """frame height and width"""
+    frames: int = 200_000
+    """frames per timed JAX call (approx.)"""
+    repeats: int = 3
+    """timings per pipeline (their median is printed)"""
+    gym_seconds: float = 2.0
+    """seconds per timed gymnasium repeat"""
+
+    def __post_init__(self):
+        for env in self.envs:
+            check(env in GYM_IDS, "envs", env, str(sorted(GYM_IDS)))
+        for key in ("substeps", "resolution", "frames", "repeats"):
+            check(getattr(self, key) >= 1, key, getattr(self, key), "integers >= 1")
+        check(bool(self.num_envs) and min(self.num_envs) >= 1, "num_envs", self.num_envs, "integers >= 1")
+        check(self.gym_seconds > 0, "gym_seconds", self.gym_seconds, "> 0")
 
 
-def main():
-    args = throughput_parser(__doc__.splitlines()[0]).parse_args()
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
 
     res = (args.resolution, args.resolution)
     print(machine())
     print(f"# {res[0]}x{res[1]} grey frames, N = {args.substeps} sub-steps; medians of {args.repeats}")
     print("| env | pipeline | num_envs | frames/s | ratio to gymnasium |")
     print("|---|---|---|---|---|")
-    for name in args.env:
+    for name in args.envs:
         gym_fps = time_gym(name, res, args.gym_seconds, args.repeats)
         print(f"| {name} | gymnasium rgb_array + PIL resize | 1 | {gym_fps:,.0f} | 1.0 |", flush=True)
         env = sim.make(name, substeps=args.substeps, resolution=res)
@@ -107,4 +127,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

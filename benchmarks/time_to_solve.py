@@ -1,7 +1,7 @@
 """Time to a solved agent: wall time and env steps until CartPole's greedy evaluation first reaches 475.
 
-    python benchmarks/time_to_solve.py [--seeds 0 1 2] [--out results] [--train true|false] [--sb3 auto|off]
-                                       [--sb3-seeds 0]
+    python benchmarks/time_to_solve.py [seeds=0,1,2] [out=results] [train=true|false] [sb3=true|false]
+                                       [sb3_seeds=0]
 
 Trains `model=ceril` and `model=state` on CartPole at the preset for each seed, through
 the table's run folders (`python -m ceril_jax.table`: a finished run at the current
@@ -15,15 +15,17 @@ printed beside it.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ceril_jax import table
+from ceril_jax import cli, table
+from ceril_jax.cli import check
 from ceril_jax.timing import machine
 
 SOLVED = 475.0
@@ -56,25 +58,38 @@ def sb3_best_within(seconds: float, seed: int, episodes: int = 10) -> tuple[floa
     return best, float(model.num_timesteps)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    default = Path(__file__).resolve().parent.parent / "results"  # the repository's, wherever this runs from
-    parser.add_argument("--out", default=str(default), help="the table's folder (run folders under out/runs/)")
-    parser.add_argument("--sb3", choices=["auto", "off"], default="auto")
-    parser.add_argument(
-        "--sb3-seeds", nargs="+", type=int, help="the seeds SB3 trains (default: --seeds), each for the budget"
-    )
-    parser.add_argument(
-        "--train", choices=["true", "false"], default="true", help="false: report the finished runs only"
-    )
-    args = parser.parse_args()
+RESULTS = Path(__file__).resolve().parent.parent / "results"  # the repository's, wherever this runs from
+
+
+@dataclass(frozen=True)
+class Options:
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """the training seeds, comma-separated (tuning seeds only)"""
+    out: str = str(RESULTS)
+    """the table's folder (run folders under out/runs/)"""
+    sb3: bool = True
+    """train stable-baselines3 beside, when it is installed"""
+    sb3_seeds: tuple[int, ...] | None = None
+    """the seeds SB3 trains, each for the budget (null: `seeds`)"""
+    train: bool = True
+    """train the missing runs (false: report the finished runs only)"""
+
+    def __post_init__(self):
+        held = set(table.SEED_SETS["held-out"])
+        check(not held & set(self.seeds), "seeds", self.seeds, f"seeds other than the held-out {sorted(held)}")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     print(machine())
     cells = table.grid(["cartpole"], ["ceril", "state"], args.seeds, 1.0, Path(args.out))
     stale = table.stale_cells(cells)
     for cell in cells:
         state = table.status(cell, stale)
-        if args.train == "true" and state in ("new", "resume", "extend"):
+        if args.train and state in ("new", "resume", "extend"):
             table.train(cell, state)
     print(
         f"{'model':<7} {'seed':>4} {'first >= 475: wall':>19} {'env steps':>10} {'final':>7} {'best':>7} {'run wall':>9}"
@@ -96,7 +111,7 @@ def main() -> None:
             f"{cell.model:<7} {cell.seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
             f"{summary['wall_s']:>7.0f} s"
         )
-    if args.sb3 == "off" or importlib.util.find_spec("stable_baselines3") is None:
+    if not args.sb3 or importlib.util.find_spec("stable_baselines3") is None:
         print("stable-baselines3: not installed (pip install '.[bench]'), skipped")
         return
     budget = float(np.median(solve_times.get("ceril", [0.0]))) or 600.0
@@ -108,4 +123,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

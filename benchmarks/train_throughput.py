@@ -1,6 +1,6 @@
 """End-to-end training throughput (decisions/s) of every model on CartPole at defaults (or with overrides).
 
-    python benchmarks/train_throughput.py [key=value ...] [--models ceril state] [--updates 4] [--sb3 auto|off] [--dense]
+    python benchmarks/train_throughput.py [models=ceril,state] [updates=3] [sb3=true|false] [dense=true] [trainer key=value ...]
 
 Times jitted chunks of PPO updates (rollout with physics, rendering, events and the
 encoder; GAE; all epochs) after compilation, and prints beside them the FLOP rate the
@@ -9,7 +9,7 @@ forward pass per decision in the rollout, and about three forward passes' worth 
 each training pass over it) and this machine's matmul FLOP rate measured in the same
 run, so the gap to the hardware shows. (XLA's own cost analysis counts a loop body once,
 so it is not used.) The event models' first layer is block-sparse by default, so their
-rate is a dense-equivalent one; `--dense` times each of them again right after with
+rate is a dense-equivalent one; `dense=true` times each of them again right after with
 `net.sparse_blocks=0` and prints the ratio.
 
 When stable-baselines3 is installed (`pip install .[bench]`), the same run is timed
@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 import time
+from dataclasses import dataclass
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless: gymnasium's pygame draws off-screen
 
@@ -35,12 +37,14 @@ import jax
 import numpy as np
 from PIL import Image
 
+from ceril_jax import cli
 from ceril_jax import config as C
+from ceril_jax.cli import check
 from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
-from ceril_jax.timing import machine, median_seconds, trainer_configs, trainer_parser
+from ceril_jax.timing import TrainerOptions, machine, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
 
@@ -223,27 +227,34 @@ def settings(cfg: C.TrainConfig, split: bool) -> str:
     )
 
 
-def main():
-    parser = trainer_parser(__doc__.splitlines()[0], list(C.MODELS), raw=False)
-    parser.add_argument("--updates", type=int, default=3, help="updates per timed chunk")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument(
-        "--sb3",
-        choices=("auto", "off"),
-        default="auto",
-        help="time stable-baselines3 beside (auto: when it is installed; CartPole only)",
-    )
-    parser.add_argument(
-        "--dense",
-        action="store_true",
-        help="also time each event model with a dense first layer (net.sparse_blocks=0), side by side",
-    )
-    args = parser.parse_intermixed_args()
-    parse = lambda model, *extra: C.parse(
+@dataclass(frozen=True)
+class Options(TrainerOptions):
+    models: tuple[str, ...] = tuple(C.MODELS)
+    """the models timed, comma-separated"""
+    updates: int = 3
+    """updates per timed chunk"""
+    repeats: int = 3
+    """timed chunks per model (their median is printed)"""
+    sb3: bool = True
+    """time stable-baselines3 beside, when it is installed (CartPole only)"""
+    dense: bool = False
+    """also time each event model with a dense first layer (net.sparse_blocks=0), side by side"""
+
+    def __post_init__(self):
+        super().__post_init__()
+        check(self.updates >= 1 and self.repeats >= 1, "updates/repeats", (self.updates, self.repeats), ">= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
+    parse = lambda model, *extra: C.parse(  # noqa: E731
         [f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra]
     )
-    configs = trainer_configs(parser, args, f"updates_per_chunk={args.updates}")
-    sb3 = args.sb3 == "auto" and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
+    configs = args.configs(f"updates_per_chunk={args.updates}")
+    sb3 = args.sb3 and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
     print(machine())
     print(f"# matmul (2048^3): {matmul_gflops():.0f} GFLOP/s")
     print("| model | decisions/s | compile s | encoder GFLOP/s (dense-equivalent) | settings |")
@@ -271,8 +282,8 @@ def main():
         print(
             "# stable-baselines3 side by side: not run ("
             + (
-                "--sb3 off"
-                if args.sb3 == "off"
+                "sb3=false"
+                if not args.sb3
                 else "CartPole only"
                 if args.env != "cartpole"
                 else "not installed: pip install .[bench]"
@@ -315,4 +326,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

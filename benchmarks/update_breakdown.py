@@ -1,9 +1,9 @@
 """Where a training run's time goes: one PPO update split into its rollout and its learning, and the evaluation.
 
-    python benchmarks/update_breakdown.py [key=value ...] [--env cartpole] [--models ceril state] [--repeats 5]
+    python benchmarks/update_breakdown.py [env=cartpole] [models=ceril,state] [repeats=5] [trainer key=value ...]
 
 At each model's preset (with the overrides given), after compilation, medians of
-`--repeats` timings of:
+`repeats` timings of:
 
 - the update: the trainer's jitted chunk of one PPO update (rollout, GAE, every epoch);
   each timing continues from the runner the last one returned (a host-bridged env's
@@ -23,13 +23,16 @@ its updates.
 from __future__ import annotations
 
 import dataclasses
+import sys
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
+from ceril_jax import cli
 from ceril_jax import config as C
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.timing import machine, median_seconds, median_seconds_chained, trainer_configs, trainer_parser
+from ceril_jax.timing import TrainerOptions, machine, median_seconds, median_seconds_chained
 
 EVAL_DECISIONS = 100
 
@@ -74,10 +77,19 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: float) ->
     )
 
 
-def main():
-    parser = trainer_parser(__doc__, ["ceril", "state"])
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options(TrainerOptions):
+    models: tuple[str, ...] = ("ceril", "state")
+    """the models timed, comma-separated"""
+    repeats: int = 5
+    """timings of each part (their median is printed)"""
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
     print(machine())
     print(f"# env={args.env}, each model at its preset {' '.join(args.overrides)}, medians of {args.repeats}")
     print(
@@ -85,7 +97,7 @@ def main():
         "| full-length evaluation s | updates between evaluations s |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    presets = trainer_configs(parser, args)
+    presets = args.configs()
     for name, preset in presets.items():
         cfg = dataclasses.replace(preset, updates_per_chunk=1)
         decisions = preset.ppo.num_envs * preset.ppo.num_steps  # an update's (fixed intervals)
@@ -100,4 +112,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -1,11 +1,14 @@
 """One command-line grammar for ceril_jax's entry points (`train`, `evaluate`, `table`,
-`demo`, `events.show`): `key=value` words (dotted keys for nested options), `--help`
-built from the options' field docstrings, and one kind of error for a bad option: a
-line `error: ...` naming it, exit status 2, before anything is built or compiled.
+`demo`, `events.show` and the scripts in `benchmarks/`): `key=value` words (dotted keys
+for nested options; a list as `a,b`, `[a,b]` or a single `a`), `--help` built from the
+options' field docstrings, and one kind of error for a bad option: a line `error: ...`
+naming it, exit status 2, before anything is built or compiled.
 
 An entry point declares its options as a frozen dataclass with a docstring under each
 field (CleanRL's and tyro's convention) whose `__post_init__` checks the values;
-OmegaConf (already the config's parser) does the typing.
+OmegaConf (already the config's parser) does the typing. A benchmark that times the
+trainer also takes the trainer's own keys: `parse(..., rest=FIELD)` gathers the words
+that are not its options into FIELD, for the trainer's parser to check.
 """
 
 from __future__ import annotations
@@ -40,17 +43,19 @@ def show_value(value) -> str:
 
 
 def field_docs(cls) -> dict[str, str]:
-    """A dataclass's field docstrings (the string literal under each field)."""
+    """A dataclass's field docstrings (the string literal under each field), its base
+    classes' included (a subclass's own docstring wins)."""
     import ast
     import inspect
     import textwrap
 
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
     docs = {}
-    for node, after in zip(body, body[1:]):
-        is_doc = isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
-        if isinstance(node, ast.AnnAssign) and is_doc and isinstance(after.value.value, str):
-            docs[node.target.id] = " ".join(after.value.value.split())
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        for node, after in zip(body, body[1:]):
+            is_doc = isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+            if isinstance(node, ast.AnnAssign) and is_doc and isinstance(after.value.value, str):
+                docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
 
@@ -70,7 +75,8 @@ def keys(cls, prefix: str = "") -> list[tuple[str, Any, str | None]]:
 def help_text(doc: str, rows: Iterable[tuple[str, Any, str | None]], heading: str = "keys (key=value):") -> str:
     lines = [doc.strip(), "", heading]
     for name, default, text in rows:
-        lines.append(f"  {name}={show_value(default)}\n      {text or ''}")
+        shown = name if name.startswith("<") else f"{name}={show_value(default)}"  # `rest`: no default
+        lines.append(f"  {shown}\n      {text or ''}")
     return "\n".join(lines)
 
 
@@ -83,16 +89,52 @@ def words(argv: list[str]) -> list[str]:
     return argv
 
 
-def parse(cls: type[T], argv: list[str]) -> T:
-    """`key=value` words -> an instance of the options dataclass `cls` (its field types
-    checked, then its own `__post_init__`): a ValueError naming the bad key otherwise."""
-    schema = OmegaConf.structured(cls)
-    dotlist = words(argv)
+def dotlist(argv: list[str], schema) -> list[str]:
+    """`key=value` words as OmegaConf reads them: a list option's `a,b` or single `a`
+    becomes `[a,b]` or `[a]`."""
+    out = []
+    for word in words(argv):
+        key, value = word.split("=", 1)
+        if value[:1] not in "[(" and value != "null" and _is_sequence(schema, key):
+            value = f"[{value}]"
+        out.append(f"{key}={value}")
+    return out
+
+
+def _is_sequence(schema, key: str) -> bool:
+    """Whether the option `key` holds a list (one whose default is null included)."""
+    parent, _, last = key.rpartition(".")
+    holder = OmegaConf.select(schema, parent, default=None) if parent else schema
+    if not OmegaConf.is_dict(holder):
+        return False
     try:
-        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(dotlist))
+        node = holder._get_node(last)  # the node, not its value: a null list option is a list still
+    except OmegaConfBaseException:  # an unknown key: the merge names it
+        return False
+    return OmegaConf.is_config(node) and not OmegaConf.is_dict(node)
+
+
+def parse(cls: type[T], argv: list[str], rest: str | None = None) -> T:
+    """`key=value` words -> an instance of the options dataclass `cls` (its field types
+    checked, then its own `__post_init__`): a ValueError naming the bad key otherwise.
+    With `rest`, the words whose key is none of the other fields go, as they are, into
+    the field `rest` (a tuple of words, which `__post_init__` checks)."""
+    words(argv)
+    extra = ()
+    if rest is not None:
+        own = {f.name for f in dataclasses.fields(cls)} - {rest}
+        extra = tuple(w for w in argv if w.split("=", 1)[0].split(".")[0] not in own)
+        argv = [w for w in argv if w.split("=", 1)[0].split(".")[0] in own]
+    schema = OmegaConf.structured(cls)
+    words_ = dotlist(argv, schema)
+    try:
+        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(words_))
     except OmegaConfBaseException as e:
-        raise option_error(e, schema, dotlist) from None
-    return cls(**OmegaConf.to_container(merged))
+        raise option_error(e, schema, words_) from None
+    values = OmegaConf.to_container(merged)
+    if rest is not None:
+        values[rest] = extra
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def option_error(error: OmegaConfBaseException, schema, dotlist: list[str]) -> ValueError:
@@ -128,15 +170,17 @@ def _allowed_keys(schema, key: str) -> list[str]:
     return sorted(f"{parent}.{k}" if parent else k for k in node.keys())
 
 
-def run(main: Callable[[T], int | None], cls: type[T], doc: str, argv: list[str]) -> int:
+def run(main: Callable[[T], int | None], cls: type[T], doc: str, argv: list[str], rest: str | None = None) -> int:
     """An entry point: `--help` prints `doc` and the keys (exit 0); a bad option, from the
     parser, the options' checks or a `UsageError` of `main`, prints one line (exit 2);
-    anything else keeps its traceback. Returns `main`'s exit status (None: 0)."""
+    anything else keeps its traceback. Returns `main`'s exit status (None: 0). `rest`:
+    see `parse`; its field is listed as the words it takes."""
     if any(a in ("-h", "--help") for a in argv):
-        print(help_text(doc, keys(cls)))
+        rows = [(f"<{k}>" if k == rest else k, d, t) for k, d, t in keys(cls)]
+        print(help_text(doc, rows))
         return 0
     try:
-        options = parse(cls, argv)
+        options = parse(cls, argv, rest)
     except ValueError as e:
         return usage_error(e)
     try:

@@ -428,23 +428,11 @@ def _to_dataclass(cls, values: dict):
     return cls(**kwargs)
 
 
-def _dotlist(argv: list[str], schema) -> list[str]:
-    dotlist = []
-    for arg in cli.words(argv):
-        key, value = arg.split("=", 1)
-        # A list option also takes `a,b` and a single `a`, not only OmegaConf's `[a,b]`.
-        node = OmegaConf.select(schema, key, default=None)
-        if value[:1] not in "[(" and OmegaConf.is_config(node) and not OmegaConf.is_dict(node):
-            value = f"[{value}]"
-        dotlist.append(f"{key}={value}")
-    return dotlist
-
-
 def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError): on
     top of the env's preset, or of `base` (a saved run's config) when given."""
     schema = _schema()
-    dotlist = _dotlist(argv, schema)
+    dotlist = cli.dotlist(argv, schema)
     try:
         given = OmegaConf.from_dotlist(dotlist)
         env = given.get("env", TrainConfig.env if base is None else base.env)

@@ -4,13 +4,14 @@ trainer."""
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import platform
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -55,31 +56,30 @@ def run_in_checkout(tree: Path, argv: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def trainer_parser(description: str, models: list[str], raw: bool = True) -> argparse.ArgumentParser:
-    """A benchmark's parser with the options every trainer benchmark takes: `--env`,
-    `--models` (checked against the model names) and trailing `key=value` overrides."""
-    from ceril_jax.config import MODELS
+@dataclass(frozen=True)
+class TrainerOptions:
+    """The options every benchmark that times the trainer takes (`cli.run(..., rest="overrides")`)."""
 
-    formatter = argparse.RawDescriptionHelpFormatter if raw else argparse.HelpFormatter
-    parser = argparse.ArgumentParser(description=description, formatter_class=formatter)
-    parser.add_argument("--env", default="cartpole")
-    parser.add_argument(
-        "--models",
-        nargs="+",
-        default=models,
-        choices=list(MODELS),
-        help="models to time (key=value overrides go before --models: it takes every word after it)",
-    )
-    parser.add_argument("overrides", nargs="*", help="config overrides (key=value) for every model")
-    return parser
+    env: str = "cartpole"
+    """the env every model is timed on"""
+    models: tuple[str, ...] = ()
+    """the models timed, comma-separated"""
+    overrides: tuple[str, ...] = ()
+    """any `python -m ceril_jax.train` key=value, for every model's config (checked before anything is timed)"""
 
+    def __post_init__(self):
+        from ceril_jax import config as C
 
-def trainer_configs(parser: argparse.ArgumentParser, args, *fixed: str) -> dict:
-    """Every model's config (`--env`, `--models`, then `fixed` keys, then the overrides),
-    all parsed before anything is timed: a bad override is the parser's error, naming it."""
-    from ceril_jax.config import parse
+        for model in self.models:
+            C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
+        try:  # a bad trainer key is named now, before anything is built
+            self.configs()
+        except ValueError as e:
+            own = [f.name for f in dataclasses.fields(self) if f.name != "overrides"]
+            raise ValueError(f"{e}; or this benchmark's own keys {own}") from None
 
-    try:
-        return {m: parse([f"env={args.env}", f"model={m}", *fixed, *args.overrides]) for m in args.models}
-    except ValueError as e:
-        parser.error(str(e))
+    def configs(self, *fixed: str) -> dict:
+        """Every model's config: `env`, `model`, then `fixed` keys, then the overrides."""
+        from ceril_jax.config import parse
+
+        return {m: parse([f"env={self.env}", f"model={m}", *fixed, *self.overrides]) for m in self.models}

@@ -5,6 +5,7 @@ import importlib
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +21,25 @@ KNOWN_KEY = {
     "ceril_jax.events.show": "threshold",
 }
 ENTRY_POINTS = tuple(KNOWN_KEY)
+# Each benchmark script and a key it must list.
+BENCHMARK_KEY = {
+    "brax_ppo": "timesteps",
+    "bridge_throughput": "num_envs",
+    "control_throughput": "baseline",
+    "event_throughput": "capacity",
+    "gym_export": "sb3_updates",
+    "nets_throughput": "minibatches",
+    "pong_throughput": "rounds",
+    "profile_update": "top",
+    "reactivity": "policies",
+    "scaling": "devices",
+    "seeds_throughput": "seeds",
+    "sim_throughput": "gym_seconds",
+    "time_to_solve": "sb3_seeds",
+    "train_throughput": "dense",
+    "update_breakdown": "repeats",
+}
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
 
 def _keys(name: str) -> list[str]:
@@ -63,3 +83,47 @@ def test_options_are_typed_and_checked():
             cli.parse(evaluate.Options, bad)
     with pytest.raises(ValueError, match="out="):
         cli.parse(evaluate.Options, [])
+
+
+def test_every_benchmark_script_is_listed():
+    assert sorted(p.stem for p in BENCHMARKS.glob("*.py")) == sorted(BENCHMARK_KEY)
+
+
+@pytest.mark.parametrize("name", sorted(BENCHMARK_KEY))
+def test_benchmarks_take_the_same_grammar(name, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # their sibling imports, as when run as scripts
+    module = importlib.import_module(name)
+    assert module.main(["--help"]) == 0
+    printed = capsys.readouterr().out
+    assert f"\n  {BENCHMARK_KEY[name]}=" in printed
+    assert module.main(["no_such_key=1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "no_such_key" in err and len(err.splitlines()) == 1
+
+
+def test_a_trainer_benchmark_passes_trainer_keys_to_every_model():
+    from ceril_jax.timing import TrainerOptions
+
+    options = cli.parse(TrainerOptions, ["models=state,ceril", "ppo.lr=0.5", "env=pendulum"], rest="overrides")
+    assert options.models == ("state", "ceril") and options.overrides == ("ppo.lr=0.5",)
+    configs = options.configs("updates_per_chunk=3")
+    assert list(configs) == ["state", "ceril"]
+    assert all(c.env == "pendulum" and c.ppo.lr == 0.5 and c.updates_per_chunk == 3 for c in configs.values())
+    with pytest.raises(ValueError, match=r"ppo.lr=-1.0 is invalid"):  # checked when parsed
+        cli.parse(TrainerOptions, ["models=state", "ppo.lr=-1"], rest="overrides")
+    with pytest.raises(ValueError, match="models"):
+        cli.parse(TrainerOptions, ["models=nope"], rest="overrides")
+
+
+def test_a_list_option_takes_commas_brackets_a_single_value_or_null():
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class Lists:
+        sizes: tuple[int, ...] = (1,)
+        maybe: tuple[int, ...] | None = None
+
+    assert cli.parse(Lists, ["sizes=2,3", "maybe=4"]) == Lists((2, 3), (4,))
+    assert cli.parse(Lists, ["sizes=[5]", "maybe=null"]) == Lists((5,), None)
+    with pytest.raises(ValueError, match="sizes"):
+        cli.parse(Lists, ["sizes=a,b"])

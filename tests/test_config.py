@@ -177,23 +177,6 @@ def test_list_options_take_comma_separated_values():
         C.parse(["env=mountaincar", "net.features=128,64"])  # not a list option: still refused
 
 
-def test_benchmark_options_check_every_override_before_anything_is_timed(capsys):
-    from ceril_jax.timing import trainer_configs, trainer_parser
-
-    parser = trainer_parser("a trainer benchmark", ["ceril"])
-    configs = trainer_configs(
-        parser, parser.parse_args(["ppo.lr=0.5", "--models", "state", "ceril"]), "updates_per_chunk=3"
-    )
-    assert list(configs) == ["state", "ceril"]
-    assert all(c.ppo.lr == 0.5 and c.updates_per_chunk == 3 for c in configs.values())
-    with pytest.raises(SystemExit):  # a bad value: the parser's error, naming the key
-        trainer_configs(parser, parser.parse_args(["ppo.lr=-1", "--models", "state"]))
-    assert "ppo.lr=-1.0 is invalid" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # an override after --models is not taken for a model
-        parser.parse_args(["--models", "ceril", "ppo.lr=1"])
-    assert "invalid choice: 'ppo.lr=1'" in capsys.readouterr().err
-
-
 @pytest.mark.parametrize(
     "args, named",
     [
