@@ -428,6 +428,17 @@ def _to_dataclass(cls, values: dict):
     return cls(**kwargs)
 
 
+def check_keys(argv: list[str]) -> None:
+    """A named error for a `key=value` word that is no trainer key, or of the wrong kind
+    (its value is checked against the rest by `parse`)."""
+    schema = _schema()
+    dotlist = cli.dotlist(argv, schema)
+    try:
+        OmegaConf.merge(schema, OmegaConf.from_dotlist(dotlist))
+    except OmegaConfBaseException as e:
+        raise ValueError(str(cli.option_error(e, schema, dotlist)).replace("'ModelConfig'", "'net'")) from None
+
+
 def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     """CLI `key=value` overrides -> a validated `TrainConfig` (raises ValueError): on
     top of the env's preset, or of `base` (a saved run's config) when given."""

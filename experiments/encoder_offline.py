@@ -1,13 +1,13 @@
 """The encoder's projection learning on its own, without RL: how fast and how far the
 per-component error falls for a given encoder / projection-loss setting.
 
-    python experiments/encoder_offline.py runs/NAME [--rollouts 10] [--steps 300] [--lr 1e-3] [key=value ...]
+    python experiments/encoder_offline.py run=runs/NAME [rollouts=10] [steps=300] [lr=1e-3] [trainer key=value ...]
 
-Collects `--rollouts` training rollouts with the policy of a run's `best` checkpoint
+Collects `rollouts` training rollouts with the policy of a run's `best` checkpoint
 (a fixed dataset), then trains a freshly initialised encoder and projection head of the
 configuration given by the `key=value` overrides (on top of the run's config: e.g.
 `ppo.proj_normalize=true`, `ppo.proj_sequence=8`, `net.integrate=0.99`) with the
-trainer's own projection loss on the first 80% of each env's decisions, `--lr`, Adam.
+trainer's own projection loss on the first 80% of each env's decisions, `lr`, Adam.
 The carries are those of the current encoder, streamed over the dataset every 50 steps;
 the last 20% are held out. Prints the held-out mean absolute error per component
 (x, x_dot, theta, theta_dot for CartPole) and in units of each component's spread.
@@ -15,8 +15,9 @@ the last 20% are held out. Prints the held-out mean absolute error per component
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -25,7 +26,9 @@ import numpy as np
 import optax
 from omegaconf import OmegaConf
 
+from ceril_jax import cli
 from ceril_jax import config as C
+from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo.trainer import ProjectionBatch, make_train
 
@@ -42,18 +45,46 @@ def collect(run: Path, rollouts: int):
     return [jnp.concatenate(p) for p in zip(*parts)]  # [T, E, ...] each
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path)
-    parser.add_argument("--rollouts", type=int, default=10)
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--minibatch", type=int, default=512)
-    parser.add_argument("overrides", nargs="*")
-    args = parser.parse_intermixed_args()
-    obs, reset, valid, physics = collect(args.run, args.rollouts)
-    saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(args.run / "config.yaml")))
-    cfg = C.parse(args.overrides, base=saved)
+@dataclass(frozen=True)
+class Options:
+    run: str = ""
+    """a trained run's folder (its `best` policy collects the dataset; its config is the base)"""
+    rollouts: int = 10
+    """training rollouts collected"""
+    steps: int = 300
+    """the fresh encoder's gradient steps"""
+    lr: float = 1e-3
+    """its Adam learning rate"""
+    minibatch: int = 512
+    """decisions per gradient step"""
+    overrides: tuple[str, ...] = ()
+    """any `python -m ceril_jax.train` key=value, on top of the run's config (the encoder trained)"""
+
+    def __post_init__(self):
+        C.check_keys(list(self.overrides))  # a bad key named before the run is looked at
+        check(
+            bool(self.run) and (Path(self.run) / "config.yaml").exists(),
+            "run",
+            self.run,
+            "a run folder (run=runs/NAME)",
+        )
+        for key in ("rollouts", "steps", "minibatch"):
+            check(getattr(self, key) >= 1, key, getattr(self, key), "integers >= 1")
+        C.parse(list(self.overrides), base=saved_config(Path(self.run)))
+
+
+def saved_config(run: Path) -> C.TrainConfig:
+    return C.from_dict(OmegaConf.to_container(OmegaConf.load(run / "config.yaml")))
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
+    run = Path(args.run)
+    obs, reset, valid, physics = collect(run, args.rollouts)
+    cfg = C.parse(list(args.overrides), base=saved_config(run))
     trainer = make_train(cfg)
     agent, model, K = trainer.model.module, trainer.model, cfg.ppo.proj_sequence
     T, E = reset.shape
@@ -113,4 +144,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

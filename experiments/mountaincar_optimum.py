@@ -1,26 +1,28 @@
 """What return can a MountainCar-v0 policy reach? The minimum-time policy by value iteration.
 
-    python experiments/mountaincar_optimum.py [--grid 900] [--episodes 200] [--seed 0]
+    python experiments/mountaincar_optimum.py [grid=900] [episodes=200] [seed=0]
 
 MountainCar's reward is -1 per step until the flag, so the best policy is the one that
 reaches it in the fewest steps from each start. Value iteration on a position x velocity
 grid over `ceril_jax.sim`'s MountainCar at one sub-step (gymnasium's dynamics, tested
 against gymnasium; bilinear interpolation between grid points) gives the minimum number
 of steps to the goal; its greedy policy then drives gymnasium's own `MountainCar-v0` for
-`--episodes` seeded episodes (the env's start distribution: position uniform in [-0.6,
+`episodes` seeded episodes (the env's start distribution: position uniform in [-0.6,
 -0.4], velocity 0). Prints the mean return and its spread: the
 reference against which a learned policy's return (and the solved threshold -110) reads.
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ceril_jax import sim
+from ceril_jax import cli, sim
+from ceril_jax.cli import check
 
 # One gymnasium step of the package's MountainCar (tested equal to gymnasium's at substeps=1).
 ENV = sim.make("mountaincar", substeps=1, obs="state")
@@ -79,12 +81,29 @@ class Grid:
         return int(np.argmin(self.action_values(successors(jnp.float32(x), jnp.float32(v)))))
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--grid", type=int, default=900, help="grid points per axis")
-    parser.add_argument("--episodes", type=int, default=200, help="gymnasium episodes of the greedy policy")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Options:
+    grid: int = 900
+    """grid points per axis"""
+    episodes: int = 200
+    """gymnasium episodes of the greedy policy"""
+    seed: int = 0
+    """the first episode's seed (then seed + 1, ...)"""
+
+    def __post_init__(self):
+        check(
+            self.grid >= 2 and self.episodes >= 1,
+            "grid/episodes",
+            (self.grid, self.episodes),
+            "grid >= 2, episodes >= 1",
+        )
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
     import gymnasium as gym
 
     grid = Grid(args.grid)
@@ -109,4 +128,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

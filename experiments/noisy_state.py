@@ -1,10 +1,10 @@
 """How accurate must an encoder be? PPO on CartPole's true state with Gaussian noise of
 a given size added to what the policy sees, in training and evaluation.
 
-    python experiments/noisy_state.py --scale 1,1,1,1 [--seed 0] [--steps 300000] [key=value ...]
+    python experiments/noisy_state.py [scale=1,1,1,1] [seed=0] [steps=300000] [trainer key=value ...]
 
-`--scale` multiplies, per component (x, x_dot, theta, theta_dot), the mean absolute
-projection error a `model=ceril` run's encoder reached (`--error`, by default the
+`scale` multiplies, per component (x, x_dot, theta, theta_dot), the mean absolute
+projection error a `model=ceril` run's encoder reached (`error`, by default the
 `proj_epochs=3` run's in docs/RESULTS.md). The noise is a fixed function of the state (a
 hash of its bits seeds it), so, like an encoder's error, a state seen twice is seen the
 same way. Extra `key=value` arguments are trainer overrides (for example `ppo.lr=3e-4`),
@@ -14,18 +14,20 @@ cost of a state run. Prints the evaluation returns against env steps, then the b
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-from ceril_jax import train
+from ceril_jax import cli, train
+from ceril_jax import config as C
+from ceril_jax.cli import check
 
-ENCODER_ERROR = "0.074,0.135,0.029,0.220"  # `proj_epochs=3` seed 0, best checkpoint
+ENCODER_ERROR = (0.074, 0.135, 0.029, 0.220)  # `proj_epochs=3` seed 0, best checkpoint
 # The PPO settings the study's figures in docs/RESULTS.md were measured with (overrides
 # given on the command line come after these).
 STUDY_PPO = [
@@ -45,17 +47,37 @@ def noise(std):
     return transform
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scale", default="1,1,1,1")
-    parser.add_argument("--error", default=ENCODER_ERROR)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=300_000)
-    parser.add_argument("overrides", nargs="*", help="trainer key=value overrides")
-    args = parser.parse_intermixed_args()
-    overrides = args.overrides
-    parse = lambda text: jnp.array([float(v) for v in text.split(",")])
-    std = parse(args.scale) * parse(args.error)
+@dataclass(frozen=True)
+class Options:
+    scale: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    """the noise's std per component, in units of `error`, comma-separated"""
+    error: tuple[float, ...] = ENCODER_ERROR
+    """the unit per component: the encoder's error"""
+    seed: int = 0
+    """the training seed"""
+    steps: int = 300_000
+    """env steps trained"""
+    overrides: tuple[str, ...] = ()
+    """any `python -m ceril_jax.train` key=value, on top of the study's PPO settings"""
+
+    def __post_init__(self):
+        check(
+            len(self.scale) == len(self.error) == 4,
+            "scale/error",
+            (self.scale, self.error),
+            "4 numbers each (CartPole's mu)",
+        )
+        check(self.steps >= 1, "steps", self.steps, "integers >= 1")
+        C.parse(["env=cartpole", "model=state", *STUDY_PPO, *self.overrides])
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv, rest="overrides")
+
+
+def benchmark(args: Options) -> None:
+    overrides = list(args.overrides)
+    std = jnp.array(args.scale) * jnp.array(args.error)
     with tempfile.TemporaryDirectory() as out:
         argv = [
             "env=cartpole",
@@ -79,4 +101,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

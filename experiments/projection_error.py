@@ -1,8 +1,8 @@
 """Per-component projection error of a trained run's encoder on its own policy's rollouts.
 
-    python experiments/projection_error.py runs/NAME [--checkpoint best|latest] [--rollouts 3]
+    python experiments/projection_error.py run=runs/NAME [checkpoint=best|latest] [rollouts=3]
 
-Restores the checkpoint, runs `--rollouts` training rollouts (num_envs x num_steps
+Restores the checkpoint, runs `rollouts` training rollouts (num_envs x num_steps
 decisions each) with that policy, and compares the projection head's estimate with the
 physics state mu at each observation: mean absolute error per component, the
 component's spread, their ratio, the correlation of estimate and truth, and the
@@ -12,23 +12,45 @@ near 0; a persistent error: near 1); then the scale and sparsity of the features
 
 from __future__ import annotations
 
-import argparse
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from ceril_jax import cli
+from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo import normalize as running
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path)
-    parser.add_argument("--checkpoint", choices=("best", "latest"), default="latest")
-    parser.add_argument("--rollouts", type=int, default=3)
-    args = parser.parse_args()
-    trainer, runner = load_run(args.run, args.checkpoint)
+@dataclass(frozen=True)
+class Options:
+    run: str = ""
+    """a trained run's folder"""
+    checkpoint: str = "latest"
+    """its checkpoint: `best` or `latest`"""
+    rollouts: int = 3
+    """training rollouts (num_envs x num_steps decisions each)"""
+
+    def __post_init__(self):
+        check(
+            bool(self.run) and (Path(self.run) / "config.yaml").exists(),
+            "run",
+            self.run,
+            "a run folder (run=runs/NAME)",
+        )
+        check(self.checkpoint in ("best", "latest"), "checkpoint", self.checkpoint, "['best', 'latest']")
+        check(self.rollouts >= 1, "rollouts", self.rollouts, "integers >= 1")
+
+
+def main(argv: list[str]) -> int:
+    return cli.run(benchmark, Options, __doc__, argv)
+
+
+def benchmark(args: Options) -> None:
+    trainer, runner = load_run(Path(args.run), args.checkpoint)
     rollout = jax.jit(trainer.rollout)
     agent = trainer.model.module
 
@@ -67,4 +89,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

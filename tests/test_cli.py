@@ -39,7 +39,18 @@ BENCHMARK_KEY = {
     "train_throughput": "dense",
     "update_breakdown": "repeats",
 }
-BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+# Each experiment script and a key it must list.
+EXPERIMENT_KEY = {
+    "encoder_offline": "minibatch",
+    "mountaincar_optimum": "grid",
+    "noisy_state": "scale",
+    "projection_error": "checkpoint",
+}
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPTS = {
+    **{("benchmarks", k): v for k, v in BENCHMARK_KEY.items()},
+    **{("experiments", k): v for k, v in EXPERIMENT_KEY.items()},
+}
 
 
 def _keys(name: str) -> list[str]:
@@ -85,17 +96,18 @@ def test_options_are_typed_and_checked():
         cli.parse(evaluate.Options, [])
 
 
-def test_every_benchmark_script_is_listed():
-    assert sorted(p.stem for p in BENCHMARKS.glob("*.py")) == sorted(BENCHMARK_KEY)
+def test_every_script_is_listed():
+    for folder in ("benchmarks", "experiments"):
+        assert sorted(p.stem for p in (ROOT / folder).glob("*.py")) == sorted(k for f, k in SCRIPTS if f == folder)
 
 
-@pytest.mark.parametrize("name", sorted(BENCHMARK_KEY))
-def test_benchmarks_take_the_same_grammar(name, capsys, monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCHMARKS))  # their sibling imports, as when run as scripts
+@pytest.mark.parametrize("folder, name", sorted(SCRIPTS))
+def test_scripts_take_the_same_grammar(folder, name, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / folder))  # their sibling imports, as when run as scripts
     module = importlib.import_module(name)
     assert module.main(["--help"]) == 0
     printed = capsys.readouterr().out
-    assert f"\n  {BENCHMARK_KEY[name]}=" in printed
+    assert f"\n  {SCRIPTS[folder, name]}=" in printed
     assert module.main(["no_such_key=1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "no_such_key" in err and len(err.splitlines()) == 1
