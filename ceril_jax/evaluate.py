@@ -111,7 +111,7 @@ def make_film(trainer, max_decisions=None):
             nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
             estimate = running.projection_in_mu_units(params, out.projection[0])
             frames = {
-                "frames": jax.vmap(lambda s: _frames(env, s))(nxt)[0],
+                "frames": jax.vmap(env.film_frames)(nxt)[0],
                 "valid": nxt.info["frame_valid"][0],
                 "frame_time": nxt.info["frame_time"][0],
                 "action": action[0],
@@ -119,7 +119,7 @@ def make_film(trainer, max_decisions=None):
                 "physics": state.info["physics"][0],
                 "estimate": estimate,
             }
-            if env.input in ("volume", "event_frame"):
+            if env.kind.reads_events:
                 frames["events"] = nxt.obs[0]
             return (nxt, out.carry, jnp.zeros(1, bool)), frames
 
@@ -132,23 +132,9 @@ def make_film(trainer, max_decisions=None):
 def film_episode(trainer, params, key, max_decisions=None, film=None) -> dict:
     """One evaluation episode as numpy arrays (see `make_film`; `film`: one made before)."""
     out = jax.device_get((film or make_film(trainer, max_decisions))(params, key))
-    if trainer.eval_env.input == "state":
+    if not trainer.eval_env.kind.has_estimate:
         out.pop("estimate")
     return out
-
-
-def _frames(env, state):
-    """The N frames of a step: kept by the env (host-bridged), the observation itself
-    (RGB models), or re-rendered from mu (pure-JAX envs)."""
-    if "frames" in state.info:
-        return state.info["frames"]
-    if env.input == "rgb":
-        return state.obs
-    if env.base.host_backed:
-        raise ValueError(
-            f"no frames to film for model input {env.input!r} on host env {env.base.name!r}: use video=false"
-        )
-    return jax.vmap(env.base.render)(env.base.q_from_physics(state.info["frame_physics"]))
 
 
 def video_frames(trainer, film: dict, scale=None, only=None):

@@ -448,7 +448,7 @@ class _Program:
         self.cfg = cfg = cfgs[0]
         self.vmapped = len(cfgs) > 1
         trainer = self.trainer = make_train(cfg, observation_transform)
-        host = trainer.env.base if trainer.env.base.host_backed else None
+        host = trainer.env.base if trainer.env.host_backed else None  # its state saved beside checkpoints
         primary = jax.process_index() == 0
         self.records = [_Record(c, primary, host) for c in cfgs]
         for record in self.records:
@@ -475,7 +475,7 @@ class _Program:
         if self.vmapped:
             self.devices["program_seeds"] = [c.seed for c in cfgs]
         print(f"training on {self.devices['backend']}: {', '.join(self.devices['devices'])}", file=sys.stderr)
-        filmed = cfg.tb_video_decisions and not trainer.env.base.host_backed
+        filmed = cfg.tb_video_decisions and not trainer.env.host_backed
         self.film = make_film(trainer, cfg.tb_video_decisions) if filmed else None
         # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
         # last at its end: each chunk stops at the next point, so every run evaluates at the

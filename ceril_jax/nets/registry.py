@@ -11,6 +11,7 @@ from dataclasses import dataclass
 # What a model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
 # [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
 INPUTS = ("volume", "event_frame", "rgb", "state")
+EVENT_INPUTS = ("volume", "event_frame")  # the inputs an event camera makes (ceril_jax/ppo/inputs.py)
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,7 @@ class ModelInfo:
 
     @property
     def reads_events(self) -> bool:
-        return self.input in ("volume", "event_frame")
+        return self.input in EVENT_INPUTS
 
     @property
     def encoder_options(self) -> tuple[str, ...]:

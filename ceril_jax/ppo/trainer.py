@@ -18,13 +18,13 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig, disturbance_of
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import DATA, data_mesh, per_shard, replicated, runner_shardings
 from ceril_jax.ppo.gae import continuous_gae, decision_substeps, interval_reward, next_values
+from ceril_jax.ppo.inputs import INPUT_KINDS
 from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_params, split_params
 from ceril_jax.sim.env_api import State
 
@@ -68,24 +68,23 @@ class TrainEnv:
             options["physics_index"] = s.physics_index
         if shard_axis is not None:  # a bridged env on a mesh: each shard steps its own host envs
             options["shard_axis"] = shard_axis
-        if model_input == "state":
-            base = sim.make(cfg.env, obs="state", **options)
-            self.env = base
-        elif model_input == "rgb":
-            base = sim.make(cfg.env, rgb=True, **options)
-            self.env = base
-        else:
-            base = sim.make(cfg.env, **options)
-            # A host env's frames cannot be re-rendered from mu later: keep them (videos).
-            keep = base.host_backed
-            self.env = ev.wrap(base, ev.EventConfig(**dataclasses.asdict(cfg.events)), keep_frames=keep)
-        self.base = base
-        self.input = model_input
+        self.kind = INPUT_KINDS[model_input]
+        self.base, self.env = self.kind.make_env(cfg.env, options, cfg.events)
         self.transform = transform
+        # Transformed inputs (noise, ...) are no longer bounded counts: stored as computed.
+        self.obs_storage = None if transform is not None else self.kind.storage_dtype(cfg.events, s.substeps)
         c = cfg.control
         # Event-triggered control: each decision held until `min_events` events arrived
         # (EventEnv.step_triggered, one step's work); else `num_substeps` from outside.
         self.trigger = (c.min_events, c.min_substeps, c.max_substeps or s.substeps) if c.mode == "events" else None
+
+    # What the trainer reads of the env (the layers under the stack stay its own).
+    input = property(lambda self: self.kind.name)
+    host_backed = property(lambda self: self.base.host_backed)
+    max_steps = property(lambda self: self.base.max_steps)
+    state_size = property(lambda self: self.base.state_size)
+    action_size = property(lambda self: self.base.action_size)
+    discrete = property(lambda self: self.base.discrete)
 
     def step_one(self, state, action, num_substeps):
         """One env's decision: `num_substeps` sub-steps, or as the event trigger decides."""
@@ -95,11 +94,12 @@ class TrainEnv:
 
     def view(self, obs):
         """The model's input from the env's observation (one env)."""
-        if self.input == "event_frame":
-            obs = ev.event_frame(obs)
-        elif self.input == "rgb":
-            obs = obs[-1]
+        obs = self.kind.view(obs)
         return obs if self.transform is None else self.transform(obs)
+
+    def film_frames(self, state):
+        """The N frames one env's decision shows in a film."""
+        return self.kind.film_frames(self.base, state)
 
     def reset(self, key):
         return self.env.reset(key)
@@ -217,8 +217,6 @@ class Trainer(NamedTuple):
 
 
 def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
-    base = env.base
-    state_size = base.state_size
     obs = jax.eval_shape(lambda k: env.view(env.reset(k).obs), jax.random.PRNGKey(0))
     m = cfg.net
     options = {name: getattr(m, name) for name in nets.MODELS[cfg.model].options}
@@ -227,9 +225,9 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
     return nets.make_model(
         cfg.model,
         obs_shape=obs.shape,
-        action_size=base.action_size,
-        discrete=base.discrete,
-        state_size=state_size,
+        action_size=env.action_size,
+        discrete=env.discrete,
+        state_size=env.state_size,
         detach_encoder=m.detach_encoder,
         hidden=m.hidden,
         head_input=m.head_input,
@@ -293,7 +291,7 @@ def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
     # seeds. A host-bridged env owns host state, so evaluation gets its own (unsharded)
     # envs there, on which the model's shapes are also traced (outside the mesh, where
     # the shard axis is unbound).
-    eval_env = TrainEnv(cfg, model_input, observation_transform) if env.base.host_backed else env
+    eval_env = TrainEnv(cfg, model_input, observation_transform) if env.host_backed else env
     model = _model_spec(cfg, eval_env)
     vstep, vreset = env.step, jax.vmap(env.reset)
     if sharded_host:
@@ -305,10 +303,10 @@ def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         model=model,
         optimisers=losses.optimisers(cfg.ppo),
         mesh=mesh,
-        obs_storage=storage_dtype(cfg, env),
+        obs_storage=env.obs_storage,
         vstep=vstep,
         vreset=vreset,
-        max_decisions=episode_decisions(cfg, env.base.max_steps),
+        max_decisions=episode_decisions(cfg, env.max_steps),
     )
 
 
@@ -360,7 +358,7 @@ def init_runner(setup: Setup, key) -> Runner:
     p, n = setup.config.ppo, setup.num_envs
     k_params, k_env, key = jax.random.split(key, 3)
     params = setup.model.init(k_params, 1)
-    state_size = setup.env.base.state_size
+    state_size = setup.env.state_size
     if p.normalize_obs:
         params = {**params, running.OBSERVATIONS: running.init_stats(state_size)}
     if p.normalize_targets:
@@ -631,21 +629,6 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         evaluate=jax.jit(partial(evaluate, setup)),
         setup=setup,
     )
-
-
-def storage_dtype(cfg: TrainConfig, env: TrainEnv):
-    """The dtype the rollout keeps the model's inputs in: event counts are small integers,
-    kept as uint8 or uint16 where no pixel can fire more in a bin (a volume) or a decision
-    (an event frame), exactly (a quarter or half of float32's bytes to store and gather);
-    None (as computed) for other inputs, transformed ones, or noise that leaves counts
-    unbounded."""
-    if env.input not in ("volume", "event_frame") or env.transform is not None:
-        return None
-    bound = ev.max_count(ev.EventConfig(**dataclasses.asdict(cfg.events)))
-    if bound is None:
-        return None
-    bins = cfg.sim.substeps if env.input == "event_frame" else 1
-    return next((d for d in (jnp.uint8, jnp.uint16) if bound * bins <= jnp.iinfo(d).max), None)
 
 
 def episode_decisions(cfg: TrainConfig, max_steps: int) -> int:
