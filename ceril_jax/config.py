@@ -19,10 +19,11 @@ from omegaconf.errors import OmegaConfBaseException
 
 from ceril_jax import cli
 from ceril_jax.cli import show_value
-from ceril_jax.nets.registry import MODELS as REGISTRY
+from ceril_jax.registry import BRIDGED_ENVS, GYM_PREFIX, HEAD_INPUTS, PURE_ENVS, is_bridged
+from ceril_jax.registry import MODELS as REGISTRY
 
-ENVS = ("cartpole", "pendulum", "mountaincar", "pong")  # and "gym:<gymnasium id>" (host bridge)
-MODELS = tuple(REGISTRY)  # ceril_jax/nets/registry.py: one entry per model
+ENVS = PURE_ENVS + BRIDGED_ENVS  # and "gym:<gymnasium id>" (host bridge)
+MODELS = tuple(REGISTRY)  # ceril_jax/registry.py: one entry per model
 CONTROL_MODES = ("fixed", "random", "events")
 
 
@@ -466,10 +467,8 @@ _check = cli.check
 
 
 def _check_env(env) -> None:
-    from ceril_jax.sim.gym_bridge import PREFIX
-
-    ok = isinstance(env, str) and (env in ENVS or (env.startswith(PREFIX) and len(env) > len(PREFIX)))
-    _check(ok, "env", env, f"{list(ENVS)} or '{PREFIX}<gymnasium id>'")
+    ok = isinstance(env, str) and (env in ENVS or (env.startswith(GYM_PREFIX) and len(env) > len(GYM_PREFIX)))
+    _check(ok, "env", env, f"{list(ENVS)} or '{GYM_PREFIX}<gymnasium id>'")
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -481,7 +480,7 @@ def validate(cfg: TrainConfig) -> None:
     _validate_control(cfg)
     _validate_detached(cfg)
     _validate_net(cfg)
-    _validate_env_options(cfg)
+    _validate_disturbance(cfg)
 
 
 def _validate_run(cfg: TrainConfig) -> None:
@@ -589,8 +588,6 @@ def _validate_control(cfg: TrainConfig) -> None:
         c.mode,
         "'fixed' or 'random' for models that see no events",
     )
-    from ceril_jax.sim import is_bridged
-
     # Event-triggered decisions look ahead by stepping the env twice: a host env cannot.
     _check(
         c.mode != "events" or not is_bridged(cfg.env),
@@ -632,8 +629,6 @@ def _validate_net(cfg: TrainConfig) -> None:
     _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
     _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
     _check(m.sparse_blocks >= 0, "net.sparse_blocks", m.sparse_blocks, "integers >= 0 (0: dense)")
-    from ceril_jax.nets import HEAD_INPUTS
-
     _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
     _check(
         m.head_input == "features" or REGISTRY[cfg.model].encoder is not None,
@@ -664,38 +659,16 @@ def _validate_net(cfg: TrainConfig) -> None:
     )
 
 
-def _validate_env_options(cfg: TrainConfig) -> None:
-    """The event camera's settings and the env's options, as the env itself checks them."""
-    from ceril_jax.sim import is_bridged
-
+def _validate_disturbance(cfg: TrainConfig) -> None:
+    """`sim.disturbance.*` and `sim.physics_index` for the env (the disturbance's target is
+    checked against the env's own where the env is built: `ppo.trainer.env_options`)."""
     s = cfg.sim
-    # Event settings: EventConfig checks its own fields (naming them) at construction.
-    from ceril_jax.events import EventConfig
-    from ceril_jax.sim import REGISTRY as ENV_CLASSES
-    from ceril_jax.sim import validate_options
-
-    EventConfig(**dataclasses.asdict(cfg.events))
-    options = {"substeps": s.substeps, "resolution": (s.height, s.width), "crop": s.crop}
     d = s.disturbance
-    if disturbance_of(cfg) is not None:
+    if d.rate or d.magnitude or d.target:
         _check(not is_bridged(cfg.env), "sim.disturbance.rate", d.rate, "0 for host-bridged envs")
         _check(math.isfinite(d.rate) and d.rate >= 0, "sim.disturbance.rate", d.rate, ">= 0 (impulses per second)")
         _check(math.isfinite(d.magnitude), "sim.disturbance.magnitude", d.magnitude, "finite numbers")
-        targets = list(ENV_CLASSES[cfg.env].DISTURBANCE_TARGETS)
-        _check(d.target in ("", *targets), "sim.disturbance.target", d.target, f"{targets} for env={cfg.env}")
-        options["disturbance"] = disturbance_of(cfg)
     _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
-    if is_bridged(cfg.env):
-        options["physics_index"] = s.physics_index
-    validate_options(cfg.env, options)
-
-
-def disturbance_of(cfg: TrainConfig):
-    """The `sim.Disturbance` of `sim.disturbance.*` (None when off)."""
-    from ceril_jax.sim import Disturbance
-
-    d = cfg.sim.disturbance
-    return Disturbance(d.rate, d.magnitude, d.target) if d.rate or d.magnitude or d.target else None
 
 
 def to_dict(cfg: TrainConfig) -> dict:

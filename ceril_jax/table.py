@@ -39,9 +39,8 @@ import numpy as np
 
 from ceril_jax import cli, plots, stats
 from ceril_jax import config as C
-from ceril_jax.nets.registry import MODELS
 from ceril_jax.provenance import code_version
-from ceril_jax.sim import is_bridged
+from ceril_jax.registry import MODELS, is_bridged
 
 # The paper's Table 1 (best average reward), per env and model.
 PAPER_TABLE = {

@@ -149,7 +149,7 @@ def test_model_registry_options_are_config_fields():
     by some model or by the agent (heads, detach), so none is set in vain."""
     import dataclasses
 
-    from ceril_jax.nets.registry import MODELS
+    from ceril_jax.registry import MODELS
 
     fields = {f.name for f in dataclasses.fields(C.ModelConfig)}
     used = {option for info in MODELS.values() for option in info.options}
@@ -186,6 +186,8 @@ def test_list_options_take_comma_separated_values():
     ],
 )
 def test_bad_disturbances_are_named(args, named):
+    from ceril_jax.ppo.trainer import env_options  # the checks that need the env (its targets)
+
     with pytest.raises(ValueError) as error:
-        C.parse(args)
+        env_options(C.parse(args))
     assert named in str(error.value)

@@ -21,13 +21,11 @@ from ceril_jax.nets.distributions import Categorical, Gaussian
 from ceril_jax.nets.edec import EDeC, EDeNN, decay_recurrence, reset_carry
 from ceril_jax.nets.heads import ActorCritic, Projection
 from ceril_jax.nets.layers import SPARSE_BLOCKS
-from ceril_jax.nets.registry import MODELS, ModelInfo
+from ceril_jax.registry import HEAD_INPUTS, MODELS, ModelInfo
 
-# Derived from the registry (ceril_jax/nets/registry.py), kept for the library's users.
+# Derived from the registry (ceril_jax/registry.py), kept for the library's users.
 MODEL_INPUTS = {name: info.input for name, info in MODELS.items()}
 ENCODER_OPTIONS = {name: info.encoder_options for name, info in MODELS.items()}
-# What the actor and critic may read (see Agent.head_input).
-HEAD_INPUTS = ("features", "projection", "both")
 
 
 @struct.dataclass

@@ -1,6 +1,6 @@
 """What each kind of model input is, in one place: how the env is built for it, what the
 model sees of an observation, the dtype the rollout stores it in, and the frames an
-episode's film shows. One object per kind of `ceril_jax.nets.registry.INPUTS`:
+episode's film shows. One object per kind of `ceril_jax.registry.INPUTS`:
 
 - `state`: mu itself (`model=state`);
 - `rgb`: the decision's latest RGB frame (`naturecnn`);
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from ceril_jax import events as ev
 from ceril_jax import sim
-from ceril_jax.nets.registry import EVENT_INPUTS, INPUTS
+from ceril_jax.registry import EVENT_INPUTS, INPUTS
 
 
 class InputKind:
@@ -105,5 +105,5 @@ class EventFrame(Volume):
 
 
 INPUT_KINDS: dict[str, InputKind] = {kind.name: kind for kind in (State(), Rgb(), Volume(), EventFrame())}
-assert set(INPUT_KINDS) == set(INPUTS), "one input kind per nets.registry.INPUTS"
+assert set(INPUT_KINDS) == set(INPUTS), "one input kind per registry.INPUTS"
 assert {k for k, kind in INPUT_KINDS.items() if kind.reads_events} == set(EVENT_INPUTS)

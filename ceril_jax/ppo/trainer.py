@@ -18,8 +18,9 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ceril_jax import nets, sim
-from ceril_jax.config import TrainConfig, disturbance_of
+from ceril_jax import cli, nets, sim
+from ceril_jax import events as ev
+from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
 from ceril_jax.ppo.devices import DATA, data_mesh, per_shard, replicated, runner_shardings
@@ -43,6 +44,25 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------- envs
+def env_options(cfg: TrainConfig) -> dict:
+    """`sim.make`'s options for the config's env, checked as the env and the event camera
+    check them (named errors, nothing built): the checks that need the env itself, which
+    `config.parse` leaves to where the env is built (`train.load_config` calls this
+    before anything is written)."""
+    s = cfg.sim
+    ev.EventConfig(**dataclasses.asdict(cfg.events))  # it names its own bad fields
+    options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
+    d = s.disturbance
+    if d.rate or d.magnitude or d.target:
+        targets = list(sim.REGISTRY[cfg.env].DISTURBANCE_TARGETS)
+        cli.check(d.target in ("", *targets), "sim.disturbance.target", d.target, f"{targets} for env={cfg.env}")
+        options["disturbance"] = sim.Disturbance(d.rate, d.magnitude, d.target)
+    if s.physics_index:
+        options["physics_index"] = s.physics_index
+    sim.validate_options(cfg.env, options)
+    return options
+
+
 class TrainEnv:
     """The env stack a model reads from, with auto-reset and the model's input view.
 
@@ -61,11 +81,7 @@ class TrainEnv:
         shard_axis: str | None = None,
     ):
         s = cfg.sim
-        options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
-        if (disturbance := disturbance_of(cfg)) is not None:
-            options["disturbance"] = disturbance
-        if s.physics_index:
-            options["physics_index"] = s.physics_index
+        options = env_options(cfg)
         if shard_axis is not None:  # a bridged env on a mesh: each shard steps its own host envs
             options["shard_axis"] = shard_axis
         self.kind = INPUT_KINDS[model_input]

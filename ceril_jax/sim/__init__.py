@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from ceril_jax.registry import is_bridged
 from ceril_jax.sim import gym_bridge
 from ceril_jax.sim.base import OBS_KINDS, Disturbance, FrameEnv, PhysicsState, SubsteppedEnv
 from ceril_jax.sim.cartpole import CartPole, CartPoleParams
@@ -23,11 +24,6 @@ REGISTRY: dict[str, type[SubsteppedEnv]] = {
 }
 OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "params", "disturbance")
 BRIDGE_OPTIONS = ("substeps", "resolution", "obs", "rgb", "crop", "gym_kwargs", "physics_index", "shard_axis")
-
-
-def is_bridged(name: str) -> bool:
-    """Whether `name` runs on the host through the gymnasium bridge."""
-    return name in gym_bridge.PRESETS or name.startswith(gym_bridge.PREFIX)
 
 
 def _check_int(option: str, value: Any, minimum: int) -> int:

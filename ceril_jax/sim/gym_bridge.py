@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ceril_jax.registry import BRIDGED_ENVS, GYM_PREFIX
 from ceril_jax.sim import render as R
 from ceril_jax.sim.base import FrameEnv, step_info
 from ceril_jax.sim.env_api import State
@@ -55,10 +56,10 @@ try:  # Atari ids ("ALE/...") are registered by ale-py
 except ImportError:  # pragma: no cover - ale-py is a dependency
     ale_py = None
 
-PREFIX = "gym:"
 # What the error of a host env's own exception says (the trainer stops on it, saving).
 HOST_ENV_RAISED = "raised during step"
 PRESETS = {"pong": ("ALE/Pong-v5", {"frameskip": 1}, (84, 84))}
+assert tuple(PRESETS) == BRIDGED_ENVS  # ceril_jax/registry.py names them for the config
 # Labelled Pong RAM bytes (AtariARI, Anand et al. 2019): ball x / y, player and enemy
 # paddle y, enemy and player score; `physics_index=PONG_LABELS` makes them mu.
 PONG_LABELS = (49, 54, 51, 50, 13, 14)
@@ -137,9 +138,9 @@ def resolve(name: str) -> tuple[str, dict, tuple[int, int]]:
     """`gym:<id>` or a preset name -> (gymnasium id, make kwargs, default resolution)."""
     if name in PRESETS:
         return PRESETS[name]
-    if not name.startswith(PREFIX) or len(name) == len(PREFIX):
+    if not name.startswith(GYM_PREFIX) or len(name) == len(GYM_PREFIX):
         raise ValueError(f"unknown env name {name!r}: allowed values are 'gym:<gymnasium id>' or {sorted(PRESETS)}")
-    return name[len(PREFIX) :], {}, (64, 64)
+    return name[len(GYM_PREFIX) :], {}, (64, 64)
 
 
 def probe(name: str, gym_kwargs: dict | None = None, physics_index: tuple[int, ...] = ()) -> HostSpec:

@@ -1,17 +1,31 @@
-"""The models, one entry each: what it reads, its encoder and the options it takes.
-
-Every fact about a model lives here; the config's checks, the trainer and `make_model`
-read them (this module imports nothing heavy, so the config can).
+"""The names the config checks, in one place that imports nothing (so `ceril_jax.config`
+imports no runtime module): the envs, and the models, one entry each (what it reads,
+its encoder and the options it takes). `make_model`, the trainer and the envs read
+the same facts from here.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+# The envs: pure-JAX ones, and those on the host through the gymnasium bridge (a preset
+# name, or `gym:<gymnasium id>`).
+PURE_ENVS = ("cartpole", "pendulum", "mountaincar")
+BRIDGED_ENVS = ("pong",)
+GYM_PREFIX = "gym:"
+
+
+def is_bridged(name: str) -> bool:
+    """Whether env `name` runs on the host through the gymnasium bridge."""
+    return name in BRIDGED_ENVS or name.startswith(GYM_PREFIX)
+
+
 # What a model reads: "volume" [T, H, W, 2] event counts per bin, "event_frame"
 # [H, W, 2] counts over the decision interval, "rgb" [H, W, 3] the latest frame, "state" mu.
 INPUTS = ("volume", "event_frame", "rgb", "state")
 EVENT_INPUTS = ("volume", "event_frame")  # the inputs an event camera makes (ceril_jax/ppo/inputs.py)
+# What the actor and critic may read (see nets.Agent.head_input).
+HEAD_INPUTS = ("features", "projection", "both")
 
 
 @dataclass(frozen=True)
