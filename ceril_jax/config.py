@@ -3,8 +3,10 @@
 `python -m ceril_jax.train env=pendulum model=ceril ppo.lr=3e-4 events.threshold_pos=0.3`
 The preset of the env and model (`preset=best`, the best recipe measured, or
 `preset=paper`, the authors' PPO table) is applied first, then the command line.
-omegaconf checks keys and types; `validate` checks ranges, all before anything is
-compiled.
+omegaconf checks keys and types; each section's `__post_init__` checks its values and
+`TrainConfig`'s the ones across sections, when the config is built, before anything is
+compiled (the checks that need the env itself run where it is built:
+`ppo.trainer.env_options`). This module imports only `ceril_jax.registry`'s names.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ceril_jax.registry import MODELS as REGISTRY
 ENVS = PURE_ENVS + BRIDGED_ENVS  # and "gym:<gymnasium id>" (host bridge)
 MODELS = tuple(REGISTRY)  # ceril_jax/registry.py: one entry per model
 CONTROL_MODES = ("fixed", "random", "events")
+_check = cli.check  # a named error for an option's value
 
 
 # Each field's docstring (the string under it) is its `--help` text and its row in the
@@ -40,6 +43,12 @@ class DisturbanceConfig:
     target: str = ""
     """what an impulse kicks: CartPole `pole` (angular velocity, the default) or `cart`; Pendulum `torque`; MountainCar `velocity`"""
 
+    def __post_init__(self):
+        _check(
+            math.isfinite(self.rate) and self.rate >= 0, "sim.disturbance.rate", self.rate, ">= 0 (impulses per second)"
+        )
+        _check(math.isfinite(self.magnitude), "sim.disturbance.magnitude", self.magnitude, "finite numbers")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -54,6 +63,10 @@ class SimConfig:
     physics_index: tuple[int, ...] = ()
     """host-bridged envs: components of mu kept as the projection target (empty: all; Pong's labelled RAM `[49,54,51,50]`)"""
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+
+    def __post_init__(self):
+        _check(self.substeps >= 1, "sim.substeps", self.substeps, "integers >= 1")
+        _check(self.height >= 8 and self.width >= 8, "sim.height/sim.width", (self.height, self.width), "integers >= 8")
 
 
 @dataclass(frozen=True)
@@ -85,6 +98,10 @@ class ControlConfig:
     min_events: int = 50
     """`mode=events`: events that trigger the next decision"""
 
+    def __post_init__(self):
+        _check(self.mode in CONTROL_MODES, "control.mode", self.mode, str(list(CONTROL_MODES)))
+        _check(self.min_events >= 1, "control.min_events", self.min_events, "integers >= 1")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -112,6 +129,34 @@ class ModelConfig:
     """what actor and critic read: `features` (the encoder's, as in the paper), `projection` (the projection head's estimate of mu), or `both`"""
     head_stack: int = 1
     """with `head_input=projection`: the heads read the last this many decisions' projections, oldest first (velocities by difference)"""
+
+    def __post_init__(self):
+        _check(0.0 <= self.integrate <= 1.0, "net.integrate", self.integrate, "in [0, 1] (0: no integral channel)")
+        _check(self.padding in ("valid", "same"), "net.padding", self.padding, "['valid', 'same']")
+        _check(self.sparse_blocks >= 0, "net.sparse_blocks", self.sparse_blocks, "integers >= 0 (0: dense)")
+        _check(self.head_input in HEAD_INPUTS, "net.head_input", self.head_input, str(list(HEAD_INPUTS)))
+        _check(
+            self.head_stack == 1 or (self.head_stack > 1 and self.head_input == "projection"),
+            "net.head_stack",
+            self.head_stack,
+            "1, or an integer > 1 with net.head_input=projection",
+        )
+        decay = self.decay_init
+        pairs = [decay[i : i + 2] for i in range(0, len(decay), 2)]
+        _check(
+            len(decay) in (2, 2 * len(self.channels))
+            and all(math.isfinite(v) for v in decay)
+            and all(low <= high for low, high in pairs),
+            "net.decay_init",
+            decay,
+            "[low, high] with low <= high, or one such pair per layer",
+        )
+        _check(
+            len(self.channels) == len(self.kernels) == len(self.strides) and len(self.channels) > 0,
+            "net.channels/kernels/strides",
+            (self.channels, self.kernels, self.strides),
+            "sequences of the same non-zero length",
+        )
 
 
 @dataclass(frozen=True)
@@ -175,6 +220,56 @@ class PPOConfig:
         size = self.proj_minibatch_size or self.minibatch_size
         return round(self.proj_fraction * self.num_envs * self.num_steps / size), size
 
+    def __post_init__(self):
+        for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
+            _check(getattr(self, name) >= 1, f"ppo.{name}", getattr(self, name), "integers >= 1")
+        _check(self.warmup_updates >= 0, "ppo.warmup_updates", self.warmup_updates, "integers >= 0")
+        _check(
+            self.proj_sequence >= 1
+            and self.num_steps % self.proj_sequence == 0
+            and self.minibatch_size % self.proj_sequence == 0,
+            "ppo.proj_sequence",
+            self.proj_sequence,
+            f"integers >= 1 dividing ppo.num_steps = {self.num_steps} and ppo.minibatch_size = {self.minibatch_size}",
+        )
+        _check(
+            (self.num_envs * self.num_steps) % self.minibatch_size == 0,
+            "ppo.minibatch_size",
+            self.minibatch_size,
+            f"divisors of ppo.num_envs * ppo.num_steps = {self.num_envs * self.num_steps}",
+        )
+        batch = self.num_envs * self.num_steps
+        _check(
+            self.proj_minibatch_size == 0
+            or (
+                self.proj_minibatch_size > 0
+                and batch % self.proj_minibatch_size == 0
+                and self.proj_minibatch_size % self.proj_sequence == 0
+            ),
+            "ppo.proj_minibatch_size",
+            self.proj_minibatch_size,
+            f"0 (ppo.minibatch_size), or a divisor of ppo.num_envs * ppo.num_steps = {batch} that is a multiple of "
+            f"ppo.proj_sequence = {self.proj_sequence}",
+        )
+        count, size = self.projection_minibatches()
+        _check(
+            0 < self.proj_fraction <= 1 and count >= 1 and math.isclose(count * size, self.proj_fraction * batch),
+            "ppo.proj_fraction",
+            self.proj_fraction,
+            f"in (0, 1], with ppo.proj_fraction * ppo.num_envs * ppo.num_steps a multiple of the projection "
+            f"minibatch ({size} decisions)",
+        )
+        for name in ("lr", "clip", "max_grad_norm") + (("encoder_lr",) if self.encoder_lr is not None else ()):
+            v = getattr(self, name)
+            _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
+        for name in ("gamma", "gae_lambda"):
+            v = getattr(self, name)
+            _check(0 <= v <= 1, f"ppo.{name}", v, "in [0, 1]")
+        for name in ("ent_coef", "vf_coef", "proj_coef"):
+            v = getattr(self, name)
+            _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
+        _check(self.value_loss in ("mse", "l1"), "ppo.value_loss", self.value_loss, "['mse', 'l1']")
+
 
 @dataclass(frozen=True)
 class DistributedConfig:
@@ -184,6 +279,14 @@ class DistributedConfig:
     """processes in the run (with a host:port coordinator)"""
     process_id: int = -1
     """this process's index, 0 to num_processes - 1 (with a host:port coordinator)"""
+
+    def __post_init__(self):
+        if self.coordinator not in ("", "auto"):
+            _check(":" in self.coordinator, "distributed.coordinator", self.coordinator, "'', 'auto' or host:port")
+            n = self.num_processes
+            _check(n >= 1, "distributed.num_processes", n, ">= 1 with a coordinator")
+            allowed = f"0 to {n - 1} with {n} processes"
+            _check(0 <= self.process_id < n, "distributed.process_id", self.process_id, allowed)
 
 
 @dataclass(frozen=True)
@@ -222,6 +325,23 @@ class TrainConfig:
     net: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
+
+    def __post_init__(self):
+        """The run's own keys and the checks across sections (each section checks its own
+        fields when it is built)."""
+        _check_env(self.env)
+        _check(self.model in MODELS, "model", self.model, str(list(MODELS)))
+        _check(self.preset in PRESET_NAMES, "preset", self.preset, str(list(PRESET_NAMES)))
+        _check(self.total_steps > 0, "total_steps", self.total_steps, "> 0")
+        _check(self.updates_per_chunk >= 1, "updates_per_chunk", self.updates_per_chunk, ">= 1")
+        _check(self.eval_points >= 1, "eval_points", self.eval_points, ">= 1")
+        _check(self.eval_episodes >= 1, "eval_episodes", self.eval_episodes, ">= 1")
+        _check(self.tb_video_decisions >= 0, "tb_video_decisions", self.tb_video_decisions, ">= 0")
+        _check(self.devices >= 0, "devices", self.devices, "0 (all local devices) or a count >= 1")
+        _check_model_inputs(self)
+        _check_control(self)
+        _check_detached(self)
+        _check_disturbance(self)
 
 
 PRESET_NAMES = ("best", "paper")
@@ -459,11 +579,7 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
     except OmegaConfBaseException as e:  # the config's section class named as the key is typed
         raise ValueError(str(cli.option_error(e, schema, dotlist)).replace("'ModelConfig'", "'net'")) from None
     cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
-    validate(cfg)
     return cfg
-
-
-_check = cli.check
 
 
 def _check_env(env) -> None:
@@ -471,91 +587,9 @@ def _check_env(env) -> None:
     _check(ok, "env", env, f"{list(ENVS)} or '{GYM_PREFIX}<gymnasium id>'")
 
 
-def validate(cfg: TrainConfig) -> None:
-    """Named errors for bad options, section by section, before anything is built."""
-    _validate_run(cfg)
-    _validate_distributed(cfg.distributed)
-    _validate_frames(cfg.sim)
-    _validate_ppo(cfg)
-    _validate_control(cfg)
-    _validate_detached(cfg)
-    _validate_net(cfg)
-    _validate_disturbance(cfg)
-
-
-def _validate_run(cfg: TrainConfig) -> None:
-    _check_env(cfg.env)
-    _check(cfg.model in MODELS, "model", cfg.model, str(list(MODELS)))
-    _check(cfg.preset in PRESET_NAMES, "preset", cfg.preset, str(list(PRESET_NAMES)))
-    _check(cfg.total_steps > 0, "total_steps", cfg.total_steps, "> 0")
-    _check(cfg.updates_per_chunk >= 1, "updates_per_chunk", cfg.updates_per_chunk, ">= 1")
-    _check(cfg.eval_points >= 1, "eval_points", cfg.eval_points, ">= 1")
-    _check(cfg.eval_episodes >= 1, "eval_episodes", cfg.eval_episodes, ">= 1")
-    _check(cfg.tb_video_decisions >= 0, "tb_video_decisions", cfg.tb_video_decisions, ">= 0")
-    _check(cfg.devices >= 0, "devices", cfg.devices, "0 (all local devices) or a count >= 1")
-
-
-def _validate_distributed(d: DistributedConfig) -> None:
-    if d.coordinator not in ("", "auto"):
-        _check(":" in d.coordinator, "distributed.coordinator", d.coordinator, "'', 'auto' or host:port")
-        _check(d.num_processes >= 1, "distributed.num_processes", d.num_processes, ">= 1 with a coordinator")
-        allowed = f"0 to {d.num_processes - 1} with {d.num_processes} processes"
-        _check(0 <= d.process_id < d.num_processes, "distributed.process_id", d.process_id, allowed)
-
-
-def _validate_frames(s: SimConfig) -> None:
-    _check(s.substeps >= 1, "sim.substeps", s.substeps, "integers >= 1")
-    _check(s.height >= 8 and s.width >= 8, "sim.height/sim.width", (s.height, s.width), "integers >= 8")
-
-
-def _validate_ppo(cfg: TrainConfig) -> None:
-    p = cfg.ppo
-    for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
-        _check(getattr(p, name) >= 1, f"ppo.{name}", getattr(p, name), "integers >= 1")
-    _check(p.warmup_updates >= 0, "ppo.warmup_updates", p.warmup_updates, "integers >= 0")
-    _check(
-        p.proj_sequence >= 1 and p.num_steps % p.proj_sequence == 0 and p.minibatch_size % p.proj_sequence == 0,
-        "ppo.proj_sequence",
-        p.proj_sequence,
-        f"integers >= 1 dividing ppo.num_steps = {p.num_steps} and ppo.minibatch_size = {p.minibatch_size}",
-    )
-    _check(
-        (p.num_envs * p.num_steps) % p.minibatch_size == 0,
-        "ppo.minibatch_size",
-        p.minibatch_size,
-        f"divisors of ppo.num_envs * ppo.num_steps = {p.num_envs * p.num_steps}",
-    )
-    batch = p.num_envs * p.num_steps
-    _check(
-        p.proj_minibatch_size == 0
-        or (
-            p.proj_minibatch_size > 0
-            and batch % p.proj_minibatch_size == 0
-            and p.proj_minibatch_size % p.proj_sequence == 0
-        ),
-        "ppo.proj_minibatch_size",
-        p.proj_minibatch_size,
-        f"0 (ppo.minibatch_size), or a divisor of ppo.num_envs * ppo.num_steps = {batch} that is a multiple of "
-        f"ppo.proj_sequence = {p.proj_sequence}",
-    )
-    count, size = p.projection_minibatches()
-    _check(
-        0 < p.proj_fraction <= 1 and count >= 1 and math.isclose(count * size, p.proj_fraction * batch),
-        "ppo.proj_fraction",
-        p.proj_fraction,
-        f"in (0, 1], with ppo.proj_fraction * ppo.num_envs * ppo.num_steps a multiple of the projection "
-        f"minibatch ({size} decisions)",
-    )
-    for name in ("lr", "clip", "max_grad_norm") + (("encoder_lr",) if p.encoder_lr is not None else ()):
-        v = getattr(p, name)
-        _check(math.isfinite(v) and v > 0, f"ppo.{name}", v, "> 0")
-    for name in ("gamma", "gae_lambda"):
-        v = getattr(p, name)
-        _check(0 <= v <= 1, f"ppo.{name}", v, "in [0, 1]")
-    for name in ("ent_coef", "vf_coef", "proj_coef"):
-        v = getattr(p, name)
-        _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
-    _check(p.value_loss in ("mse", "l1"), "ppo.value_loss", p.value_loss, "['mse', 'l1']")
+def _check_model_inputs(cfg: TrainConfig) -> None:
+    """The options that depend on what the model reads."""
+    p, m = cfg.ppo, cfg.net
     _check(
         not p.normalize_obs or REGISTRY[cfg.model].input == "state",
         "ppo.normalize_obs",
@@ -568,12 +602,18 @@ def _validate_ppo(cfg: TrainConfig) -> None:
         p.normalize_targets,
         "false for model=state (it has no projection head; see ppo.normalize_obs)",
     )
+    _check(
+        m.head_input == "features" or REGISTRY[cfg.model].encoder is not None,
+        "net.head_input",
+        m.head_input,
+        "'features' for model=state (its input is mu already)",
+    )
 
 
-def _validate_control(cfg: TrainConfig) -> None:
+def _check_control(cfg: TrainConfig) -> None:
+    """The decision intervals against the sub-steps; event triggers for the model and env."""
     s = cfg.sim
     c = cfg.control
-    _check(c.mode in CONTROL_MODES, "control.mode", c.mode, str(list(CONTROL_MODES)))
     n_max = c.max_substeps or s.substeps
     _check(
         1 <= c.min_substeps <= n_max <= s.substeps,
@@ -581,7 +621,6 @@ def _validate_control(cfg: TrainConfig) -> None:
         (c.min_substeps, c.max_substeps),
         f"1 <= min_substeps <= max_substeps <= sim.substeps = {s.substeps}",
     )
-    _check(c.min_events >= 1, "control.min_events", c.min_events, "integers >= 1")
     _check(
         c.mode != "events" or REGISTRY[cfg.model].reads_events,
         "control.mode",
@@ -597,7 +636,7 @@ def _validate_control(cfg: TrainConfig) -> None:
     )
 
 
-def _validate_detached(cfg: TrainConfig) -> None:
+def _check_detached(cfg: TrainConfig) -> None:
     """The options that need a detached encoder (the projection's own minibatches)."""
     p = cfg.ppo
     m = cfg.net
@@ -624,50 +663,13 @@ def _validate_detached(cfg: TrainConfig) -> None:
     )
 
 
-def _validate_net(cfg: TrainConfig) -> None:
-    m = cfg.net
-    _check(0.0 <= m.integrate <= 1.0, "net.integrate", m.integrate, "in [0, 1] (0: no integral channel)")
-    _check(m.padding in ("valid", "same"), "net.padding", m.padding, "['valid', 'same']")
-    _check(m.sparse_blocks >= 0, "net.sparse_blocks", m.sparse_blocks, "integers >= 0 (0: dense)")
-    _check(m.head_input in HEAD_INPUTS, "net.head_input", m.head_input, str(list(HEAD_INPUTS)))
-    _check(
-        m.head_input == "features" or REGISTRY[cfg.model].encoder is not None,
-        "net.head_input",
-        m.head_input,
-        "'features' for model=state (its input is mu already)",
-    )
-    _check(
-        m.head_stack == 1 or (m.head_stack > 1 and m.head_input == "projection"),
-        "net.head_stack",
-        m.head_stack,
-        "1, or an integer > 1 with net.head_input=projection",
-    )
-    pairs = [m.decay_init[i : i + 2] for i in range(0, len(m.decay_init), 2)]
-    _check(
-        len(m.decay_init) in (2, 2 * len(m.channels))
-        and all(math.isfinite(v) for v in m.decay_init)
-        and all(low <= high for low, high in pairs),
-        "net.decay_init",
-        m.decay_init,
-        "[low, high] with low <= high, or one such pair per layer",
-    )
-    _check(
-        len(m.channels) == len(m.kernels) == len(m.strides) and len(m.channels) > 0,
-        "net.channels/kernels/strides",
-        (m.channels, m.kernels, m.strides),
-        "sequences of the same non-zero length",
-    )
-
-
-def _validate_disturbance(cfg: TrainConfig) -> None:
-    """`sim.disturbance.*` and `sim.physics_index` for the env (the disturbance's target is
+def _check_disturbance(cfg: TrainConfig) -> None:
+    """Disturbances and `sim.physics_index` for the env (the disturbance's target is
     checked against the env's own where the env is built: `ppo.trainer.env_options`)."""
     s = cfg.sim
     d = s.disturbance
     if d.rate or d.magnitude or d.target:
         _check(not is_bridged(cfg.env), "sim.disturbance.rate", d.rate, "0 for host-bridged envs")
-        _check(math.isfinite(d.rate) and d.rate >= 0, "sim.disturbance.rate", d.rate, ">= 0 (impulses per second)")
-        _check(math.isfinite(d.magnitude), "sim.disturbance.magnitude", d.magnitude, "finite numbers")
     _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
 
 
