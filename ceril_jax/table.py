@@ -69,11 +69,11 @@ SEED_SETS = {"tuning": (0, 1, 2), "held-out": (100, 101, 102, 103, 104)}
 
 @dataclass(frozen=True)
 class Options:
-    envs: str = "cartpole,pendulum,mountaincar"
+    envs: tuple[str, ...] = ("cartpole", "pendulum", "mountaincar")
     """envs, comma-separated (`pong` and `gym:<id>` are opt-in)"""
-    models: str = ",".join(C.MODELS)
+    models: tuple[str, ...] = C.MODELS
     """models, comma-separated"""
-    seeds: str = "tuning"
+    seeds: tuple[str, ...] = ("tuning",)
     """seeds, comma-separated: integers and the named sets `tuning` (0-2) and `held-out` (100-104)"""
     budget: float = 1.0
     """each preset's env-step budget times this (a quick look: 0.05)"""
@@ -95,16 +95,16 @@ class Options:
 
     @property
     def env_list(self) -> list[str]:
-        return [e for e in self.envs.split(",") if e]
+        return list(self.envs)
 
     @property
     def model_list(self) -> list[str]:
-        return [m for m in self.models.split(",") if m]
+        return list(self.models)
 
     @property
     def seed_list(self) -> list[int]:
         seeds = []
-        for token in (t for t in str(self.seeds).split(",") if t):
+        for token in map(str, self.seeds):
             if token in SEED_SETS:
                 seeds += SEED_SETS[token]
             else:
