@@ -1,5 +1,5 @@
 """One command-line grammar for ceril_jax's entry points (`train`, `evaluate`, `table`,
-`demo`, `events.show` and the scripts in `benchmarks/`): `key=value` words (dotted keys
+`demo`, `events.show` and the scripts in `benchmarks/` and `experiments/`): `key=value` words (dotted keys
 for nested options; a list as `a,b`, `[a,b]` or a single `a`), `--help` built from the
 options' field docstrings, and one kind of error for a bad option: a line `error: ...`
 naming it, exit status 2, before anything is built or compiled.
@@ -126,11 +126,11 @@ def parse(cls: type[T], argv: list[str], rest: str | None = None) -> T:
         extra = tuple(w for w in argv if w.split("=", 1)[0].split(".")[0] not in own)
         argv = [w for w in argv if w.split("=", 1)[0].split(".")[0] in own]
     schema = OmegaConf.structured(cls)
-    words_ = dotlist(argv, schema)
+    dotted = dotlist(argv, schema)
     try:
-        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(words_))
+        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist(dotted))
     except OmegaConfBaseException as e:
-        raise option_error(e, schema, words_) from None
+        raise option_error(e, schema, dotted) from None
     values = OmegaConf.to_container(merged)
     if rest is not None:
         values[rest] = extra

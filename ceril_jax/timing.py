@@ -72,11 +72,12 @@ class TrainerOptions:
 
         for model in self.models:
             C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
-        try:  # a bad trainer key is named now, before anything is built
-            self.configs()
+        try:  # a word that is no key of the trainer's nor of the benchmark's
+            C.check_keys(list(self.overrides))
         except ValueError as e:
             own = [f.name for f in dataclasses.fields(self) if f.name != "overrides"]
             raise ValueError(f"{e}; or this benchmark's own keys {own}") from None
+        self.configs()  # a bad value is named now, before anything is built
 
     def configs(self, *fixed: str) -> dict:
         """Every model's config: `env`, `model`, then `fixed` keys, then the overrides."""
