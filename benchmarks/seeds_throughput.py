@@ -28,7 +28,7 @@ def decisions_per_s(cfg: C.TrainConfig, seeds: int, repeats: int) -> float:
     trainer = make_train(cfg)
     keys = [jax.random.PRNGKey(s) for s in range(seeds)]
     if seeds == 1:
-        chunk, runner = trainer.train_chunk, trainer.init(keys[0])
+        chunk, runner = jax.jit(trainer.train_chunk), trainer.init(keys[0])
     else:
         chunk, runner = jax.jit(jax.vmap(trainer.train_chunk)), init_seeds(trainer, keys)
     compiled = chunk.lower(runner).compile()

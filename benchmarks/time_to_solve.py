@@ -111,7 +111,10 @@ def benchmark(args: Options) -> None:
             f"{cell.model:<7} {cell.seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
             f"{summary['wall_s']:>7.0f} s"
         )
-    if not args.sb3 or importlib.util.find_spec("stable_baselines3") is None:
+    if not args.sb3:
+        print("stable-baselines3: skipped (sb3=false)")
+        return
+    if importlib.util.find_spec("stable_baselines3") is None:
         print("stable-baselines3: not installed (pip install '.[bench]'), skipped")
         return
     budget = float(np.median(solve_times.get("ceril", [0.0]))) or 600.0
