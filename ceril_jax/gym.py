@@ -32,6 +32,7 @@ counts (`n_events`, `substep_events`), the clock (`time`) and, on request, the e
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any
 
@@ -168,6 +169,27 @@ def _numpy_info(info: dict) -> dict:
     return {k: (v if k == "events" else np.asarray(v)) for k, v in info.items()}
 
 
+def _hashable(options: dict) -> tuple:
+    """`options` as a cache key (lists and arrays as tuples)."""
+    return tuple(
+        sorted((k, tuple(np.ravel(v).tolist()) if isinstance(v, (list, np.ndarray)) else v) for k, v in options.items())
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _single_env(env: str, options: tuple):
+    """The spec and jitted functions of one env's settings, shared by every `CerilEnv` of
+    them: SB3's and gymnasium's vectors of single envs compile once, not once per env."""
+    spec = build(env, **dict(options))
+    return (
+        spec,
+        jax.jit(lambda key: _with_outputs(spec, spec.env.reset(key))),
+        jax.jit(lambda state, action: _with_outputs(spec, spec.env.step(state, action))),
+        jax.jit(lambda q: _with_outputs(spec, _reset_to(spec, q))),
+        jax.jit(lambda state: _rgb_array(_frame(spec, state))),
+    )
+
+
 class CerilEnv(gymnasium.Env):
     """One jitted JAX env behind gymnasium's `Env` API (no auto-reset: call `reset`)."""
 
@@ -176,16 +198,11 @@ class CerilEnv(gymnasium.Env):
     def __init__(self, env: str = "CartPole-v1", render_mode: str | None = None, **options):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r} is invalid: allowed values are None or 'rgb_array'")
-        self.spec_ = build(env, **options)
+        self.spec_, self._reset, self._step, self._start, self._render = _single_env(env, _hashable(options))
         self.observation_space = self.spec_.observation_space
         self.action_space = self.spec_.action_space
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.spec_.base.dt)}
-        spec = self.spec_
-        self._reset = jax.jit(lambda key: _with_outputs(spec, spec.env.reset(key)))
-        self._step = jax.jit(lambda state, action: _with_outputs(spec, spec.env.step(state, action)))
-        self._start = jax.jit(lambda q: _with_outputs(spec, _reset_to(spec, q)))
-        self._render = jax.jit(lambda state: _rgb_array(_frame(spec, state)))
         self._key = jax.random.PRNGKey(0)
         self._state = None
 

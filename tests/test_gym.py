@@ -153,3 +153,13 @@ def test_event_list_reads_in_tonic():
     np.testing.assert_array_equal(tonic_frame[0], frame[..., 1])
     kept = transforms.Denoise(filter_time=10_000)(events)
     assert 0 < len(kept) <= len(events)
+
+
+def test_single_envs_of_the_same_settings_share_one_compiled_step():
+    """SB3's and gymnasium's vectors of single envs: one compile, not one per env."""
+    a, b = (gym.make("ceril_jax/CartPole-v1", obs="state", crop=[0, 1, 0, 1]).unwrapped for _ in range(2))
+    other = gym.make("ceril_jax/CartPole-v1", obs="state", substeps=2).unwrapped
+    assert a._step is b._step and a._step is not other._step
+    a.reset(seed=0)
+    b.reset(seed=1)
+    assert not np.array_equal(a.step(0)[0], b.step(0)[0])  # each its own state
