@@ -50,7 +50,7 @@ from ceril_jax import config as C
 from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo.trainer import make_train
-from ceril_jax.table import SEED_SETS
+from ceril_jax.table import check_tuning_seeds
 from ceril_jax.timing import machine
 
 N = 5
@@ -244,13 +244,8 @@ class Options:
             check(env in MAGNITUDES, "envs", env, str(list(MAGNITUDES)))
         for policy in self.policies:
             check(policy in POLICIES, "policies", policy, str(list(POLICIES)))
-        held = set(SEED_SETS["held-out"])
-        check(
-            bool(self.seeds) and not held & set(self.seeds),
-            "seeds",
-            self.seeds,
-            f"seeds other than the held-out {sorted(held)}",
-        )
+        check(bool(self.seeds), "seeds", self.seeds, "one seed or more")
+        check_tuning_seeds("seeds", self.seeds)
         check(
             self.budget > 0 and self.rate > 0 and self.episodes >= 1,
             "budget/rate/episodes",
@@ -271,7 +266,7 @@ def benchmark(args: Options) -> None:
         out = Path(f"{args.out}_{env}")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-        plot(figure, [env], out.with_suffix(".png"))
+        plot(figure, env, out.with_suffix(".png"))
         print("\n".join(lines))
 
 
@@ -299,7 +294,7 @@ def measure(env: str, args) -> tuple[list[str], dict]:
             trainer = make_train(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance)))
             dt_ms = trainer.env.base.substep_dt * 1000
             s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)
-            figure[(env, policy, magnitude)] = s
+            figure[(policy, magnitude)] = s
             lat = (
                 f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "
                 f"{s['decision_median'] * dt_ms:.0f} / {s['decision_p90'] * dt_ms:.0f}"
@@ -317,29 +312,28 @@ def measure(env: str, args) -> tuple[list[str], dict]:
     return lines + training_table(training) + [""], figure
 
 
-def plot(figure: dict, envs: list[str], path: Path) -> None:
+def plot(figure: dict, env: str, path: Path) -> None:
+    """One env's figure: the latency distribution at the strongest impulse, and the
+    return against the impulse's magnitude, per policy (`figure[(policy, magnitude)]`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(envs), figsize=(5.0 * len(envs), 7.0), dpi=110, squeeze=False)
-    for col, env in enumerate(envs):
-        for i, policy in enumerate(POLICIES):
-            mags = sorted(m for (e, p, m) in figure if e == env and p == policy)
-            if not mags:
-                continue
-            strongest = figure[(env, policy, mags[-1])]["latencies"]["decision"]
-            if strongest.size:
-                axes[0, col].hist(strongest, bins=np.arange(0, 12) - 0.5, histtype="step", color=f"C{i}", label=policy)
-            axes[1, col].plot(
-                mags, [figure[(env, policy, m)]["mean_return"] for m in mags], "o-", color=f"C{i}", label=policy
-            )
-        axes[0, col].set(title=f"{env}: impulse to next decision", xlabel="sub-steps", ylabel="impulses")
-        axes[1, col].set(title=f"{env}: return under disturbance", xlabel="impulse magnitude", ylabel="mean return")
-        for ax in axes[:, col]:
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+    fig, axes = plt.subplots(2, 1, figsize=(5.0, 7.0), dpi=110)
+    for i, policy in enumerate(POLICIES):
+        mags = sorted(m for (p, m) in figure if p == policy)
+        if not mags:
+            continue
+        strongest = figure[(policy, mags[-1])]["latencies"]["decision"]
+        if strongest.size:
+            axes[0].hist(strongest, bins=np.arange(0, 12) - 0.5, histtype="step", color=f"C{i}", label=policy)
+        axes[1].plot(mags, [figure[(policy, m)]["mean_return"] for m in mags], "o-", color=f"C{i}", label=policy)
+    axes[0].set(title=f"{env}: impulse to next decision", xlabel="sub-steps", ylabel="impulses")
+    axes[1].set(title=f"{env}: return under disturbance", xlabel="impulse magnitude", ylabel="mean return")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     plots.write_png(fig, path)
 
 

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from ceril_jax import cli, table
-from ceril_jax.cli import check
 from ceril_jax.timing import machine
 
 SOLVED = 475.0
@@ -75,8 +74,7 @@ class Options:
     """train the missing runs (false: report the finished runs only)"""
 
     def __post_init__(self):
-        held = set(table.SEED_SETS["held-out"])
-        check(not held & set(self.seeds), "seeds", self.seeds, f"seeds other than the held-out {sorted(held)}")
+        table.check_tuning_seeds("seeds", self.seeds)
 
 
 def main(argv: list[str]) -> int:

@@ -24,6 +24,7 @@ differs).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import os
 import sys
@@ -250,9 +251,6 @@ def main(argv: list[str]) -> int:
 
 
 def benchmark(args: Options) -> None:
-    parse = lambda model, *extra: C.parse(  # noqa: E731
-        [f"env={args.env}", f"model={model}", f"updates_per_chunk={args.updates}", *args.overrides, *extra]
-    )
     configs = args.configs(f"updates_per_chunk={args.updates}")
     sb3 = args.sb3 and args.env == "cartpole" and importlib.util.find_spec("stable_baselines3") is not None
     print(machine())
@@ -263,7 +261,8 @@ def benchmark(args: Options) -> None:
     for model, cfg in configs.items():
         variants = [(model, cfg)]
         if args.dense and "sparse_blocks" in ENCODER_OPTIONS[model] and cfg.net.sparse_blocks:
-            variants.append((f"{model} (dense first layer)", parse(model, "net.sparse_blocks=0")))
+            dense = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, sparse_blocks=0))
+            variants.append((f"{model} (dense first layer)", dense))
         for name, variant in variants:
             result = time_ceril_jax(variant, args.repeats)
             trainer, rates[name], timed[name] = result["trainer"], result["decisions_per_s"], variant
@@ -293,7 +292,7 @@ def benchmark(args: Options) -> None:
         return
     wide = ",".join(map(str, SB3_NATURECNN_CHANNELS))
     cfg = sb3_config(
-        configs.get("ceril") or parse("ceril"),
+        configs.get("ceril") or args.config("ceril", f"updates_per_chunk={args.updates}"),
         f"updates_per_chunk={args.updates}",
         *args.overrides,
         f"net.channels=[{wide}]",

@@ -549,6 +549,11 @@ def _to_dataclass(cls, values: dict):
     return cls(**kwargs)
 
 
+def _option_error(error: OmegaConfBaseException, schema, dotlist: list[str]) -> ValueError:
+    """`cli.option_error`, with the section `net` named as it is typed (not by its class)."""
+    return ValueError(str(cli.option_error(error, schema, dotlist)).replace("'ModelConfig'", "'net'"))
+
+
 def check_keys(argv: list[str]) -> None:
     """A named error for a `key=value` word that is no trainer key, or of the wrong kind
     (its value is checked against the rest by `parse`)."""
@@ -557,7 +562,7 @@ def check_keys(argv: list[str]) -> None:
     try:
         OmegaConf.merge(schema, OmegaConf.from_dotlist(dotlist))
     except OmegaConfBaseException as e:
-        raise ValueError(str(cli.option_error(e, schema, dotlist)).replace("'ModelConfig'", "'net'")) from None
+        raise _option_error(e, schema, dotlist) from None
 
 
 def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
@@ -576,10 +581,9 @@ def parse(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
         else:
             start = OmegaConf.create(to_dict(base))
         merged = OmegaConf.merge(schema, start, given)
-    except OmegaConfBaseException as e:  # the config's section class named as the key is typed
-        raise ValueError(str(cli.option_error(e, schema, dotlist)).replace("'ModelConfig'", "'net'")) from None
-    cfg = _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
-    return cfg
+    except OmegaConfBaseException as e:
+        raise _option_error(e, schema, dotlist) from None
+    return _to_dataclass(TrainConfig, OmegaConf.to_container(merged))
 
 
 def _check_env(env) -> None:
@@ -627,7 +631,7 @@ def _check_control(cfg: TrainConfig) -> None:
         c.mode,
         "'fixed' or 'random' for models that see no events",
     )
-    # Event-triggered decisions look ahead by stepping the env twice: a host env cannot.
+    # The one-step trigger steps the env whole, then again cut short: a host env cannot go back.
     _check(
         c.mode != "events" or not is_bridged(cfg.env),
         "control.mode",

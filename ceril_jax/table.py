@@ -67,6 +67,13 @@ RANDOM_RETURN = {"cartpole": 23.7, "pendulum": -1207.6, "mountaincar": -200.0, "
 SEED_SETS = {"tuning": (0, 1, 2), "held-out": (100, 101, 102, 103, 104)}
 
 
+def check_tuning_seeds(key: str, seeds) -> None:
+    """A named error for held-out seeds given to a study that may inform a choice
+    (the benchmarks' training runs): those seeds are Table 1's alone."""
+    held = SEED_SETS["held-out"]
+    C._check(not set(held) & set(seeds), key, seeds, f"seeds other than the held-out {list(held)}")
+
+
 @dataclass(frozen=True)
 class Options:
     envs: tuple[str, ...] = ("cartpole", "pendulum", "mountaincar")
@@ -85,21 +92,13 @@ class Options:
     """train the fresh seeds of `state` together, vmapped in one program"""
 
     def __post_init__(self):
-        for env in self.env_list:
+        for env in self.envs:
             C._check_env(env)
-        for model in self.model_list:
+        for model in self.models:
             C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
         seeds = self.seed_list
         C._check(bool(seeds) and len(set(seeds)) == len(seeds), "seeds", self.seeds, "each seed once")
         C._check(self.budget > 0, "budget", self.budget, "> 0 (a fraction of each preset's env steps)")
-
-    @property
-    def env_list(self) -> list[str]:
-        return list(self.envs)
-
-    @property
-    def model_list(self) -> list[str]:
-        return list(self.models)
 
     @property
     def seed_list(self) -> list[int]:
@@ -464,7 +463,7 @@ def main(argv: list[str]) -> int:
 def build(opts: Options) -> int:
     """Train what is missing, then write the table, its CSV and the plots."""
     try:
-        cells = grid(opts.env_list, opts.model_list, opts.seed_list, opts.budget, Path(opts.out))
+        cells = grid(opts.envs, opts.models, opts.seed_list, opts.budget, Path(opts.out))
         stale = stale_cells(cells)
     except ValueError as e:
         raise cli.UsageError(e) from None
@@ -504,7 +503,7 @@ def build(opts: Options) -> int:
     rows = collect(cells, stale)
     atomic_write(out / "table.md", markdown(rows))
     atomic_write(out / "table.csv", csv_text(rows))
-    for env in opts.env_list:
+    for env in opts.envs:
         plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
     profile(rows, out / "profile.png")
     print(markdown(rows))

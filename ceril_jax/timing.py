@@ -79,8 +79,12 @@ class TrainerOptions:
             raise ValueError(f"{e}; or this benchmark's own keys {own}") from None
         self.configs()  # a bad value is named now, before anything is built
 
-    def configs(self, *fixed: str) -> dict:
-        """Every model's config: `env`, `model`, then `fixed` keys, then the overrides."""
+    def config(self, model: str, *fixed: str):
+        """`model`'s config: `env`, `model`, then `fixed` keys, then the overrides."""
         from ceril_jax.config import parse
 
-        return {m: parse([f"env={self.env}", f"model={m}", *fixed, *self.overrides]) for m in self.models}
+        return parse([f"env={self.env}", f"model={model}", *fixed, *self.overrides])
+
+    def configs(self, *fixed: str) -> dict:
+        """Every model's config (see `config`)."""
+        return {m: self.config(m, *fixed) for m in self.models}

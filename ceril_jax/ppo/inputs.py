@@ -10,8 +10,6 @@ episode's film shows. One object per kind of `ceril_jax.registry.INPUTS`:
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
@@ -24,19 +22,20 @@ class InputKind:
     """The defaults: a frame env seen as it is (subclasses say what differs)."""
 
     name = ""
+    sim_options: dict = {}  # what `sim.make` is asked for besides the run's options
     reads_events = False  # an event camera on top of the frames
     has_estimate = True  # a projection head estimates mu (model=state reads mu)
 
-    def make_env(self, env: str, options: dict, events_config) -> tuple:
+    def make_env(self, env: str, options: dict, camera: ev.EventConfig) -> tuple:
         """(the simulated env, the env stack the model reads from)."""
-        base = sim.make(env, **options)
+        base = sim.make(env, **options, **self.sim_options)
         return base, base
 
     def view(self, obs):
         """The model's input from one env's observation."""
         return obs
 
-    def storage_dtype(self, events_config, substeps: int):
+    def storage_dtype(self, camera: ev.EventConfig, substeps: int):
         """The dtype the rollout stores the inputs in (None: as computed)."""
         return None
 
@@ -54,19 +53,13 @@ class InputKind:
 
 class State(InputKind):
     name = "state"
+    sim_options = {"obs": "state"}
     has_estimate = False
-
-    def make_env(self, env, options, events_config):
-        base = sim.make(env, obs="state", **options)
-        return base, base
 
 
 class Rgb(InputKind):
     name = "rgb"
-
-    def make_env(self, env, options, events_config):
-        base = sim.make(env, rgb=True, **options)
-        return base, base
+    sim_options = {"rgb": True}
 
     def view(self, obs):
         return obs[-1]
@@ -80,16 +73,15 @@ class Volume(InputKind):
     reads_events = True
     bins = 1  # sub-steps summed in one stored count
 
-    def make_env(self, env, options, events_config):
+    def make_env(self, env, options, camera):
         base = sim.make(env, **options)
         # A host env's frames cannot be re-rendered from mu later: keep them (films).
-        config = ev.EventConfig(**dataclasses.asdict(events_config))
-        return base, ev.wrap(base, config, keep_frames=base.host_backed)
+        return base, ev.wrap(base, camera, keep_frames=base.host_backed)
 
-    def storage_dtype(self, events_config, substeps):
+    def storage_dtype(self, camera, substeps):
         """Event counts are small integers: uint8 or uint16 where no stored count can
         exceed it (exactly; a quarter or half of float32's bytes to store and gather)."""
-        bound = ev.max_count(ev.EventConfig(**dataclasses.asdict(events_config)))
+        bound = ev.max_count(camera)
         if bound is None:  # noise that leaves the counts unbounded
             return None
         bins = substeps if self.bins is None else self.bins

@@ -44,13 +44,18 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------- envs
+def event_camera(cfg: TrainConfig) -> ev.EventConfig:
+    """The event camera of `events.*` (its constructor checks the fields, naming them)."""
+    return ev.EventConfig(**dataclasses.asdict(cfg.events))
+
+
 def env_options(cfg: TrainConfig) -> dict:
     """`sim.make`'s options for the config's env, checked as the env and the event camera
     check them (named errors, nothing built): the checks that need the env itself, which
     `config.parse` leaves to where the env is built (`train.load_config` calls this
     before anything is written)."""
     s = cfg.sim
-    ev.EventConfig(**dataclasses.asdict(cfg.events))  # it names its own bad fields
+    event_camera(cfg)  # it names its own bad fields
     options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
     d = s.disturbance
     if d.rate or d.magnitude or d.target:
@@ -85,10 +90,11 @@ class TrainEnv:
         if shard_axis is not None:  # a bridged env on a mesh: each shard steps its own host envs
             options["shard_axis"] = shard_axis
         self.kind = INPUT_KINDS[model_input]
-        self.base, self.env = self.kind.make_env(cfg.env, options, cfg.events)
+        camera = event_camera(cfg)
+        self.base, self.env = self.kind.make_env(cfg.env, options, camera)
         self.transform = transform
         # Transformed inputs (noise, ...) are no longer bounded counts: stored as computed.
-        self.obs_storage = None if transform is not None else self.kind.storage_dtype(cfg.events, s.substeps)
+        self.obs_storage = None if transform is not None else self.kind.storage_dtype(camera, s.substeps)
         c = cfg.control
         # Event-triggered control: each decision held until `min_events` events arrived
         # (EventEnv.step_triggered, one step's work); else `num_substeps` from outside.
