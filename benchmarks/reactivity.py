@@ -117,7 +117,7 @@ def training_table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def record(trainer, params, episodes: int, seed: int) -> dict:
+def record(trainer, policy_params, episodes: int, seed: int) -> dict:
     """Greedy episodes of `trainer`'s evaluation envs (their disturbances included):
     per decision the clock after it (sub-steps), the action, whether the episode was
     alive, the per-sub-step impulses, the reward."""
@@ -132,7 +132,7 @@ def record(trainer, params, episodes: int, seed: int) -> dict:
 
         def body(c, key):
             state, carry, reset, alive = c
-            state, out, action = trainer.eval_step(params, state, carry, reset, key)
+            state, out, action = trainer.eval_step(policy_params, state, carry, reset, key)
             row = dict(
                 clock=state.info["substep"],
                 action=action,
@@ -293,7 +293,7 @@ def measure(env: str, args) -> tuple[list[str], dict]:
             cfg = trained.config
             trainer = make_train(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance)))
             dt_ms = trainer.env.base.substep_dt * 1000
-            s = summary(env, record(trainer, runner.params, args.episodes, seed=1000), dt_ms / 1000)
+            s = summary(env, record(trainer, runner.policy_params, args.episodes, seed=1000), dt_ms / 1000)
             figure[(policy, magnitude)] = s
             lat = (
                 f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "

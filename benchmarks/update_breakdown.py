@@ -51,19 +51,20 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: float) ->
     env, model = trainer.eval_env, trainer.model
 
     @jax.jit
-    def eval_decisions(params, key):
+    def eval_decisions(policy_params, key):
         k_reset, k_run = jax.random.split(key)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
 
         def body(c, k):
             state, carry, reset = c
-            state, out, _ = trainer.eval_step(params, state, carry, reset, k)
+            state, out, _ = trainer.eval_step(policy_params, state, carry, reset, k)
             return (state, out.carry, jnp.zeros(n, bool)), None
 
         init = (state, model.initial_carry(n), jnp.ones(n, bool))
         return jax.lax.scan(body, init, jax.random.split(k_run, EVAL_DECISIONS))[0][0].reward
 
-    eval_s = median_seconds(eval_decisions, runner.params, jax.random.PRNGKey(1), repeats=repeats) / EVAL_DECISIONS
+    eval_s = median_seconds(eval_decisions, runner.policy_params, jax.random.PRNGKey(1), repeats=repeats)
+    eval_s /= EVAL_DECISIONS
     full_eval_s = eval_s * trainer.max_decisions
     decisions = cfg.ppo.num_envs * cfg.ppo.num_steps
     return dict(

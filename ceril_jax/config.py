@@ -200,7 +200,7 @@ class PPOConfig:
     proj_normalize: bool = False
     """projection L1 per component in units of its minibatch std"""
     normalize_obs: bool = False
-    """`model=state`: the MLP reads mu normalised by its running mean and variance (SB3's VecNormalize; saved with the parameters, used unchanged in evaluation)"""
+    """`model=state`: the MLP reads mu normalised by its running mean and variance (SB3's VecNormalize; kept in checkpoints beside the parameters, used unchanged in evaluation)"""
     normalize_targets: bool = False
     """models with a projection head: the head predicts mu normalised by its running mean and variance"""
     normalize_reward: bool = False

@@ -71,7 +71,7 @@ class Options:
 def load_run(out: Path, checkpoint: str = "best", **overrides):
     """A run folder's trainer (its saved config, with `overrides`) and the runner state
     of its `best` (if any was saved, else `latest`) or `latest` checkpoint."""
-    from ceril_jax.ppo.trainer import make_train
+    from ceril_jax.ppo.trainer import from_older_layout, make_train, runner_template
 
     out = Path(out)
     if not (out / "config.yaml").exists():
@@ -82,19 +82,19 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
         raise RunFolderError(
             f"out={out}: config.yaml was written by an incompatible version of ceril_jax ({e})"
         ) from None
-    ckpt = Checkpoints(out, create=False)
+    ckpt = Checkpoints(out, create=False, older_layout=from_older_layout)
     manager = ckpt.best if checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
     if manager.latest_step() is None:
         raise RunFolderError(
             f"out={out} has no checkpoint (checkpoints/ and best/ are empty): train it first, or resume={out}"
         )
-    trainer = make_train(dataclasses.replace(cfg, **overrides))
-    _, runner = ckpt.restore_latest_good(manager, trainer.init(jax.random.PRNGKey(cfg.seed)), set_aside=False)
+    trainer = make_train(dataclasses.replace(cfg, **overrides))  # its programs compile when first called
+    _, runner = ckpt.restore_latest_good(manager, runner_template(trainer.setup), set_aside=False)
     return trainer, runner
 
 
 def make_film(trainer, max_decisions=None):
-    """A jitted `film(params, key) -> dict` of one evaluation episode (its first
+    """A jitted `film(policy_params, key) -> dict` of one evaluation episode (its first
     `max_decisions` decisions at most), stepped as the trainer's evaluation steps it. Per
     decision k: `frames` [K, N, ...] and, for event models, `events` [K, N, H, W, 2] per
     sub-step; `valid`, `frame_time` [K, N]; `action`, `done`; `physics` (mu when the
@@ -103,13 +103,13 @@ def make_film(trainer, max_decisions=None):
     env = trainer.eval_env
     steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
 
-    def film(params, key):
+    def film(policy_params, key):
         k_reset, key = jax.random.split(key)
 
         def body(carry, k):
             state, enc, reset = carry
-            nxt, out, action = trainer.eval_step(params, state, enc, reset, k)
-            estimate = running.projection_in_mu_units(params, out.projection[0])
+            nxt, out, action = trainer.eval_step(policy_params, state, enc, reset, k)
+            estimate = running.projection_in_mu_units(policy_params.normalizer, out.projection[0])
             frames = {
                 "frames": jax.vmap(env.film_frames)(nxt)[0],
                 "valid": nxt.info["frame_valid"][0],
@@ -129,9 +129,10 @@ def make_film(trainer, max_decisions=None):
     return jax.jit(film)
 
 
-def film_episode(trainer, params, key, max_decisions=None, film=None) -> dict:
-    """One evaluation episode as numpy arrays (see `make_film`; `film`: one made before)."""
-    out = jax.device_get((film or make_film(trainer, max_decisions))(params, key))
+def film_episode(trainer, policy_params, key, max_decisions=None, film=None) -> dict:
+    """One evaluation episode of the policy `policy_params` (`Runner.policy_params`) as
+    numpy arrays (see `make_film`; `film`: one made before)."""
+    out = jax.device_get((film or make_film(trainer, max_decisions))(policy_params, key))
     if not trainer.eval_env.kind.has_estimate:
         out.pop("estimate")
     return out
@@ -161,7 +162,7 @@ def evaluate(options: Options) -> None:
     except RunFolderError as e:
         raise UsageError(e) from None
     key = jax.random.PRNGKey(options.seed)
-    returns = np.asarray(trainer.evaluate(runner.params, key))
+    returns = np.asarray(trainer.evaluate(runner.policy_params, key))
     result = {
         "checkpoint": options.checkpoint,
         "update": int(runner.update),
@@ -173,7 +174,7 @@ def evaluate(options: Options) -> None:
     }
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if options.video:
-        film = film_episode(trainer, runner.params, key, options.video_decisions)
+        film = film_episode(trainer, runner.policy_params, key, options.video_decisions)
         frames = video_frames(trainer, film, options.scale or None)
         suffix = "" if options.video_format == "auto" else f".{options.video_format}"
         result["video"] = str(viz.write_video(out / f"episode{suffix}", frames, options.fps))

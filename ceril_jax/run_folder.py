@@ -100,13 +100,17 @@ def _abstract(tree):
 
 
 class Checkpoints:
-    """orbax checkpoint managers: the latest two under checkpoints/, the best under best/."""
+    """orbax checkpoint managers: the latest two under checkpoints/, the best under best/.
+    `older_layout(template) -> (older template, convert)` (`ppo.trainer.from_older_layout`)
+    reads a checkpoint that does not restore in the template's layout as one written by
+    an earlier version."""
 
-    def __init__(self, out: Path, create: bool = True):
+    def __init__(self, out: Path, create: bool = True, older_layout=None):
         import orbax.checkpoint as ocp
 
         self._ocp = ocp
         self.out = out
+        self.older_layout = older_layout
         options = dict(create=create, cleanup_tmp_directories=True)
         self.latest = ocp.CheckpointManager(
             (out / "checkpoints").absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=2, **options)
@@ -126,7 +130,18 @@ class Checkpoints:
 
     def restore(self, manager, runner_template, step=None):
         step = manager.latest_step() if step is None else step
-        return manager.restore(step, args=self._ocp.args.StandardRestore(_abstract(runner_template)))
+        restore = lambda template: manager.restore(step, args=self._ocp.args.StandardRestore(_abstract(template)))  # noqa: E731
+        try:
+            return restore(runner_template)
+        except Exception as error:  # orbax raises many types for a tree it cannot match
+            if self.older_layout is None:
+                raise
+            older, convert = self.older_layout(runner_template)
+            try:
+                restored = restore(older)
+            except Exception:
+                raise error from None  # not the older layout either: the first reason stands
+            return convert(restored)
 
     def restore_latest_good(self, manager, runner_template, set_aside=True):
         """(step, runner) of the newest checkpoint of `manager` that restores; damaged

@@ -143,6 +143,8 @@ class _Record:
     def open(self) -> None:
         from omegaconf import OmegaConf
 
+        from ceril_jax.ppo.trainer import from_older_layout
+
         self.out.mkdir(parents=True, exist_ok=True)
         for leftover in remove_temporaries(self.out) if self.primary else ():
             print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
@@ -152,7 +154,7 @@ class _Record:
         self.provenance = before + [code_version()]
         saved = {**C.to_dict(self.cfg), "provenance": self.provenance}
         self.write(path, OmegaConf.to_yaml(OmegaConf.create(saved)))
-        self.ckpt = Checkpoints(self.out)
+        self.ckpt = Checkpoints(self.out, older_layout=from_older_layout)
 
     def restore(self, runner, fresh_episodes=None):
         """The runner to continue from: the last good checkpoint for `cfg.resume` (the
@@ -341,9 +343,9 @@ def evaluation_key(seed: int) -> jax.Array:
 
 
 def _learnt(runner) -> dict:
-    """What a checkpoint must hold finite: the parameters (with the running statistics)
-    and the optimiser states."""
-    return {"params": runner.params, "opt_state": runner.opt_state}
+    """What a checkpoint must hold finite: the parameters, the running statistics and
+    the optimiser states."""
+    return {"params": runner.params, "normalizer": runner.normalizer, "opt_state": runner.opt_state}
 
 
 def leaf_finiteness(tree, seeds: bool = False) -> jax.Array:
@@ -506,7 +508,7 @@ class _Program:
         a programming error and keeps its traceback."""
         runner = self.runner
         self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
-        self.evaluate = self.evaluate.lower(runner.params, self.eval_keys()).compile()
+        self.evaluate = self.evaluate.lower(runner.policy_params, self.eval_keys()).compile()
         self.finiteness = jax.jit(partial(leaf_finiteness, seeds=self.vmapped)).lower(_learnt(runner)).compile()
 
     def train(self, progress: bool, stop: dict) -> None:
@@ -598,7 +600,7 @@ class _Program:
         from ceril_jax.evaluate import film_episode, still
 
         runner, cfg = self.runner, self.cfg
-        returns = self._guarded(training, lambda: np.asarray(self.evaluate(runner.params, self.eval_keys())))
+        returns = self._guarded(training, lambda: np.asarray(self.evaluate(runner.policy_params, self.eval_keys())))
         if returns is None:
             return False
         for i in due:
@@ -606,7 +608,7 @@ class _Program:
             record.log_evaluation(self.pick(returns, i), self.pick(runner, i))
             if self.film is not None:
                 key = jax.random.fold_in(record.eval_key, record.update)
-                filmed = film_episode(self.trainer, self.pick(runner.params, i), key, film=self.film)
+                filmed = film_episode(self.trainer, self.pick(runner.policy_params, i), key, film=self.film)
                 picture = still(self.trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
                 record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
         return True
@@ -628,8 +630,8 @@ class _Program:
         at its last update), printed."""
         summaries = []
         for i, record in enumerate(self.records):
-            params, key = self.pick(self.runner.params, i), jax.random.fold_in(record.eval_key, record.update)
-            final = lambda params=params, key=key: np.asarray(self.trainer.evaluate(params, key))  # noqa: E731
+            policy, key = self.pick(self.runner.policy_params, i), jax.random.fold_in(record.eval_key, record.update)
+            final = lambda policy=policy, key=key: np.asarray(self.trainer.evaluate(policy, key))  # noqa: E731
             summaries.append(record.summary(final, self.devices))
             record.writer.close()
             print(json.dumps(summaries[-1]))

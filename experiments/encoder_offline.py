@@ -121,7 +121,7 @@ def benchmark(args: Options) -> None:
             physics=window(physics),
             carry=first,
         )
-        grads = jax.grad(trainer.projection_loss)(params, mb)
+        grads = jax.grad(trainer.projection_loss)(params, {}, mb)  # mu as it is: no target statistics
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 

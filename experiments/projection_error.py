@@ -64,7 +64,7 @@ def benchmark(args: Options) -> None:
             runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
         )
         mu = np.asarray(flat(traj.physics))
-        estimate = np.asarray(running.projection_in_mu_units(runner.params, out.projection))
+        estimate = np.asarray(running.projection_in_mu_units(runner.normalizer, out.projection))
         errors.append(np.abs(estimate - mu))
         targets.append(mu)
         estimates.append(estimate)

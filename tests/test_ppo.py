@@ -240,10 +240,10 @@ def test_evaluation_acts_greedily_unless_told_to_sample(deterministic):
     from ceril_jax.ppo.trainer import make_train
 
     trainer = make_train(tiny(model="state", eval_deterministic=deterministic))
-    params, n = trainer.init(jax.random.PRNGKey(0)).params, 256
+    policy, n = trainer.init(jax.random.PRNGKey(0)).policy_params, 256
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
     step = jax.jit(trainer.eval_step)
-    _, out, action = step(params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
+    _, out, action = step(policy, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
     argmax = np.argmax(np.asarray(out.policy.logits), axis=-1)
     differs = np.mean(np.asarray(action) != argmax)
     if deterministic:
@@ -284,15 +284,15 @@ def test_sequence_projection_loss_matches_single_decisions():
     runner = single.init(jax.random.PRNGKey(0))
     _, traj = jax.jit(single.rollout)(runner)
     assert np.asarray(traj.reset)[1:][np.arange(1, 60) % 4 != 0].any()  # an episode starts inside a sequence
-    want = single.projection_loss(runner.params, traj)
+    want = single.projection_loss(runner.params, runner.normalizer, traj)
     # The rollout keeps the event counts as bytes: the encoder reads the same numbers.
     assert traj.obs.dtype == jnp.uint8 and float(traj.obs.max()) > 1
-    as_float = single.projection_loss(runner.params, traj._replace(obs=traj.obs.astype(jnp.float32)))
+    as_float = single.projection_loss(runner.params, {}, traj._replace(obs=traj.obs.astype(jnp.float32)))
     np.testing.assert_array_equal(as_float, want)
-    got = make_train(tiny(**steps, **{"ppo.proj_sequence": 4})).projection_loss(runner.params, traj)
+    got = make_train(tiny(**steps, **{"ppo.proj_sequence": 4})).projection_loss(runner.params, {}, traj)
     np.testing.assert_allclose(got, want, rtol=1e-5)
     shifted = traj._replace(physics=jnp.roll(traj.physics, 1, axis=0))
-    assert abs(float(single.projection_loss(runner.params, shifted)) - float(want)) > 1e-3
+    assert abs(float(single.projection_loss(runner.params, {}, shifted)) - float(want)) > 1e-3
 
 
 def test_encoder_lr_and_proj_fraction_move_only_the_body():
@@ -386,7 +386,7 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     trainer = make_train(tiny(model="state", **{"ppo.normalize_obs": True, "ppo.num_steps": 32}))
     runner = trainer.init(jax.random.PRNGKey(0))
     after, traj = jax.jit(trainer.rollout)(runner)
-    stats = jax.tree.map(np.asarray, after.params["obs_stats"])
+    stats = jax.tree.map(np.asarray, after.normalizer["obs"])
     mu = np.asarray(traj.physics).reshape(-1, 4)  # the rollout's raw observations, 32 x 4 of them
     np.testing.assert_allclose(float(stats["count"]), 128 + 1e-4, rtol=1e-6)
     mean, var = numpy_stats(mu)
@@ -396,12 +396,10 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     n = 8
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
     _, out, _ = jax.jit(trainer.eval_step)(
-        after.params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
+        after.policy_params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
     )
     x = np.clip((np.asarray(state.obs) - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
-    want = trainer.model.module.apply(
-        {"params": after.params["params"]}, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool)
-    )
+    want = trainer.model.module.apply(after.params, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool))
     np.testing.assert_allclose(out.value, want.value, rtol=1e-5, atol=1e-6)
 
 
@@ -443,12 +441,12 @@ def test_projection_targets_in_units_of_their_running_statistics():
     overrides = {"model": "ceril", "ppo.proj_normalize": False, "ppo.num_steps": 32}
     trainer = make_train(tiny(**overrides, **{"ppo.normalize_targets": True}))
     after, traj = jax.jit(trainer.rollout)(trainer.init(jax.random.PRNGKey(0)))
-    stats = jax.tree.map(np.asarray, after.params["target_stats"])
+    stats = jax.tree.map(np.asarray, after.normalizer["targets"])
     mu = np.asarray(traj.physics).reshape(-1, 4)
     np.testing.assert_allclose(stats["mean"], numpy_stats(mu)[0], atol=1e-6)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
     out = trainer.model.module.apply(
-        {"params": after.params["params"]},
+        after.params,
         flat(traj.obs),
         jax.tree.map(flat, traj.carry),
         flat(traj.reset),
@@ -457,15 +455,18 @@ def test_projection_targets_in_units_of_their_running_statistics():
     scaled = np.clip((mu - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
     projection = np.asarray(out.projection)
     np.testing.assert_allclose(
-        trainer.projection_loss(after.params, traj), np.abs(projection - scaled).mean(), rtol=1e-5
+        trainer.projection_loss(after.params, after.normalizer, traj), np.abs(projection - scaled).mean(), rtol=1e-5
     )
     plain = make_train(tiny(**overrides))
-    plain_params = {"params": after.params["params"]}
-    np.testing.assert_allclose(plain.projection_loss(plain_params, traj), np.abs(projection - mu).mean(), rtol=1e-5)
+    plain_stats = plain.init(jax.random.PRNGKey(0)).normalizer
+    assert plain_stats == {}
+    np.testing.assert_allclose(
+        plain.projection_loss(after.params, plain_stats, traj), np.abs(projection - mu).mean(), rtol=1e-5
+    )
     # What evaluation films and the diagnostics read: the estimate back in mu's units.
-    in_mu = N.projection_in_mu_units(after.params, projection)
+    in_mu = N.projection_in_mu_units(after.normalizer, projection)
     np.testing.assert_allclose(in_mu, projection * np.sqrt(stats["var"] + 1e-8) + stats["mean"], rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(N.projection_in_mu_units(plain_params, projection), projection)
+    np.testing.assert_array_equal(N.projection_in_mu_units(plain_stats, projection), projection)
 
 
 def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
@@ -500,9 +501,9 @@ def test_evaluate_returns_equal_a_plain_loop_per_episode():
     from ceril_jax.ppo.trainer import make_train
 
     trainer = make_train(tiny(model="state", **{"eval_episodes": 3}))
-    params = trainer.init(jax.random.PRNGKey(0)).params
-    key = jax.random.PRNGKey(7)
-    batched = np.asarray(trainer.evaluate(params, key))
+    runner = trainer.init(jax.random.PRNGKey(0))
+    params, key = runner.params, jax.random.PRNGKey(7)
+    batched = np.asarray(trainer.evaluate(runner.policy_params, key))
     env, module = trainer.eval_env.env, trainer.model.module
     step = jax.jit(env.step)
     greedy = jax.jit(lambda obs: module.apply(params, obs[None], (), jnp.ones(1, bool)).policy.mode()[0])
@@ -561,10 +562,10 @@ def test_ppo_learns_cartpole_from_the_state():
 
     trainer = make_train(C.parse(["env=cartpole", "model=state", "updates_per_chunk=40", "eval_episodes=10"]))
     runner = trainer.init(jax.random.PRNGKey(0))
-    before = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    before = float(np.mean(trainer.evaluate(runner.policy_params, jax.random.PRNGKey(5))))
     for _ in range(3):  # 3 x 40 updates x 256 decisions = 30,720 env steps
         runner, _ = trainer.train_chunk(runner)
-    after = float(np.mean(trainer.evaluate(runner.params, jax.random.PRNGKey(5))))
+    after = float(np.mean(trainer.evaluate(runner.policy_params, jax.random.PRNGKey(5))))
     assert before < 100 and after >= 200, (before, after)
 
 

@@ -20,8 +20,9 @@ from tiny import TINY
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
-# A small model=state run: 32 decisions an update, one update a chunk, 4 chunks.
-TINY = [*TINY, "model=state", "eval_points=2", "total_steps=128"]
+# A small model=state run: 32 decisions an update, one update a chunk, 4 chunks; its
+# input normalised, so that checkpoints hold running statistics beside the parameters.
+TINY = [*TINY, "model=state", "ppo.normalize_obs=true", "eval_points=2", "total_steps=128"]
 
 
 def tree_digest(folder: Path) -> dict[str, str]:
@@ -32,11 +33,12 @@ def tree_digest(folder: Path) -> dict[str, str]:
     }
 
 
-def latest_params(folder: Path):
+def latest_params(folder: Path, parts=("params",)):
     import orbax.checkpoint as ocp
 
     manager = ocp.CheckpointManager(folder.absolute() / "checkpoints")
-    return manager.latest_step(), manager.restore(manager.latest_step())["params"]
+    saved = manager.restore(manager.latest_step())
+    return manager.latest_step(), [saved[part] for part in parts] if len(parts) > 1 else saved[parts[0]]
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +116,35 @@ def test_truncated_latest_checkpoint_resumes_from_the_previous_one(finished_run,
     (step_a, a), (step_b, b) = latest_params(damaged), latest_params(direct)
     assert step_a == step_b > latest
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_checkpoint_with_the_statistics_in_params_resumes_and_evaluates(finished_run, tmp_path, capsys):
+    """Run folders written before the runner had a `normalizer` field kept the running
+    statistics as `params["obs_stats"]`: rewritten in that layout (by hand, from the
+    saved trees), a folder resumes to the same parameters and statistics, bitwise, as a
+    copy resumed from its own checkpoints, and evaluates."""
+    import orbax.checkpoint as ocp
+
+    older, direct = copy_of(finished_run, tmp_path, "older"), copy_of(finished_run, tmp_path, "direct")
+    for folder in ("checkpoints", "best"):
+        manager = ocp.CheckpointManager((older / folder).absolute())
+        for step in manager.all_steps():
+            saved = manager.restore(step)
+            assert set(saved["normalizer"]) == {"obs"}
+            params = {**saved["params"], "obs_stats": saved["normalizer"]["obs"]}
+            layout = {**{k: v for k, v in saved.items() if k != "normalizer"}, "params": params}
+            shutil.rmtree(older / folder / str(step))
+            manager.reload()
+            manager.save(step, args=ocp.args.StandardSave(layout), force=True)
+            manager.wait_until_finished()
+    assert evaluate([f"out={older}", "checkpoint=latest", "episodes=2", "video=false"]) == 0
+    assert main([f"resume={older}", "total_steps=192"]) == 0
+    assert "damaged" not in capsys.readouterr().err
+    assert main([f"resume={direct}", "total_steps=192"]) == 0
+    (step_a, a), (step_b, b) = (latest_params(d, ("params", "normalizer")) for d in (older, direct))
+    assert step_a == step_b > 4 and float(b[1]["obs"]["count"]) > 128  # statistics of every update kept
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
 
 

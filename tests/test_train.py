@@ -181,8 +181,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     step_a, params_a = _final_params(straight)
     step_b, params_b = _final_params(killed)
     assert step_a == step_b >= 10
-    assert float(params_b["obs_stats"]["count"]) > 300  # one per env and decision, restored with the run
-    for a, b in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b)):
+    (_, stats_a), (_, stats_b) = (_final_params(d, part="normalizer") for d in (straight, killed))
+    assert float(stats_b["obs"]["count"]) > 300  # one per env and decision, restored with the run
+    for a, b in zip(jax.tree.leaves((params_a, stats_a)), jax.tree.leaves((params_b, stats_b)), strict=True):
         np.testing.assert_array_equal(a, b)  # bitwise on CPU
     rows = (killed / "metrics.csv").read_text().splitlines()
     assert len(rows) == step_b + 1  # header + one row per update, none duplicated by the resume

@@ -36,12 +36,13 @@ def _numbers(path: Path) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def _final_params(out: Path, step: int | None = None):
+def _final_params(out: Path, step: int | None = None, part: str = "params"):
+    """(step, the runner's `part`) of a run folder's latest (or `step`'s) checkpoint."""
     import orbax.checkpoint as ocp
 
     mngr = ocp.CheckpointManager(out.absolute() / "checkpoints")
     step = mngr.latest_step() if step is None else step
-    return step, mngr.restore(step)["params"]
+    return step, mngr.restore(step)[part]
 
 
 def assert_it_learnt(out: Path) -> None:

@@ -5,10 +5,10 @@ statistics start at mean 0, variance 1 and a pseudo-count of 1e-4, take every ba
 observations the rollout sees (Chan et al.'s parallel update), and normalise as
 `clip((x - mean) / sqrt(var + 1e-8), -10, 10)`. Evaluation reads them unchanged.
 
-The statistics are flax variable collections (`variables["obs_stats"]`,
-`variables["target_stats"]`, `variables["return_stats"]`: dicts of arrays, as
-`batch_stats` is), so they travel with the parameters into checkpoints,
-evaluation and `ceril_jax.evaluate`.
+A run's statistics are its normalizer (brax's `normalizer_params`): a dict holding
+`OBSERVATIONS`, `TARGETS` and `RETURNS` where the run keeps them, apart from the
+model's parameters, in the trainer's `Runner.normalizer`; acting reads it beside the
+parameters (`ppo.trainer.PolicyParams`), checkpoints save it with the runner.
 """
 
 from __future__ import annotations
@@ -16,9 +16,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-OBSERVATIONS = "obs_stats"  # the model's input (model=state: mu)
-TARGETS = "target_stats"  # the projection head's targets (mu): the head predicts mu in these units
-RETURNS = "return_stats"  # the discounted return, whose std scales the rewards (ppo.normalize_reward)
+OBSERVATIONS = "obs"  # the model's input (model=state: mu)
+TARGETS = "targets"  # the projection head's targets (mu): the head predicts mu in these units
+RETURNS = "returns"  # the discounted return, whose std scales the rewards (ppo.normalize_reward)
+# Checkpoints written before the normalizer had its own field kept the statistics in
+# the model's variables, under these names (`ppo.trainer.from_older_layout` moves them).
+VARIABLE_NAMES = {"obs_stats": OBSERVATIONS, "target_stats": TARGETS, "return_stats": RETURNS}
 EPSILON = 1e-8
 CLIP = 10.0
 
@@ -48,10 +51,10 @@ def denormalize(stats: dict, z: jax.Array) -> jax.Array:
     return z * jnp.sqrt(stats["var"] + EPSILON) + stats["mean"]
 
 
-def projection_in_mu_units(variables, projection: jax.Array) -> jax.Array:
+def projection_in_mu_units(normalizer: dict, projection: jax.Array) -> jax.Array:
     """The projection head's estimate of mu in mu's own units: denormalised by the target
     statistics where the run has them (`ppo.normalize_targets`), else as it is."""
-    stats = variables.get(TARGETS)
+    stats = normalizer.get(TARGETS)
     return projection if stats is None else denormalize(stats, projection)
 
 

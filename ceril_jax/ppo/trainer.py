@@ -30,15 +30,18 @@ from ceril_jax.ppo.losses import ProjectionBatch, decision_sequences, join_param
 from ceril_jax.sim.env_api import State
 
 __all__ = [
+    "PolicyParams",
     "ProjectionBatch",
     "Runner",
     "Setup",
     "Trainer",
     "TrainEnv",
+    "from_older_layout",
     "join_params",
     "make_policy",
     "make_setup",
     "make_train",
+    "runner_template",
     "split_params",
 ]
 
@@ -151,12 +154,22 @@ class Stats:
     discounted_return: jax.Array  # [E] discounted return so far (ppo.normalize_reward's statistic)
 
 
-Params = dict[str, Any]  # flax variables: {"params": ...} and the running statistics
+Params = dict[str, Any]  # the model's flax variables: {"params": ...}
+Normalizer = dict[str, dict]  # the running statistics the run keeps (ppo/normalize.py)
+
+
+class PolicyParams(NamedTuple):
+    """What acting reads (brax's `(normalizer_params, policy_params)`): the model's
+    variables and the running statistics its inputs are normalised by."""
+
+    params: Params
+    normalizer: Normalizer
 
 
 @struct.dataclass
 class Runner:
     params: Params
+    normalizer: Normalizer  # updated by the rollout, read by acting; not trained
     opt_state: tuple[optax.OptState, optax.OptState]  # the heads' and the body's
     env_state: State  # batched
     carry: Any  # encoder carry pytree, batched (() for feed-forward models)
@@ -165,6 +178,48 @@ class Runner:
     key: jax.Array
     update: jax.Array  # int32 updates done
     substeps: jax.Array  # int32 sub-steps done, exactly (env steps: substeps / N)
+
+    @property
+    def policy_params(self) -> PolicyParams:
+        return PolicyParams(self.params, self.normalizer)
+
+
+@struct.dataclass
+class _RunnerWithStatisticsInParams:
+    """The runner as checkpoints before `Runner.normalizer` saved it: the running
+    statistics inside `params` (`normalize.VARIABLE_NAMES`)."""
+
+    params: Params
+    opt_state: tuple[optax.OptState, optax.OptState]
+    env_state: State
+    carry: Any
+    reset: jax.Array
+    stats: Stats
+    key: jax.Array
+    update: jax.Array
+    substeps: jax.Array
+
+
+def from_older_layout(template: Runner):
+    """(the older checkpoint layout of `template`, the function that turns a runner
+    restored in it into a `Runner`): `Checkpoints`' fallback, so that run folders
+    written before the normalizer had its own field still resume and evaluate."""
+    names = {new: old for old, new in running.VARIABLE_NAMES.items()}
+    same = {
+        f.name: getattr(template, f.name)
+        for f in dataclasses.fields(template)
+        if f.name not in ("params", "normalizer")
+    }
+    params = {**template.params, **{names[k]: v for k, v in template.normalizer.items()}}
+    older = _RunnerWithStatisticsInParams(params=params, **same)
+
+    def convert(restored: _RunnerWithStatisticsInParams) -> Runner:
+        same = {f.name: getattr(restored, f.name) for f in dataclasses.fields(restored) if f.name != "params"}
+        params = {k: v for k, v in restored.params.items() if k not in running.VARIABLE_NAMES}
+        normalizer = {running.VARIABLE_NAMES[k]: v for k, v in restored.params.items() if k in running.VARIABLE_NAMES}
+        return Runner(params=params, normalizer=normalizer, **same)
+
+    return older, convert
 
 
 class Transition(NamedTuple):
@@ -210,11 +265,12 @@ class Trainer(NamedTuple):
     # (runner, until) -> up to updates_per_chunk updates, stopping once `until` sub-steps
     # (default: the budget) are done, and their metrics
     train_chunk: Callable[..., tuple[Runner, dict[str, jax.Array]]]
-    # (params, batched state, carry, reset, key) -> (state, AgentOutput, action)
-    eval_step: Callable[[Params, State, Any, jax.Array, jax.Array], tuple[State, nets.AgentOutput, jax.Array]]
-    # (params, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
-    projection_loss: Callable[[Params, Transition], jax.Array]
-    evaluate: Callable[[Params, jax.Array], jax.Array]  # (params, key) -> per-episode returns [eval_episodes]
+    # (policy params, batched state, carry, reset, key) -> (state, AgentOutput, action)
+    eval_step: Callable[[PolicyParams, State, Any, jax.Array, jax.Array], tuple[State, nets.AgentOutput, jax.Array]]
+    # (params, normalizer, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
+    projection_loss: Callable[[Params, Normalizer, Transition], jax.Array]
+    # (policy params, key) -> per-episode returns [eval_episodes]
+    evaluate: Callable[[PolicyParams, jax.Array], jax.Array]
     setup: Setup  # what the pieces are bound to
 
     @property
@@ -333,11 +389,12 @@ def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
 
 
 # ----------------------------------------------------------------------------- acting
-def observe(setup: Setup, params: Params, obs, env: TrainEnv | None = None):
+def observe(setup: Setup, normalizer: Normalizer, obs, env: TrainEnv | None = None):
     """The model's input for a batch of observations of `env` (default: the training
-    env), normalised by the running statistics where the variables hold them."""
+    env), normalised by the running statistics where the run keeps them."""
     obs = jax.vmap((env or setup.env).view)(obs)
-    return running.normalize(params[running.OBSERVATIONS], obs) if running.OBSERVATIONS in params else obs
+    stats = normalizer.get(running.OBSERVATIONS)
+    return obs if stats is None else running.normalize(stats, obs)
 
 
 def act(setup: Setup, params: Params, obs, carry, reset, key, greedy=False, valid=None):
@@ -357,14 +414,15 @@ def decision_interval(setup: Setup, state: State, key) -> jax.Array:
     return jnp.full(state.reward.shape, n_max, jnp.int32)
 
 
-def make_policy(setup: Setup, params: Params, deterministic: bool = True):
+def make_policy(setup: Setup, policy_params: PolicyParams, deterministic: bool = True):
     """`policy(state, carry, reset, key) -> (next state, AgentOutput, action)`: one
     decision of a batch of evaluation envs (no auto-reset) at the configured decision
     intervals, greedy or sampled; needs no trainer (brax's `make_policy`)."""
+    params, normalizer = policy_params
 
     def policy(state, carry, reset, key):
         k_act, k_interval = jax.random.split(key)
-        obs = observe(setup, params, state.obs, setup.eval_env)
+        obs = observe(setup, normalizer, state.obs, setup.eval_env)
         out, action = act(
             setup, params, obs, carry, reset, k_act, greedy=deterministic, valid=state.info["frame_valid"]
         )
@@ -381,15 +439,16 @@ def init_runner(setup: Setup, key) -> Runner:
     k_params, k_env, key = jax.random.split(key, 3)
     params = setup.model.init(k_params, 1)
     state_size = setup.env.state_size
-    if p.normalize_obs:
-        params = {**params, running.OBSERVATIONS: running.init_stats(state_size)}
-    if p.normalize_targets:
-        params = {**params, running.TARGETS: running.init_stats(state_size)}
-    if p.normalize_reward:
-        params = {**params, running.RETURNS: running.init_stats(1)}
+    kept = {
+        running.OBSERVATIONS: p.normalize_obs,
+        running.TARGETS: p.normalize_targets,
+        running.RETURNS: p.normalize_reward,
+    }
+    sizes = {running.OBSERVATIONS: state_size, running.TARGETS: state_size, running.RETURNS: 1}
     heads, body = split_params(params)
     return Runner(
         params=params,
+        normalizer={name: running.init_stats(sizes[name]) for name, keep in kept.items() if keep},
         opt_state=(setup.optimisers.heads.init(heads), setup.optimisers.body.init(body)),
         env_state=setup.vreset(jax.random.split(k_env, n)),
         carry=setup.model.initial_carry(n),
@@ -401,24 +460,25 @@ def init_runner(setup: Setup, key) -> Runner:
     )
 
 
-def _observed_statistics(setup: Setup, params: Params, state: State) -> Params:
+def _observed_statistics(setup: Setup, normalizer: Normalizer, state: State) -> Normalizer:
     """The running statistics after this batch's observations and projection targets
     (they take each batch before normalising it, as SB3's VecNormalize)."""
-    p = setup.config.ppo
-    if p.normalize_obs:
-        stats = running.update_stats(params[running.OBSERVATIONS], jax.vmap(setup.env.view)(state.obs))
-        params = {**params, running.OBSERVATIONS: stats}
-    if p.normalize_targets:
-        params = {**params, running.TARGETS: running.update_stats(params[running.TARGETS], state.info["physics"])}
-    return params
+    batches = {
+        running.OBSERVATIONS: lambda: jax.vmap(setup.env.view)(state.obs),
+        running.TARGETS: lambda: state.info["physics"],
+    }
+    return {
+        name: running.update_stats(stats, batches[name]()) if name in batches else stats
+        for name, stats in normalizer.items()
+    }
 
 
-def _final_value(setup: Setup, params: Params, after: State, carry, truncated):
+def _final_value(setup: Setup, policy_params: PolicyParams, after: State, carry, truncated):
     """V of each truncated episode's final observation, with the carry its decision
     produced; evaluated only when some env was truncated, and on its own (the carry is
     not advanced by it: no observation is processed twice)."""
-    n = setup.num_envs
-    final_obs = observe(setup, params, after.obs)
+    n, (params, normalizer) = setup.num_envs, policy_params
+    final_obs = observe(setup, normalizer, after.obs)
     return jax.lax.cond(
         jnp.any(truncated > 0),
         lambda: setup.agent.apply(params, final_obs, carry, jnp.zeros(n, bool), after.info["frame_valid"]).value,
@@ -430,9 +490,9 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
     """One decision of every env: act, step (auto-reset), and the transition it makes."""
     p, n, substeps = setup.config.ppo, setup.num_envs, setup.substeps
     key, k_act, k_reset, k_interval = jax.random.split(runner.key, 4)
-    state = runner.env_state
-    params = _observed_statistics(setup, runner.params, state)
-    obs, valid = observe(setup, params, state.obs), state.info["frame_valid"]
+    state, params = runner.env_state, runner.params
+    normalizer = _observed_statistics(setup, runner.normalizer, state)
+    obs, valid = observe(setup, normalizer, state.obs), state.info["frame_valid"]
     out, action = act(setup, params, obs, runner.carry, runner.reset, k_act, valid=valid)
     merged, after = setup.vstep(
         state, action, jax.random.split(k_reset, n), decision_interval(setup, state, k_interval)
@@ -441,14 +501,14 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
     reward, delta = interval_reward(info["substep_reward"], info["frame_valid"], substeps, p.gamma)
     terminated = info["terminated"].astype(jnp.float32)
     done = after.done
-    final_value = _final_value(setup, params, after, out.carry, done * (1.0 - terminated))
+    final_value = _final_value(setup, PolicyParams(params, normalizer), after, out.carry, done * (1.0 - terminated))
     ep_return = runner.stats.episode_return + after.reward
     discounted = runner.stats.discounted_return * p.gamma**delta + reward
     if p.normalize_reward:
         # SB3's VecNormalize reward scaling: divided by the running std of the
         # discounted return (continuous time: gamma^Delta per decision), not centred.
-        returns_stats = running.update_stats(params[running.RETURNS], discounted[:, None])
-        params = {**params, running.RETURNS: returns_stats}
+        returns_stats = running.update_stats(normalizer[running.RETURNS], discounted[:, None])
+        normalizer = {**normalizer, running.RETURNS: returns_stats}
         reward = running.scale(returns_stats, reward)
     ep_length = runner.stats.episode_length + delta
     transition = Transition(
@@ -473,7 +533,9 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
         dropped=info.get("n_dropped", jnp.zeros(n, jnp.int32)).astype(jnp.float32),
     )
     stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
-    runner = runner.replace(params=params, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key)
+    runner = runner.replace(
+        normalizer=normalizer, env_state=merged, carry=out.carry, reset=done > 0, stats=stats, key=key
+    )
     return runner, transition
 
 
@@ -488,7 +550,7 @@ def targets(setup: Setup, runner: Runner, traj: Transition):
     from the value after the rollout's last decision, from each truncated episode's
     final observation, and not at all where an episode terminated."""
     p, last = setup.config.ppo, runner.env_state
-    last_obs = observe(setup, runner.params, last.obs)
+    last_obs = observe(setup, runner.normalizer, last.obs)
     last_value = setup.agent.apply(runner.params, last_obs, runner.carry, runner.reset, last.info["frame_valid"]).value
     following = next_values(traj.value, last_value, traj.final_value, traj.done)
     return continuous_gae(
@@ -504,7 +566,7 @@ def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, 
     k_heads, k_body = keys
     heads, body = split_params(runner.params)
     opt_state = runner.opt_state
-    target_stats = runner.params.get(running.TARGETS)
+    target_stats = runner.normalizer.get(running.TARGETS)
     if p.anneal_lr:  # from the env steps done, so irregular intervals still end at total_steps
         remaining = jnp.clip(1.0 - runner.substeps / setup.budget, 0.0, 1.0)
         opt_state = losses.scale_learning_rates(p, opt_state, remaining)
@@ -519,13 +581,14 @@ def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, 
         heads, body, opt_state, metrics = losses.joint_update(
             setup.agent, p, setup.optimisers, minibatches, heads, body, opt_state, flat, target_stats, k_heads,
         )  # fmt: skip
-    return {**runner.params, **join_params(heads, body)}, opt_state, metrics
+    return join_params(heads, body), opt_state, metrics
 
 
-def _rollout_metrics(setup: Setup, traj: Transition, params: Params, opt_state) -> dict[str, jax.Array]:
-    """An update's counters and episode statistics, and whether its state is finite."""
+def _rollout_metrics(setup: Setup, traj: Transition, learnt) -> dict[str, jax.Array]:
+    """An update's counters and episode statistics, and whether `learnt` (parameters,
+    statistics, optimiser states) is finite."""
     ended = jnp.sum(traj.done)
-    floats = [x for x in jax.tree.leaves((params, opt_state)) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    floats = [x for x in jax.tree.leaves(learnt) if jnp.issubdtype(x.dtype, jnp.inexact)]
     return dict(
         # 1 while every parameter and optimiser value is finite (the run stops at the first 0)
         finite_state=jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in floats])).astype(jnp.float32),
@@ -547,7 +610,7 @@ def update(setup: Setup, runner: Runner, _=None) -> tuple[Runner, dict[str, jax.
     advantages, returns = targets(setup, runner, traj)
     key, k_heads, k_body = jax.random.split(runner.key, 3)
     params, opt_state, metrics = _learn(setup, runner, traj, advantages, returns, (k_heads, k_body))
-    metrics.update(_rollout_metrics(setup, traj, params, opt_state))
+    metrics.update(_rollout_metrics(setup, traj, (params, runner.normalizer, opt_state)))
     runner = runner.replace(
         params=params,
         opt_state=opt_state,
@@ -573,27 +636,28 @@ def chunk_until(setup: Setup, runner: Runner, until):
     return jax.lax.scan(partial(update_until, setup, until), runner, None, length=setup.config.updates_per_chunk)
 
 
-def projection_loss(setup: Setup, params: Params, traj: Transition) -> jax.Array:
+def projection_loss(setup: Setup, params: Params, normalizer: Normalizer, traj: Transition) -> jax.Array:
     """The encoder's projection loss on a rollout (detached encoder)."""
     p = setup.config.ppo
     heads, body = split_params(params)
     sequences = decision_sequences(traj, p.proj_sequence)
-    _, metrics = losses.body_loss(setup.agent, p, setup.substeps, body, heads, sequences, params.get(running.TARGETS))
+    target_stats = normalizer.get(running.TARGETS)
+    _, metrics = losses.body_loss(setup.agent, p, setup.substeps, body, heads, sequences, target_stats)
     return metrics["projection_loss"]
 
 
 # ----------------------------------------------------------------------------- evaluation
-def eval_step(setup: Setup, params: Params, state: State, carry, reset, key):
+def eval_step(setup: Setup, policy_params: PolicyParams, state: State, carry, reset, key):
     """One decision of a batch of evaluation envs (no auto-reset), greedy unless
     `eval_deterministic=false`: (next state, agent output, action)."""
-    return make_policy(setup, params, setup.config.eval_deterministic)(state, carry, reset, key)
+    return make_policy(setup, policy_params, setup.config.eval_deterministic)(state, carry, reset, key)
 
 
-def evaluate(setup: Setup, params: Params, key) -> jax.Array:
+def evaluate(setup: Setup, policy_params: PolicyParams, key) -> jax.Array:
     """The policy's returns on `eval_episodes` fresh envs with their own seeds, run
     until every episode has ended (at most `max_decisions` decisions)."""
     n = setup.config.eval_episodes
-    policy = make_policy(setup, params, setup.config.eval_deterministic)
+    policy = make_policy(setup, policy_params, setup.config.eval_deterministic)
     k_reset, k_run = jax.random.split(key)
 
     def going(c: EvalCarry):
@@ -625,12 +689,20 @@ def evaluate(setup: Setup, params: Params, key) -> jax.Array:
 
 
 # ----------------------------------------------------------------------------- the trainer
+def runner_template(setup: Setup) -> Runner:
+    """A runner's shapes, dtypes and shardings, nothing computed or compiled: what a
+    checkpoint restores into."""
+    shapes = jax.eval_shape(partial(init_runner, setup), jax.random.PRNGKey(0))
+    shardings = runner_shardings(shapes, setup.mesh)
+    return jax.tree.map(lambda s, where: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=where), shapes, shardings)
+
+
 def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Trainer:
     """A run's pieces bound to its `Setup` (see `Trainer`): `init`, `train_chunk` and
     `evaluate` jitted, the rest plain functions; `observation_transform` as `TrainEnv`'s."""
     setup = make_setup(cfg, observation_transform)
     mesh = setup.mesh
-    shardings = runner_shardings(jax.eval_shape(partial(init_runner, setup), jax.random.PRNGKey(0)), mesh)
+    shardings = jax.tree.map(lambda s: s.sharding, runner_template(setup))
     chunk = jax.jit(
         partial(chunk_until, setup),
         in_shardings=(shardings, replicated(mesh)),
