@@ -148,13 +148,14 @@ def test_detach_encoder_routes_gradients(ceril_small):
         }[which]
 
     norm = lambda g: float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(g["params"]["encoder"])))
+    grad = jax.jit(jax.grad(loss), static_argnums=1)  # compiled, not op by op
     for which in ("actor", "critic"):
-        g = jax.grad(loss)(params, which)
+        g = grad(params, which)
         assert norm(g) == 0.0
         assert float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(g["params"]["heads"]))) > 0
-    assert norm(jax.grad(loss)(params, "projection")) > 0
+    assert norm(grad(params, "projection")) > 0
     attached = spec.module.clone(detach_encoder=False)
-    g = jax.grad(lambda p: attached.apply(p, obs, carry, reset).value.sum())(params)
+    g = jax.jit(jax.grad(lambda p: attached.apply(p, obs, carry, reset).value.sum()))(params)
     assert norm(g) > 0
 
 
@@ -168,7 +169,7 @@ def test_snn_spikes_are_binary_with_surrogate_gradients():
         values = np.unique(np.asarray(s))
         assert set(values.tolist()) <= {0.0, 1.0}
     assert np.asarray(spikes[0]).mean() > 0.01  # it does spike
-    g = jax.grad(lambda p: snn.apply(p, x, carry, jnp.zeros(2, bool))[0].sum())(params)["params"]
+    g = jax.jit(jax.grad(lambda p: snn.apply(p, x, carry, jnp.zeros(2, bool))[0].sum()))(params)["params"]
     # conv_0 reaches the features only through layer-1 spikes: the surrogate carries it.
     assert np.all(np.isfinite(g["conv_0"]["kernel"])) and np.abs(np.asarray(g["conv_0"]["kernel"])).max() > 0
     np.testing.assert_allclose(jax.grad(lambda v: nets.spike(v))(jnp.float32(0.1)), 1 / (1 + 10 * 0.1) ** 2, rtol=1e-6)
@@ -255,11 +256,11 @@ def test_invalid_bins_are_skipped(name):
     x = jax.random.poisson(jax.random.PRNGKey(1), 0.5, (2, 5, 36, 36, 2)).astype(jnp.float32)
     carry = jax.tree.map(lambda c: c + 0.3, spec.initial_carry(2))
     valid = jnp.array([[True, True, True, False, False]] * 2)
-    masked = spec.module.apply(params, x.at[:, 3:].set(0.0), carry, jnp.zeros(2, bool), valid)
+    masked = jax.jit(spec.module.apply)(params, x.at[:, 3:].set(0.0), carry, jnp.zeros(2, bool), valid)
     short = nets.make_model(
         name, obs_shape=(3, 36, 36, 2), action_size=2, discrete=True, state_size=4, channels=(4, 8, 8)
     )
-    ref = short.module.apply(params, x[:, :3], carry, jnp.zeros(2, bool))
+    ref = jax.jit(short.module.apply)(params, x[:, :3], carry, jnp.zeros(2, bool))
     np.testing.assert_allclose(masked.features, ref.features, atol=1e-5)
     for a, b in zip(masked.carry, ref.carry):
         np.testing.assert_allclose(a, b, atol=1e-5)
@@ -409,7 +410,7 @@ def test_integral_channel_through_the_first_layers_linearity(monkeypatch, capaci
             features, new_carry = module.apply(p, inputs, carry, reset, *masks)
             return jnp.sum(features * cot), (features, new_carry)
 
-        return jax.grad(loss, has_aux=True)(params)
+        return jax.jit(jax.grad(loss, has_aux=True))(params)  # one compile, not op by op
 
     want_grad, (want, want_carry) = run(nets.EDeNN(sparse_blocks=0, **opts), explicit, carry[1:])
     if capacity == 30:  # the first layer's dense fallback (only) gives NaNs

@@ -330,12 +330,11 @@ def test_heads_train_on_the_cached_projection():
     )
     runner = trainer.init(jax.random.PRNGKey(0))
     rollout, flat = jax.jit(trainer.rollout), lambda x: x.reshape((-1,) + x.shape[2:])
+    apply = jax.jit(trainer.model.module.apply)
     cached, projection, reset, later = [], [], [], runner
     for _ in range(6):  # consecutive rollouts: the history carries across them, and episodes restart
         later, traj = rollout(later)
-        out = trainer.model.module.apply(
-            runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid)
-        )
+        out = apply(runner.params, flat(traj.obs), jax.tree.map(flat, traj.carry), flat(traj.reset), flat(traj.valid))
         cached.append(traj.head_input)
         projection.append(np.asarray(out.projection).reshape(traj.head_input.shape[:2] + (4,)))  # CartPole's mu
         reset.append(np.asarray(traj.reset)[..., None])
@@ -445,7 +444,7 @@ def test_projection_targets_in_units_of_their_running_statistics():
     mu = np.asarray(traj.physics).reshape(-1, 4)
     np.testing.assert_allclose(stats["mean"], numpy_stats(mu)[0], atol=1e-6)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    out = trainer.model.module.apply(
+    out = jax.jit(trainer.model.module.apply)(
         after.params,
         flat(traj.obs),
         jax.tree.map(flat, traj.carry),

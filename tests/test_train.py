@@ -157,9 +157,7 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_points=3"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     straight = tmp_path / "straight"
-    subprocess.run(
-        [sys.executable, "-m", "ceril_jax.train", *args, f"out={straight}"], check=True, env=env, capture_output=True
-    )
+    assert main(args + [f"out={straight}"]) == 0
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
         [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"],
@@ -368,7 +366,7 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
             "ceril_jax.train",
             "env=cartpole",
             "model=state",
-            "total_steps=8192",
+            "total_steps=2048",
             f"out={tmp_path / 'r'}",
         ],
         env=dict(env, JAX_PLATFORMS="cpu"),
@@ -380,6 +378,6 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
     assert lines and all(line.startswith(("run folder: ", "training on cpu")) for line in lines), lines
     printed = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]  # the summary alone
     assert len(printed) == 1 and printed[0]["status"] == "finished"
-    # The run stops at its budget, not at the end of its last chunk: 8,192 env steps and
-    # less than one more update of 8 envs x 32 decisions (it trained 10,198 before).
-    assert 8192 <= printed[0]["env_steps"] < 8192 + 256
+    # The run stops at its budget, not at the end of its last chunk (10 updates, 2,560
+    # decisions): 2,048 env steps and less than one more update of 8 envs x 32 decisions.
+    assert 2048 <= printed[0]["env_steps"] < 2048 + 256

@@ -631,8 +631,10 @@ def update_until(setup: Setup, until, runner: Runner, _=None):
 
 
 def chunk_until(setup: Setup, runner: Runner, until):
-    """Up to `updates_per_chunk` updates, stopping once `until` sub-steps are done."""
-    until = jnp.minimum(until, setup.budget)
+    """Up to `updates_per_chunk` updates, stopping once `until` sub-steps are done
+    (`until`: the budget or an evaluation point before it). The budget is not a constant
+    of the program: runs that differ only in `total_steps` share one executable (without
+    `ppo.anneal_lr`, whose schedule reads it)."""
     return jax.lax.scan(partial(update_until, setup, until), runner, None, length=setup.config.updates_per_chunk)
 
 
@@ -698,8 +700,9 @@ def runner_template(setup: Setup) -> Runner:
 
 
 def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], jax.Array] | None = None) -> Trainer:
-    """A run's pieces bound to its `Setup` (see `Trainer`): `init`, `train_chunk` and
-    `evaluate` jitted, the rest plain functions; `observation_transform` as `TrainEnv`'s."""
+    """A run's pieces bound to its `Setup` (see `Trainer`): `init`, `train_chunk`,
+    `evaluate` and `projection_loss` jitted, the rest plain functions;
+    `observation_transform` as `TrainEnv`'s."""
     setup = make_setup(cfg, observation_transform)
     mesh = setup.mesh
     shardings = jax.tree.map(lambda s: s.sharding, runner_template(setup))
@@ -719,7 +722,7 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         targets=partial(targets, setup),
         train_chunk=train_chunk,
         eval_step=partial(eval_step, setup),
-        projection_loss=partial(projection_loss, setup),
+        projection_loss=jax.jit(partial(projection_loss, setup)),
         evaluate=jax.jit(partial(evaluate, setup)),
         setup=setup,
     )
