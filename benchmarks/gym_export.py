@@ -92,12 +92,9 @@ def env_rate(envs, decisions: int, repeats: int, seed: int = 0) -> float:
 def sb3_rate(cfg: C.TrainConfig, make_env, updates: int) -> float:
     """Decisions/s of SB3 PPO + NatureCNN learning `updates` updates on `make_env`'s
     envs, after one untimed update."""
-    from stable_baselines3.common.env_util import make_vec_env
     from train_throughput import sb3_ppo
 
-    model, venv = sb3_ppo(cfg)
-    venv.close()
-    model.set_env(make_vec_env(make_env, n_envs=cfg.ppo.num_envs, seed=cfg.seed))
+    model, _ = sb3_ppo(cfg, make_env)
     per_update = cfg.ppo.num_envs * cfg.ppo.num_steps
     model.learn(per_update)
     t0 = time.perf_counter()
@@ -142,9 +139,7 @@ def sb3_learning(cfg: C.TrainConfig, make_env, seconds: float, eval_every: int, 
     from stable_baselines3.common.evaluation import evaluate_policy
     from train_throughput import sb3_ppo
 
-    model, venv = sb3_ppo(cfg)
-    venv.close()
-    model.set_env(make_vec_env(make_env, n_envs=cfg.ppo.num_envs, seed=cfg.seed))
+    model, _ = sb3_ppo(cfg, make_env)
     evaluation = make_vec_env(make_env, n_envs=1, seed=cfg.seed + 1000)
     chunk = eval_every * cfg.ppo.num_envs * cfg.ppo.num_steps
     rows, trained = [], 0.0

@@ -155,14 +155,15 @@ def sb3_config(ceril: C.TrainConfig, *overrides: str) -> C.TrainConfig:
     return C.parse(["env=cartpole", "model=naturecnn_e", f"sim.substeps={ceril.sim.substeps}", *overrides])
 
 
-def sb3_ppo(cfg: C.TrainConfig):
-    """SB3's PPO with its NatureCNN on `GymEventFrames`, at `cfg`'s envs, rollout length,
-    epochs, minibatch, heads and PPO constants: (model, its vectorised envs)."""
+def sb3_ppo(cfg: C.TrainConfig, make_env=None):
+    """SB3's PPO with its NatureCNN on `make_env`'s envs (default: `GymEventFrames(cfg)`),
+    at `cfg`'s envs, rollout length, epochs, minibatch, heads and PPO constants: (model,
+    its vectorised envs)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
     p, hidden = cfg.ppo, list(cfg.net.hidden)
-    venv = make_vec_env(GymEventFrames, n_envs=p.num_envs, seed=cfg.seed, env_kwargs=dict(cfg=cfg))
+    venv = make_vec_env(make_env or (lambda: GymEventFrames(cfg)), n_envs=p.num_envs, seed=cfg.seed)
     model = PPO(
         "CnnPolicy",
         venv,

@@ -130,7 +130,10 @@ class Checkpoints:
 
     def restore(self, manager, runner_template, step=None):
         step = manager.latest_step() if step is None else step
-        restore = lambda template: manager.restore(step, args=self._ocp.args.StandardRestore(_abstract(template)))  # noqa: E731
+
+        def restore(template):
+            return manager.restore(step, args=self._ocp.args.StandardRestore(_abstract(template)))
+
         try:
             return restore(runner_template)
         except Exception as error:  # orbax raises many types for a tree it cannot match

@@ -342,12 +342,6 @@ def evaluation_key(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(seed), EVALUATION_STREAM)
 
 
-def _learnt(runner) -> dict:
-    """What a checkpoint must hold finite: the parameters, the running statistics and
-    the optimiser states."""
-    return {"params": runner.params, "normalizer": runner.normalizer, "opt_state": runner.opt_state}
-
-
 def leaf_finiteness(tree, seeds: bool = False) -> jax.Array:
     """[leaves] (with `seeds`: [leaves, seeds]) whether each float leaf of `tree` is finite."""
     leaves = [x for x in jax.tree.leaves(tree) if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)]
@@ -509,7 +503,7 @@ class _Program:
         runner = self.runner
         self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
         self.evaluate = self.evaluate.lower(runner.policy_params, self.eval_keys()).compile()
-        self.finiteness = jax.jit(partial(leaf_finiteness, seeds=self.vmapped)).lower(_learnt(runner)).compile()
+        self.finiteness = jax.jit(partial(leaf_finiteness, seeds=self.vmapped)).lower(runner.learnt).compile()
 
     def train(self, progress: bool, stop: dict) -> None:
         """Chunks until every run is done or stopped (a signal in `stop["signal"]`)."""
@@ -574,10 +568,10 @@ class _Program:
             return False
         new_runner, metrics = result
         elapsed = time.perf_counter() - t_chunk
-        finite = np.asarray(jax.device_get(self.finiteness(_learnt(new_runner))))
+        finite = np.asarray(jax.device_get(self.finiteness(new_runner.learnt)))
         for i in list(training):
             record, mine = records[i], self.pick(metrics, i)
-            fault = nonfinite(mine, finite[:, i] if self.vmapped else finite, _learnt(new_runner))
+            fault = nonfinite(mine, finite[:, i] if self.vmapped else finite, new_runner.learnt)
             if fault is None:
                 record.log_chunk(mine, elapsed)
                 continue

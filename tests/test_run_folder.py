@@ -16,7 +16,7 @@ from ceril_jax import run_folder
 from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
-from tiny import TINY
+from tiny import TINY, _checkpoint, _final_params
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
@@ -31,14 +31,6 @@ def tree_digest(folder: Path) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file()
     }
-
-
-def latest_params(folder: Path, parts=("params",)):
-    import orbax.checkpoint as ocp
-
-    manager = ocp.CheckpointManager(folder.absolute() / "checkpoints")
-    saved = manager.restore(manager.latest_step())
-    return manager.latest_step(), [saved[part] for part in parts] if len(parts) > 1 else saved[parts[0]]
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +105,7 @@ def test_truncated_latest_checkpoint_resumes_from_the_previous_one(finished_run,
     assert f"checkpoint {damaged / 'checkpoints' / str(latest)} is damaged" in err
     assert (damaged / "damaged" / f"checkpoints-{latest}").is_dir()
     assert main([f"resume={direct}", "total_steps=192"]) == 0
-    (step_a, a), (step_b, b) = latest_params(damaged), latest_params(direct)
+    (step_a, a), (step_b, b) = _final_params(damaged), _final_params(direct)
     assert step_a == step_b > latest
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)
@@ -142,9 +134,9 @@ def test_a_checkpoint_with_the_statistics_in_params_resumes_and_evaluates(finish
     assert main([f"resume={older}", "total_steps=192"]) == 0
     assert "damaged" not in capsys.readouterr().err
     assert main([f"resume={direct}", "total_steps=192"]) == 0
-    (step_a, a), (step_b, b) = (latest_params(d, ("params", "normalizer")) for d in (older, direct))
-    assert step_a == step_b > 4 and float(b[1]["obs"]["count"]) > 128  # statistics of every update kept
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    (step_a, a), (step_b, b) = _checkpoint(older), _checkpoint(direct)
+    assert step_a == step_b > 4 and float(b["normalizer"]["obs"]["count"]) > 128  # statistics of every update kept
+    for x, y in zip(*(jax.tree.leaves((s["params"], s["normalizer"])) for s in (a, b)), strict=True):
         np.testing.assert_array_equal(x, y)
 
 
@@ -199,7 +191,7 @@ def test_full_disk_stops_the_run_and_keeps_the_last_checkpoint(finished_run, tmp
     assert f"no space left on device writing {out / 'metrics.csv'}" in err and "update 2" in err
     assert not list(out.glob("*.tmp")) and not (out / "eval.json").exists()
     monkeypatch.setattr(run_folder, "_write_file", real_write)
-    step, _ = latest_params(out)
+    step, _ = _final_params(out)
     assert step == 2
     assert main([f"resume={out}"]) == 0  # the kept checkpoint continues the run
     assert (

@@ -18,7 +18,7 @@ import ceril_jax
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-from tiny import TINY, _final_params, _numbers, assert_it_learnt
+from tiny import TINY, _checkpoint, _final_params, _numbers, assert_it_learnt
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
@@ -176,13 +176,11 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
         [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True
     )
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    step_a, params_a = _final_params(straight)
-    step_b, params_b = _final_params(killed)
+    (step_a, a), (step_b, b) = _checkpoint(straight), _checkpoint(killed)
     assert step_a == step_b >= 10
-    (_, stats_a), (_, stats_b) = (_final_params(d, part="normalizer") for d in (straight, killed))
-    assert float(stats_b["obs"]["count"]) > 300  # one per env and decision, restored with the run
-    for a, b in zip(jax.tree.leaves((params_a, stats_a)), jax.tree.leaves((params_b, stats_b)), strict=True):
-        np.testing.assert_array_equal(a, b)  # bitwise on CPU
+    assert float(b["normalizer"]["obs"]["count"]) > 300  # one per env and decision, restored with the run
+    for x, y in zip(*(jax.tree.leaves((s["params"], s["normalizer"])) for s in (a, b)), strict=True):
+        np.testing.assert_array_equal(x, y)  # bitwise on CPU
     rows = (killed / "metrics.csv").read_text().splitlines()
     assert len(rows) == step_b + 1  # header + one row per update, none duplicated by the resume
     evals = [

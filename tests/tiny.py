@@ -36,13 +36,18 @@ def _numbers(path: Path) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def _final_params(out: Path, step: int | None = None, part: str = "params"):
-    """(step, the runner's `part`) of a run folder's latest (or `step`'s) checkpoint."""
+def _checkpoint(out: Path, step: int | None = None):
+    """(step, the saved runner as nested dicts) of a run folder's latest (or `step`'s) checkpoint."""
     import orbax.checkpoint as ocp
 
     mngr = ocp.CheckpointManager(out.absolute() / "checkpoints")
     step = mngr.latest_step() if step is None else step
-    return step, mngr.restore(step)[part]
+    return step, mngr.restore(step)
+
+
+def _final_params(out: Path, step: int | None = None):
+    step, saved = _checkpoint(out, step)
+    return step, saved["params"]
 
 
 def assert_it_learnt(out: Path) -> None:

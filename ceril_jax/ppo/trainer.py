@@ -183,6 +183,12 @@ class Runner:
     def policy_params(self) -> PolicyParams:
         return PolicyParams(self.params, self.normalizer)
 
+    @property
+    def learnt(self) -> dict:
+        """What training changes and a checkpoint must hold finite: the parameters, the
+        running statistics and the optimiser states."""
+        return {"params": self.params, "normalizer": self.normalizer, "opt_state": self.opt_state}
+
 
 @struct.dataclass
 class _RunnerWithStatisticsInParams:
@@ -439,16 +445,15 @@ def init_runner(setup: Setup, key) -> Runner:
     k_params, k_env, key = jax.random.split(key, 3)
     params = setup.model.init(k_params, 1)
     state_size = setup.env.state_size
-    kept = {
-        running.OBSERVATIONS: p.normalize_obs,
-        running.TARGETS: p.normalize_targets,
-        running.RETURNS: p.normalize_reward,
+    sizes = {
+        running.OBSERVATIONS: state_size if p.normalize_obs else 0,
+        running.TARGETS: state_size if p.normalize_targets else 0,
+        running.RETURNS: 1 if p.normalize_reward else 0,
     }
-    sizes = {running.OBSERVATIONS: state_size, running.TARGETS: state_size, running.RETURNS: 1}
     heads, body = split_params(params)
     return Runner(
         params=params,
-        normalizer={name: running.init_stats(sizes[name]) for name, keep in kept.items() if keep},
+        normalizer={name: running.init_stats(size) for name, size in sizes.items() if size},
         opt_state=(setup.optimisers.heads.init(heads), setup.optimisers.body.init(body)),
         env_state=setup.vreset(jax.random.split(k_env, n)),
         carry=setup.model.initial_carry(n),
@@ -463,14 +468,14 @@ def init_runner(setup: Setup, key) -> Runner:
 def _observed_statistics(setup: Setup, normalizer: Normalizer, state: State) -> Normalizer:
     """The running statistics after this batch's observations and projection targets
     (they take each batch before normalising it, as SB3's VecNormalize)."""
-    batches = {
-        running.OBSERVATIONS: lambda: jax.vmap(setup.env.view)(state.obs),
-        running.TARGETS: lambda: state.info["physics"],
-    }
-    return {
-        name: running.update_stats(stats, batches[name]()) if name in batches else stats
-        for name, stats in normalizer.items()
-    }
+    normalizer = dict(normalizer)
+    if running.OBSERVATIONS in normalizer:
+        normalizer[running.OBSERVATIONS] = running.update_stats(
+            normalizer[running.OBSERVATIONS], jax.vmap(setup.env.view)(state.obs)
+        )
+    if running.TARGETS in normalizer:
+        normalizer[running.TARGETS] = running.update_stats(normalizer[running.TARGETS], state.info["physics"])
+    return normalizer
 
 
 def _final_value(setup: Setup, policy_params: PolicyParams, after: State, carry, truncated):
@@ -585,8 +590,8 @@ def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, 
 
 
 def _rollout_metrics(setup: Setup, traj: Transition, learnt) -> dict[str, jax.Array]:
-    """An update's counters and episode statistics, and whether `learnt` (parameters,
-    statistics, optimiser states) is finite."""
+    """An update's counters and episode statistics, and whether `learnt`
+    (`Runner.learnt`) is finite."""
     ended = jnp.sum(traj.done)
     floats = [x for x in jax.tree.leaves(learnt) if jnp.issubdtype(x.dtype, jnp.inexact)]
     return dict(
@@ -610,15 +615,9 @@ def update(setup: Setup, runner: Runner, _=None) -> tuple[Runner, dict[str, jax.
     advantages, returns = targets(setup, runner, traj)
     key, k_heads, k_body = jax.random.split(runner.key, 3)
     params, opt_state, metrics = _learn(setup, runner, traj, advantages, returns, (k_heads, k_body))
-    metrics.update(_rollout_metrics(setup, traj, (params, runner.normalizer, opt_state)))
-    runner = runner.replace(
-        params=params,
-        opt_state=opt_state,
-        key=key,
-        update=runner.update + 1,
-        substeps=runner.substeps + metrics["substeps"],
-    )
-    return runner, metrics
+    runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
+    metrics.update(_rollout_metrics(setup, traj, runner.learnt))
+    return runner.replace(substeps=runner.substeps + metrics["substeps"]), metrics
 
 
 def update_until(setup: Setup, until, runner: Runner, _=None):
