@@ -333,6 +333,14 @@ class TrainConfig:
         _check(self.model in MODELS, "model", self.model, str(list(MODELS)))
         _check(self.preset in PRESET_NAMES, "preset", self.preset, str(list(PRESET_NAMES)))
         _check(self.total_steps > 0, "total_steps", self.total_steps, "> 0")
+        # The sub-step counter is int32, and a run ends up to one update past its budget.
+        largest = (2**31 - 1) // self.sim.substeps - self.ppo.num_envs * self.ppo.num_steps
+        _check(
+            self.total_steps <= largest,
+            "total_steps",
+            self.total_steps,
+            f"<= {largest} with sim.substeps={self.sim.substeps}",
+        )
         _check(self.updates_per_chunk >= 1, "updates_per_chunk", self.updates_per_chunk, ">= 1")
         _check(self.eval_points >= 1, "eval_points", self.eval_points, ">= 1")
         _check(self.eval_episodes >= 1, "eval_episodes", self.eval_episodes, ">= 1")

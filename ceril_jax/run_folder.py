@@ -10,11 +10,19 @@
   checkpoint to a temporary folder and renames it when complete, and removes temporary
   folders it finds.
 - A write that fails for lack of disk space raises `DiskFullError`, naming the file.
+- A run killed between any two of its writes resumes: a checkpoint of a step that is
+  already on disk (written by the killed process) is replaced, not refused. The fault
+  injection `CERIL_EXIT_AFTER=<write>[:<n>]` ends the process (`os._exit`) right after
+  the n-th write of that name (`WRITES`; tests/test_train.py kills a run at each).
+- Host state is data: JSON with arrays and bytes as base64 (`encode_host_state`); a run
+  folder never holds a pickle, so resuming someone else's folder runs none of its code.
 """
 
 from __future__ import annotations
 
+import base64
 import errno
+import json
 import os
 import re
 import shutil
@@ -22,9 +30,29 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 
 # Files whose presence means a folder holds a run.
 RUN_FILES = ("config.yaml", "metrics.csv", "evals.json", "eval.json", "checkpoints", "best")
+
+
+# The writes of a run, in the order a chunk makes them (`CERIL_EXIT_AFTER` names one).
+WRITES = ("metrics.csv", "host_state", "checkpoint", "best", "evals.json", "curve.png", "eval.json")
+EXIT_AFTER = "CERIL_EXIT_AFTER"
+EXIT_CODE = 86  # what an injected fault exits with
+_written: dict[str, int] = {}
+
+
+def written(name: str) -> None:
+    """Mark one write of `name` (one of `WRITES`) as done; the fault injection's hook."""
+    assert name in WRITES, name
+    _written[name] = _written.get(name, 0) + 1
+    point = os.environ.get(EXIT_AFTER)
+    if point:
+        target, _, count = point.partition(":")
+        if target == name and _written[name] == int(count or 1):
+            sys.stderr.flush()
+            os._exit(EXIT_CODE)
 
 
 class RunFolderError(ValueError):
@@ -120,7 +148,11 @@ class Checkpoints:
         )
 
     def save(self, manager, step: int, runner) -> None:
+        """Save `runner` as `step`, replacing a checkpoint of that step left by a killed
+        process (the resumed run computed the same update again)."""
         try:
+            if step in manager.all_steps():
+                manager.delete(step)
             manager.save(step, args=self._ocp.args.StandardSave(runner), force=True)
             manager.wait_until_finished()
         except OSError as e:
@@ -182,6 +214,55 @@ class Checkpoints:
         damaged.mkdir(exist_ok=True)
         shutil.move(str(manager.directory / str(step)), str(damaged / f"{manager.directory.name}-{step}"))
         manager.reload()
+
+
+def encode_host_state(tree) -> bytes:
+    """A host env's saved state (nested dicts and lists of numbers, strings, None, NumPy
+    arrays and scalars, bytes) as JSON: data a reader decodes without running code."""
+
+    def encode(x):
+        if isinstance(x, dict):
+            return {"dict": [[encode(k), encode(v)] for k, v in x.items()]}
+        if isinstance(x, (list, tuple)):
+            return {"list" if isinstance(x, list) else "tuple": [encode(v) for v in x]}
+        if isinstance(x, bytes):
+            return {"bytes": base64.b64encode(x).decode()}
+        if isinstance(x, (np.ndarray, np.generic)):
+            a = np.asarray(x)
+            return {"array": base64.b64encode(a.tobytes()).decode(), "dtype": a.dtype.str, "shape": list(a.shape),
+                    "scalar": isinstance(x, np.generic)}  # fmt: skip
+        if x is None or isinstance(x, (bool, int, float, str)):
+            return {"value": x}
+        raise TypeError(f"host state holds a {type(x).__name__}, which is not data")
+
+    return json.dumps(encode(tree)).encode()
+
+
+def decode_host_state(data: bytes):
+    """`encode_host_state`'s tree back; ValueError for anything else."""
+
+    def decode(x):
+        if not isinstance(x, dict) or len(x.keys() - {"dtype", "shape", "scalar"}) != 1:
+            raise ValueError(f"not an encoded host state: {str(x)[:80]}")
+        if "dict" in x:
+            return {decode(k): decode(v) for k, v in x["dict"]}
+        if "list" in x or "tuple" in x:
+            items = [decode(v) for v in x.get("list", x.get("tuple"))]
+            return items if "list" in x else tuple(items)
+        if "bytes" in x:
+            return base64.b64decode(x["bytes"])
+        if "array" in x:
+            dtype = np.dtype(x["dtype"])
+            if dtype.hasobject:
+                raise ValueError("an object array is not data")
+            a = np.frombuffer(base64.b64decode(x["array"]), dtype).reshape(x["shape"]).copy()
+            return a[()] if x["scalar"] else a
+        return x["value"]
+
+    try:
+        return decode(json.loads(data))
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"not an encoded host state ({type(e).__name__}: {e})") from None
 
 
 def _first_line(error: Exception) -> str:

@@ -19,7 +19,6 @@ import dataclasses
 import io
 import json
 import os
-import pickle
 import signal
 import sys
 import time
@@ -39,8 +38,11 @@ from ceril_jax.run_folder import (
     RunFolderError,
     atomic_write,
     check_fresh,
+    decode_host_state,
+    encode_host_state,
     numbered_folder,
     remove_temporaries,
+    written,
 )
 from ceril_jax.sim.gym_bridge import HOST_ENV_RAISED
 
@@ -171,6 +173,7 @@ class _Record:
             evals_path = self.out / "evals.json"
             if evals_path.exists():
                 self.evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done]
+            self.draw_curve()  # the killed process may have died before drawing it
         self.update, self.substeps = int(runner.update), int(runner.substeps)
         return runner
 
@@ -207,6 +210,7 @@ class _Record:
                     self.writer.add_scalar(k, v, int(row["env_steps"]))
         self.update += chunk
         self.write(self.out / "metrics.csv", _csv_text(self.rows))
+        written("metrics.csv")
 
     def log_evaluation(self, returns: np.ndarray, runner) -> None:
         """An evaluation of the policy in `runner` (this run's): evals.json, the curve,
@@ -224,44 +228,66 @@ class _Record:
         self.writer.add_scalar("eval_return", self.evals[-1]["mean_return"], int(row["env_steps"]))
         if self.evals[-1]["mean_return"] >= max(e["mean_return"] for e in self.evals):
             self.ckpt.save(self.ckpt.best, self.update, runner)
+            written("best")
         self.write(self.out / "evals.json", json.dumps(self.evals, indent=1))
-        if self.primary:
+        written("evals.json")
+        self.draw_curve()
+
+    def draw_curve(self) -> None:
+        if self.primary and self.evals:
             cfg = self.cfg
             plots.run_curve(self.evals, self.out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
+            written("curve.png")
+
+    def evaluation_missing(self, budget: int) -> bool:
+        """Whether the evaluation point the run has passed last has no evaluation: a run
+        killed after its checkpoint and before its evaluation's writes resumes there."""
+        k = C.evaluation_points_reached(self.substeps, budget, self.cfg.eval_points)
+        point = -(-k * budget // self.cfg.eval_points)  # its sub-steps
+        n = self.cfg.sim.substeps
+        return k > 0 and (not self.evals or round(self.evals[-1]["env_steps"] * n) < point)
 
     def save(self, runner) -> None:
+        """The checkpoint of the update done, with the host envs' state written first
+        (a kill between the two leaves the older checkpoint with its own host state)."""
         if self.saved == self.update:  # already on disk (a stop right after a checkpoint)
             return
-        self.ckpt.save(self.ckpt.latest, self.update, runner)
-        self.saved = self.update
         if self.host is not None:
             self._save_host(runner)
+        self.ckpt.save(self.ckpt.latest, self.update, runner)
+        written("checkpoint")
+        self.saved = self.update
+        if self.host is not None:  # the files of checkpoints orbax has removed go too
+            kept = {self._host_path(s).name for s in self.ckpt.latest.all_steps()}
+            for path in (self.out / "host_state").glob(f"*.process{jax.process_index()}.*"):
+                if path.name not in kept:
+                    path.unlink()
 
     def _host_path(self, step: int) -> Path:
-        return self.out / "host_state" / f"{step}.process{jax.process_index()}.pkl"
+        return self.out / "host_state" / f"{step}.process{jax.process_index()}.json"
 
     def _save_host(self, runner) -> None:
-        """The host envs' state beside the checkpoint of the same update (every process
-        its own envs'), where they can save it and it is the state `runner` steps on;
-        files of checkpoints orbax has removed go too."""
+        """The host envs' state of the update done (every process its own envs'), where
+        they can save it and it is the state `runner` steps on, as data."""
         saved = self.host.host_state(_first_token(runner))
-        folder = self.out / "host_state"
         if saved is not None:
-            folder.mkdir(exist_ok=True)
-            atomic_write(self._host_path(self.update), pickle.dumps(saved))
-        kept = {self._host_path(s).name for s in self.ckpt.latest.all_steps()}
-        for path in folder.glob(f"*.process{jax.process_index()}.pkl") if folder.exists() else ():
-            if path.name not in kept:
-                path.unlink()
+            (self.out / "host_state").mkdir(exist_ok=True)
+            atomic_write(self._host_path(self.update), encode_host_state(saved))
+            written("host_state")
 
     def _restore_host(self, step: int, runner, fresh_episodes):
         path = self._host_path(step)
         if not path.exists():
-            reason = "it cannot save its emulator state"
+            older = path.with_suffix(".pkl")  # written before host state was data: never unpickled
+            reason = (
+                f"its host state {older} is a pickle, which is not read (it could run code)"
+                if older.exists()
+                else "it cannot save its emulator state"
+            )
         else:
             try:
-                exact = self.host.restore_host_state(pickle.loads(path.read_bytes()))  # the run's own file
-            except Exception as e:  # a damaged file: the episodes start anew
+                exact = self.host.restore_host_state(decode_host_state(path.read_bytes()))
+            except (ValueError, KeyError) as e:  # a damaged file or another vector's: the episodes start anew
                 reason = f"its saved host state {path} is unusable ({type(e).__name__}: {e})"
             else:
                 if not exact:
@@ -327,6 +353,7 @@ class _Record:
             )
             try:
                 self.write(self.out / "eval.json", json.dumps(summary, indent=1))
+                written("eval.json")
             except DiskFullError as e:
                 self.disk_full(e)
                 summary["status"] = self.status
@@ -524,9 +551,10 @@ class _Program:
         self.compile()
         training = [i for i, r in enumerate(records) if r.training]
         try:
-            while training and self._chunk(training):
-                for i in training:
-                    records[i].save(self.pick(self.runner, i))
+            # A run resumed from a checkpoint whose evaluation was not written makes it first.
+            missing = [i for i, r in enumerate(records) if r.evaluation_missing(self.budget)]
+            going = not missing or self._evaluate(training, missing)
+            while going and training and self._chunk(training):
                 self._show(bar, [records[i] for i in training])
                 training = [i for i in training if records[i].training]
                 if stop["signal"] is not None:
@@ -586,6 +614,8 @@ class _Program:
         if not training:  # every run stopped on non-finite values
             return False
         self.runner = new_runner
+        for i in training:  # the checkpoint before the evaluation's writes (a resume makes a missing one)
+            records[i].save(self.pick(new_runner, i))
         due = [i for i in training if self.reached(records[i]) > before[i] or not records[i].training]
         return not due or self._evaluate(training, due)
 
@@ -718,6 +748,9 @@ def seed_configs(argv: list[str]) -> list[C.TrainConfig] | None:
     base = C.parse(argv)
     if not base.seeds:
         return None
+    from ceril_jax.ppo.trainer import env_options
+
+    env_options(base)  # the checks that need the env, as for one run
     if any(a.startswith("seed=") for a in argv) or base.resume:
         raise ValueError("seed= cannot be given with seeds=, nor resume= (resume each seed's folder on its own)")
     if _coordinated(base):

@@ -2,6 +2,7 @@
 Pong frames, jit and vmap, auto-reset, and the error cases (also inside the trainer)."""
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import jax
@@ -324,43 +325,89 @@ def _evals(out):
 BRIDGED_STATE = TINY + ["env=gym:CartPole-v1", "model=state", "ppo.num_steps=16", "ppo.minibatch_size=16"]
 
 
+# About 31 env steps an update, evaluations at a third of the 192 env steps each (the
+# first at update 3). The observation statistics resume with the parameters.
+FAULT_ARGS = BRIDGED_STATE + ["ppo.normalize_obs=true", "eval_points=3", "total_steps=192"]
+# The processes of one run, each ended right after the n-th write of a name (counted in
+# that process) and the next resuming it: every write point in turn, the first kills in
+# the chunk of the first evaluation (after its checkpoint, then after each of its writes).
+FAULTS = (
+    "checkpoint:first",  # before the evaluation's writes: the resume makes it
+    "best:1",  # best/ written by that resume, evals.json not
+    "evals.json:1",
+    "curve.png:2",  # the curve of the next evaluation (the first is drawn on restoring)
+    "metrics.csv:1",
+    "host_state:1",  # the next checkpoint's host state written, the checkpoint not
+    "checkpoint:1",
+    "eval.json:1",  # the run complete
+)
+
+
 @pytest.mark.slow
-def test_bridged_run_killed_and_resumed_equals_an_uninterrupted_run(tmp_path):
-    """SIGKILL after the first checkpoints, then `resume=`: CartPole's host state saved
-    beside each checkpoint is put back, so metrics, evaluations (at updates 4, 7, 11 and
-    14: the kill falls before the first), the best checkpoint and the final evaluation
-    are the uninterrupted run's."""
+def test_a_run_killed_after_each_write_resumes_to_the_uninterrupted_run(tmp_path):
+    """A run's process ended right after each kind of write in turn (the fault injection
+    `CERIL_EXIT_AFTER`), each time resumed with `resume=`: metrics, evaluations, the best
+    checkpoint, the final parameters and the summary are the uninterrupted run's
+    (CartPole's host state saved beside each checkpoint is put back)."""
     import os
-    import signal
     import subprocess
     import sys
-    import time
 
-    args = BRIDGED_STATE + ["eval_points=4", "total_steps=448"]
+    from ceril_jax.run_folder import EXIT_AFTER, EXIT_CODE
+
+    from tiny import _checkpoint
+
     straight, killed = tmp_path / "straight", tmp_path / "killed"
-    assert main(args + [f"out={straight}"]) == 0
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"],
-        env=dict(os.environ, JAX_PLATFORMS="cpu"),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 120
-    while time.time() < deadline and not (killed / "host_state" / "2.process0.pkl").exists():
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (killed / "eval.json").exists(), "the run finished before the kill"
+    assert main(FAULT_ARGS + [f"out={straight}"]) == 0
+    first = _evals(straight)[0]["update"]
+    command = [sys.executable, "-m", "ceril_jax.train", *FAULT_ARGS, f"out={killed}"]
+    for fault in FAULTS:
+        fault = fault.replace("first", str(first))
+        env = dict(os.environ, JAX_PLATFORMS="cpu", **{EXIT_AFTER: fault})
+        proc = subprocess.run(command, env=env, capture_output=True, text=True)
+        assert proc.returncode == EXIT_CODE, (fault, proc.stderr[-2000:])
+        assert fault.startswith("eval.json") != (not (killed / "eval.json").exists()), fault
+        command = [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"]
     assert main([f"resume={killed}"]) == 0
     rows = _metrics(killed)
-    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= 7
+    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= 6
     assert rows == _metrics(straight)
-    assert _evals(killed) == _evals(straight)
+    assert _evals(killed) == _evals(straight) and len(_evals(killed)) == 3
     a, b = (json.loads((d / "eval.json").read_text()) for d in (straight, killed))
-    assert {k: a[k] for k in ("mean_return", "best_mean_return", "updates")} == {
-        k: b[k] for k in ("mean_return", "best_mean_return", "updates")
-    }
+    same = ("status", "mean_return", "std_return", "env_steps", "best_mean_return", "best_env_steps", "updates")
+    assert {k: a[k] for k in same} == {k: b[k] for k in same}
     assert sorted(p.name for p in (killed / "best").iterdir()) == sorted(p.name for p in (straight / "best").iterdir())
+    (step_a, want), (step_b, got) = _checkpoint(straight), _checkpoint(killed)
+    assert step_a == step_b == len(rows)
+    for x, y in zip(jax.tree.leaves(want["params"]), jax.tree.leaves(got["params"]), strict=True):
+        np.testing.assert_array_equal(x, y)  # bitwise on CPU
+    kept = sorted(p.name for p in (killed / "host_state").iterdir())
+    assert kept == [f"{u}.process0.json" for u in (len(rows) - 1, len(rows))]
+
+
+def test_a_crafted_host_state_runs_no_code_on_resume(tmp_path, capsys):
+    """Host state is read as data: a pickle that would write a file when loaded, put
+    where the run's host state is (and where older versions kept it), is not loaded; the
+    resume starts new episodes and says why."""
+    import pickle
+
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.write_text, (marker, "ran"))
+
+    out = tmp_path / "run"
+    assert main(BRIDGED_STATE + ["eval_points=1", "total_steps=64", f"out={out}"]) == 0
+    saved = max((out / "host_state").iterdir(), key=lambda p: int(p.name.split(".")[0]))
+    crafted = pickle.dumps(Payload())
+    saved.write_bytes(crafted)
+    saved.with_suffix(".pkl").write_bytes(crafted)
+    capsys.readouterr()
+    assert main([f"resume={out}", "total_steps=128"]) == 0
+    assert not marker.exists()
+    said = [line for line in capsys.readouterr().err.splitlines() if "new episodes" in line]
+    assert len(said) == 1 and "unusable" in said[0] and str(saved) in said[0]
 
 
 def test_host_env_that_cannot_save_its_state_resumes_with_new_episodes(tmp_path, capsys):

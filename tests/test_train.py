@@ -18,7 +18,7 @@ import ceril_jax
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-from tiny import TINY, _checkpoint, _final_params, _numbers, assert_it_learnt
+from tiny import TINY, _final_params, _numbers, assert_it_learnt
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
@@ -148,50 +148,6 @@ def tensorboard_images(folder: Path) -> list[str]:
             tags += [v.tag for v in event.summary.value if v.HasField("image")]
             i += 16 + length
     return tags
-
-
-def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
-    # With the observation statistics, which must resume with the parameters.
-    # Evaluations at updates 4, 7 and 10 (a third of the budget each): the kill (after
-    # checkpoint 2) falls before the first.
-    args = TINY + ["model=state", "ppo.normalize_obs=true", "total_steps=320", "eval_points=3"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    straight = tmp_path / "straight"
-    assert main(args + [f"out={straight}"]) == 0
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 120
-    while time.time() < deadline and not any((killed / "checkpoints").glob("2")):
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert any((killed / "checkpoints").glob("*")), "no checkpoint before the kill"
-    assert not (killed / "eval.json").exists(), "the run finished before the kill"
-    resumed = subprocess.run(
-        [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"], env=env, capture_output=True, text=True
-    )
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    (step_a, a), (step_b, b) = _checkpoint(straight), _checkpoint(killed)
-    assert step_a == step_b >= 10
-    assert float(b["normalizer"]["obs"]["count"]) > 300  # one per env and decision, restored with the run
-    for x, y in zip(*(jax.tree.leaves((s["params"], s["normalizer"])) for s in (a, b)), strict=True):
-        np.testing.assert_array_equal(x, y)  # bitwise on CPU
-    rows = (killed / "metrics.csv").read_text().splitlines()
-    assert len(rows) == step_b + 1  # header + one row per update, none duplicated by the resume
-    evals = [
-        [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((d / "evals.json").read_text())]
-        for d in (straight, killed)
-    ]
-    # each evaluation at the first update whose env steps reach k / 3 of the budget
-    steps = _numbers(killed / "metrics.csv")["env_steps"]
-    points = [int(np.argmax(steps >= k * 320 / 3)) + 1 for k in (1, 2, 3)]
-    assert evals[0] == evals[1] and [e["update"] for e in evals[0]] == points
-    assert [p.name for p in (killed / "best").iterdir()] == [p.name for p in (straight / "best").iterdir()]
 
 
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):

@@ -223,16 +223,17 @@ _PLAIN = (np.ndarray, np.generic, int, float, bool, str, type(None))
 
 
 def snapshot(env) -> dict | None:
-    """What restores a host env's episode exactly (`restore`), or None where it cannot
-    be saved: ALE's emulator state with its RNG (`cloneState(include_rng=True)`), or a
-    gymnasium classic-control env's plain attributes (`state` among them); with the
-    env's generator and the time limit's step count."""
+    """What restores a host env's episode exactly (`restore`), as plain data (numbers,
+    arrays, bytes: `run_folder.encode_host_state` writes it), or None where it cannot be
+    saved: ALE's emulator state with its RNG (`cloneState(include_rng=True)`, as its
+    `serialize()` bytes), or a gymnasium classic-control env's plain attributes (`state`
+    among them); with the env's generator and the time limit's step count."""
     base = env.unwrapped
     if hasattr(base, "ale"):
         # ALE keeps the action a sticky repeat applies (the last one) outside its state:
         # with sticky actions, a restored env's first frames may repeat another action.
         sticky = base.ale.getFloat("repeat_action_probability") > 0
-        saved = {"ale": base.ale.cloneState(include_rng=True), "sticky": sticky}
+        saved = {"ale": base.ale.cloneState(include_rng=True).serialize(), "sticky": sticky}
     elif type(base).__module__.startswith("gymnasium.envs.classic_control."):
         saved = {"attributes": {k: copy.deepcopy(v) for k, v in vars(base).items() if isinstance(v, _PLAIN)}}
     else:
@@ -246,7 +247,7 @@ def restore(env, saved: dict) -> None:
     """Put a `snapshot` back into an env made with the same id and options."""
     base = env.unwrapped
     if "ale" in saved:
-        base.ale.restoreState(saved["ale"])
+        base.ale.restoreState(ale_py.ALEState(saved["ale"]))
     else:
         for name, value in saved["attributes"].items():
             setattr(base, name, copy.deepcopy(value))
