@@ -230,6 +230,7 @@ def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
         ("seeds=0,0", "each seed once"),
         ("seeds=0,1 seed=2", "seed= cannot be given with seeds="),
         ("seeds=0,1 env=pong", "host-bridged"),
+        ("seeds=0,1 sim.disturbance.target=leg", "sim.disturbance.target"),  # a check that needs the env
     ],
 )
 def test_bad_seeds_are_named_before_anything_is_written(args, needle, capsys, tmp_path):
