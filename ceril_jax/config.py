@@ -374,8 +374,15 @@ ENV_SETTINGS: dict[str, dict[str, Any]] = {
     "pendulum": {"total_steps": 400_000},
     "mountaincar": {"sim": {"height": 40, "width": 80}, "total_steps": 1_000_000},
     # Pong through the host bridge: N = 4 emulator frames per decision (Atari's usual
-    # frame skip), 84 x 84 grey frames.
-    "pong": {"sim": {"substeps": 4, "height": 84, "width": 84}, "total_steps": 1_200_000},
+    # frame skip), 84 x 84 grey frames. Evaluations every 100k decisions (0.6M and 1.0M,
+    # the paper's two statements, among them) of 8 games: a game lasts thousands of
+    # decisions, and 20 games at 20 points cost about a third of a run's time.
+    "pong": {
+        "sim": {"substeps": 4, "height": 84, "width": 84},
+        "total_steps": 1_200_000,
+        "eval_points": 12,
+        "eval_episodes": 8,
+    },
 }
 
 
