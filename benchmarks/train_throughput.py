@@ -45,42 +45,9 @@ from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
-from ceril_jax.timing import TrainerOptions, machine, median_seconds
+from ceril_jax.timing import TrainerOptions, encoder_flops, machine, matmul_gflops, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
-
-
-def matmul_gflops(n=2048, repeats=5):
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n))
-    f = jax.jit(lambda a: a @ a)
-    f(a).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f(a).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return 2 * n**3 / min(times) / 1e9
-
-
-def encoder_flops(cfg, model) -> float:
-    """Forward FLOPs of one sample's encoder pass (convs over every bin, then Dense)."""
-    from ceril_jax.nets.edec import stack_shapes
-
-    if model.module.encoder is None:
-        return 0.0
-    enc = model.module.encoder
-    shape = model.obs_shape
-    bins, (h, w, cin) = (shape[0], shape[1:]) if len(shape) == 4 else (1, shape)
-    flops, c_prev = (
-        0.0,
-        cin + (1 if getattr(enc, "integrate", 0.0) else 0),
-    )  # the event integral is one more input channel
-    for (ho, wo, c), k in zip(stack_shapes(h, w, enc.channels, enc.kernels, enc.strides), enc.kernels):
-        flops += 2 * ho * wo * k * k * c_prev * c * bins
-        c_prev = c
-    if hasattr(enc, "features"):
-        flops += 2 * ho * wo * c_prev * enc.features
-    return flops
 
 
 class GymEventFrames(gym.Wrapper):

@@ -1,6 +1,6 @@
 """Timing helpers of the benchmark scripts (`benchmarks/`): the machine line their
-output starts with, a median wall time, and the options of the scripts that time the
-trainer."""
+output starts with, a median wall time, the machine's matmul rate and a model's FLOP
+count beside it, and the options of the scripts that time the trainer."""
 
 from __future__ import annotations
 
@@ -44,6 +44,40 @@ def median_seconds_chained(fn, state, repeats: int) -> tuple[float, object]:
         state = jax.block_until_ready(fn(state))[0]
         times.append(time.perf_counter() - t0)
     return float(np.median(times)), state
+
+
+def matmul_gflops(n=2048, repeats=5):
+    """This machine's rate on a jitted n x n float32 matmul (the best of `repeats`), GFLOP/s."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n))
+    f = jax.jit(lambda a: a @ a)
+    f(a).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(a).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / min(times) / 1e9
+
+
+def encoder_flops(cfg, model) -> float:
+    """Forward FLOPs of one sample's encoder pass (convs over every bin, then Dense)."""
+    from ceril_jax.nets.edec import stack_shapes
+
+    if model.module.encoder is None:
+        return 0.0
+    enc = model.module.encoder
+    shape = model.obs_shape
+    bins, (h, w, cin) = (shape[0], shape[1:]) if len(shape) == 4 else (1, shape)
+    flops, c_prev = (
+        0.0,
+        cin + (1 if getattr(enc, "integrate", 0.0) else 0),
+    )  # the event integral is one more input channel
+    for (ho, wo, c), k in zip(stack_shapes(h, w, enc.channels, enc.kernels, enc.strides), enc.kernels):
+        flops += 2 * ho * wo * k * k * c_prev * c * bins
+        c_prev = c
+    if hasattr(enc, "features"):
+        flops += 2 * ho * wo * c_prev * enc.features
+    return flops
 
 
 def run_in_checkout(tree: Path, argv: list[str]) -> dict:

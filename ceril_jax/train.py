@@ -154,7 +154,8 @@ class _Record:
         path = self.out / "config.yaml"
         before = OmegaConf.to_container(OmegaConf.load(path)).get("provenance", []) if self.cfg.resume else []
         self.provenance = before + [code_version()]
-        saved = {**C.to_dict(self.cfg), "provenance": self.provenance}
+        folders = {k: recorded_folder(getattr(self.cfg, k)) for k in ("out", "resume")}
+        saved = {**C.to_dict(self.cfg), **folders, "provenance": self.provenance}
         self.write(path, OmegaConf.to_yaml(OmegaConf.create(saved)))
         self.ckpt = Checkpoints(self.out, older_layout=from_older_layout)
 
@@ -358,6 +359,16 @@ class _Record:
                 self.disk_full(e)
                 summary["status"] = self.status
         return summary
+
+
+def recorded_folder(folder: str) -> str:
+    """How config.yaml records a run folder: relative to the working directory the run
+    was started in, or by its name where it lies elsewhere (no path of the machine that
+    trained it)."""
+    if not folder:
+        return folder
+    path = Path(folder).absolute()
+    return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else path.name
 
 
 # The evaluation envs' stream of a seed's key (`fold_in`): no seed's training key.

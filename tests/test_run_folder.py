@@ -65,6 +65,23 @@ def test_without_out_runs_are_numbered(tmp_path, monkeypatch):
     assert load_config(["env=gym:Acrobot-v1", "model=state"]).out == str(Path("runs") / "gym_Acrobot-v1_state_1")
 
 
+def test_config_records_the_run_folder_without_the_machines_paths(finished_run, tmp_path, monkeypatch):
+    """config.yaml holds `out` (and `resume`) relative to the working directory, or by
+    the folder's name where it lies elsewhere: a committed run names no path of the
+    machine that trained it."""
+    from omegaconf import OmegaConf
+
+    def recorded(folder):
+        return OmegaConf.load(folder / "config.yaml")
+
+    work = tmp_path / "work"
+    copy = copy_of(finished_run, work, "runs")
+    monkeypatch.chdir(work)
+    assert main([f"resume={copy.absolute()}"]) == 0  # an absolute path under the working directory
+    assert (recorded(copy).out, recorded(copy).resume) == ("runs", "runs")
+    assert recorded(finished_run).out == "first"  # elsewhere (pytest's folder): its name
+
+
 def test_resume_applies_allowed_overrides_and_cleans_temporaries(finished_run, tmp_path, capsys):
     out = copy_of(finished_run, tmp_path)
     (out / "metrics.csv.tmp").write_text("half a file")

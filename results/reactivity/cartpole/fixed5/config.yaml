@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 0
 total_steps: 540000
-out: /work/main/results/reactivity/cartpole/fixed5
+out: results/reactivity/cartpole/fixed5
 resume: ''
 updates_per_chunk: 10
 eval_points: 20

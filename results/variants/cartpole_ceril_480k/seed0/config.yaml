@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 0
 total_steps: 480000
-out: /work/main/results/variants/cartpole_ceril_480k/seed0
+out: results/variants/cartpole_ceril_480k/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 1
 total_steps: 480000
-out: /work/main/results/variants/cartpole_ceril_480k/seed1
+out: results/variants/cartpole_ceril_480k/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 2
 total_steps: 480000
-out: /work/main/results/variants/cartpole_ceril_480k/seed2
+out: results/variants/cartpole_ceril_480k/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

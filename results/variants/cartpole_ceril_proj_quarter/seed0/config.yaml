@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 0
 total_steps: 720000
-out: /work/main/results/variants/cartpole_ceril_proj_quarter/seed0
+out: results/variants/cartpole_ceril_proj_quarter/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 0
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_state_anneal_lr_32envs/seed0
+out: results/variants/mountaincar_state_anneal_lr_32envs/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 1
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_state_hidden256/seed1
+out: results/variants/mountaincar_state_hidden256/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

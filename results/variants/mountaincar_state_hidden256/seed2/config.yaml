@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 2
 total_steps: 1000000
-out: /work/main/results/variants/mountaincar_state_hidden256/seed2
+out: results/variants/mountaincar_state_hidden256/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

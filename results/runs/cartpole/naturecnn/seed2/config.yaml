@@ -3,7 +3,7 @@ model: naturecnn
 preset: best
 seed: 2
 total_steps: 720000
-out: /work/main/results/runs/cartpole/naturecnn/seed2
+out: results/runs/cartpole/naturecnn/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: snn
 preset: best
 seed: 0
 total_steps: 720000
-out: /work/main/results/runs/cartpole/snn/seed0
+out: results/runs/cartpole/snn/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

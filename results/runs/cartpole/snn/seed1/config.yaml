@@ -3,7 +3,7 @@ model: snn
 preset: best
 seed: 1
 total_steps: 720000
-out: /work/main/results/runs/cartpole/snn/seed1
+out: results/runs/cartpole/snn/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

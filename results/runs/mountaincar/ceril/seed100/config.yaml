@@ -3,8 +3,8 @@ model: ceril
 preset: best
 seed: 100
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/ceril/seed100
-resume: /work/main/results/runs/mountaincar/ceril/seed100
+out: results/runs/mountaincar/ceril/seed100
+resume: results/runs/mountaincar/ceril/seed100
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20

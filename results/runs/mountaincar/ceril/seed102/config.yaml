@@ -3,7 +3,7 @@ model: ceril
 preset: best
 seed: 102
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/ceril/seed102
+out: results/runs/mountaincar/ceril/seed102
 resume: ''
 updates_per_chunk: 10
 eval_points: 20

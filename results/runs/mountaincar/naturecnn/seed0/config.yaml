@@ -3,7 +3,7 @@ model: naturecnn
 preset: best
 seed: 0
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/naturecnn/seed0
+out: results/runs/mountaincar/naturecnn/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

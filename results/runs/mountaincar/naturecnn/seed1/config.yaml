@@ -3,7 +3,7 @@ model: naturecnn
 preset: best
 seed: 1
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/naturecnn/seed1
+out: results/runs/mountaincar/naturecnn/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

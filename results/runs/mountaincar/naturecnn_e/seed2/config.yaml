@@ -3,7 +3,7 @@ model: naturecnn_e
 preset: best
 seed: 2
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/naturecnn_e/seed2
+out: results/runs/mountaincar/naturecnn_e/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

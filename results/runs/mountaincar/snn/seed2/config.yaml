@@ -3,7 +3,7 @@ model: snn
 preset: best
 seed: 2
 total_steps: 1000000
-out: /work/main/results/runs/mountaincar/snn/seed2
+out: results/runs/mountaincar/snn/seed2
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: naturecnn
 preset: best
 seed: 0
 total_steps: 400000
-out: /work/main/results/runs/pendulum/naturecnn/seed0
+out: results/runs/pendulum/naturecnn/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

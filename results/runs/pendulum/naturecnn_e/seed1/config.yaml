@@ -3,7 +3,7 @@ model: naturecnn_e
 preset: best
 seed: 1
 total_steps: 400000
-out: /work/main/results/runs/pendulum/naturecnn_e/seed1
+out: results/runs/pendulum/naturecnn_e/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

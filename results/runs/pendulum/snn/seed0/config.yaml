@@ -3,7 +3,7 @@ model: snn
 preset: best
 seed: 0
 total_steps: 400000
-out: /work/main/results/runs/pendulum/snn/seed0
+out: results/runs/pendulum/snn/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

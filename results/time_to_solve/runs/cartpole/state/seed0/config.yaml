@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 0
 total_steps: 720000
-out: /work/main/results/time_to_solve/runs/cartpole/state/seed0
+out: results/time_to_solve/runs/cartpole/state/seed0
 resume: ''
 updates_per_chunk: 10
 eval_every: 2

@@ -3,7 +3,7 @@ model: state
 preset: best
 seed: 1
 total_steps: 720000
-out: /work/main/results/time_to_solve/runs/cartpole/state/seed1
+out: results/time_to_solve/runs/cartpole/state/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
