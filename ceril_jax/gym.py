@@ -151,12 +151,13 @@ def _outputs(spec: Spec, state) -> dict:
     )
 
 
-def _reset_to(spec: Spec, q) -> Any:
-    """A JAX state starting from internal state q (gymnasium's `unwrapped.state` layout)."""
+def _reset_to(spec: Spec, q, key) -> Any:
+    """A JAX state starting from internal state q (gymnasium's `unwrapped.state` layout);
+    `key` seeds its event camera (its noise, its per-pixel thresholds), as a reset's does."""
     state = spec.base.reset_to(q)
     if spec.env is spec.base:
         return state
-    return spec.env._start(state, jax.random.PRNGKey(0))
+    return spec.env._start(state, key)
 
 
 def _rgb_array(frame) -> jax.Array:
@@ -185,7 +186,7 @@ def _single_env(env: str, options: tuple):
         spec,
         jax.jit(lambda key: _with_outputs(spec, spec.env.reset(key))),
         jax.jit(lambda state, action: _with_outputs(spec, spec.env.step(state, action))),
-        jax.jit(lambda q: _with_outputs(spec, _reset_to(spec, q))),
+        jax.jit(lambda q, key: _with_outputs(spec, _reset_to(spec, q, key))),
         jax.jit(lambda state: _rgb_array(_frame(spec, state))),
     )
 
@@ -213,7 +214,7 @@ class CerilEnv(gymnasium.Env):
             self._key = jax.random.PRNGKey(seed)
         self._key, key = jax.random.split(self._key)
         if options and "state" in options:
-            result = self._start(jnp.asarray(options["state"], jnp.float32))
+            result = self._start(jnp.asarray(options["state"], jnp.float32), key)
         else:
             result = self._reset(key)
         self._state, out = result
@@ -269,11 +270,11 @@ class CerilVectorEnv(VectorEnv):
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
-        self._key, key = jax.random.split(self._key)
+        self._key, key, k_start = jax.random.split(self._key, 3)
         self._state, out = self._reset(key)
         if options and "state" in options:
             mask = jnp.ones(self.num_envs, bool)
-            self._state, out = self._reset_to(self._state, self._q(options["state"]), mask)
+            self._state, out = self._reset_to(self._state, self._q(options["state"]), mask, k_start)
         self._done = np.zeros(self.num_envs, bool)
         return np.asarray(out["obs"]), _numpy_info(out["info"])
 
@@ -281,7 +282,8 @@ class CerilVectorEnv(VectorEnv):
         """Start the episodes of the envs where `mask` [num_envs] is true from internal
         states q [num_envs, ...] (the others go on); their new observations [num_envs, ...]."""
         mask = np.asarray(mask, bool)
-        self._state, out = self._reset_to(self._state, self._q(q), jnp.asarray(mask))
+        self._key, key = jax.random.split(self._key)
+        self._state, out = self._reset_to(self._state, self._q(q), jnp.asarray(mask), key)
         self._done = self._done & ~mask
         return np.asarray(out["obs"])
 
@@ -314,8 +316,9 @@ def _vector_reset(spec: Spec, num_envs: int, key):
     return states, jax.vmap(partial(_outputs, spec))(states)
 
 
-def _vector_reset_to(spec: Spec, states, q, mask):
-    states = _where(mask, jax.vmap(partial(_reset_to, spec))(q), states)
+def _vector_reset_to(spec: Spec, states, q, mask, key):
+    keys = jax.random.split(key, mask.shape[0])
+    states = _where(mask, jax.vmap(partial(_reset_to, spec))(q, keys), states)
     return states, jax.vmap(partial(_outputs, spec))(states)
 
 

@@ -107,6 +107,25 @@ def test_seeds_reproduce_and_differ():
     assert len({tuple(x) for x in runs[0][0]}) == 4  # every env its own first state
 
 
+def test_envs_started_from_one_state_draw_their_own_camera_noise():
+    """`reset(options={"state": q})` and `reset_to` seed each env's event camera from the
+    reset's seed, as a plain reset does: four envs started in the same state see shot
+    noise of their own, and the same seed repeats it."""
+    envs = gym.make_vec("ceril_jax/CartPole-v1", num_envs=4, obs="event_frame", shot_noise_rate=2.0, **SMALL)
+    q = np.array([0.0, 0.0, 0.05, 0.0], np.float32)
+
+    def frames(seed):
+        envs.reset(seed=seed, options={"state": q})
+        first = [envs.step(np.zeros(4, int))[0] for _ in range(3)]
+        envs.reset_to(q, np.ones(4, bool))
+        return np.stack(first + [envs.step(np.zeros(4, int))[0] for _ in range(3)])
+
+    a, b = frames(7), frames(7)
+    np.testing.assert_array_equal(a, b)
+    for t in (0, 3):  # after each way of starting from q
+        assert len({x.tobytes() for x in a[t]}) == 4, "envs started from one state share one noise draw"
+
+
 @pytest.mark.parametrize(
     "options, named",
     [
