@@ -15,7 +15,6 @@ import sys
 import time
 from dataclasses import dataclass
 
-import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,12 +22,12 @@ import numpy as np
 from ceril_jax import cli, sim
 from ceril_jax import events as ev
 from ceril_jax.cli import check
-from ceril_jax.sim.gym_bridge import resolve
+from ceril_jax.sim.gym_bridge import make_host_env, resolve
 from ceril_jax.timing import machine, median_seconds
 
 
 def time_plain(env_id, kwargs, num_envs, frames_per_env, repeats):
-    envs = [gym.make(env_id, render_mode="rgb_array", **kwargs) for _ in range(num_envs)]
+    envs = [make_host_env(env_id, render_mode="rgb_array", **kwargs) for _ in range(num_envs)]
     for i, env in enumerate(envs):
         env.reset(seed=i)
     rng = np.random.default_rng(0)

@@ -16,7 +16,6 @@ import sys
 import time
 from dataclasses import dataclass
 
-import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,6 +26,7 @@ from sim_throughput import GYM_IDS, random_actions, time_jax
 from ceril_jax import cli, sim
 from ceril_jax import events as ev
 from ceril_jax.cli import check
+from ceril_jax.sim.gym_bridge import make_host_env
 from ceril_jax.timing import machine
 
 
@@ -56,7 +56,7 @@ class NumpyESIM:
 
 
 def time_reference(name, resolution, seconds, repeats):
-    env = gym.make(GYM_IDS[name], render_mode="rgb_array")
+    env = make_host_env(GYM_IDS[name], render_mode="rgb_array")
     env.reset(seed=0)
     grey = lambda: (
         np.asarray(Image.fromarray(env.render()).convert("L").resize(resolution[::-1], Image.BOX), np.float32) / 255.0

@@ -14,7 +14,6 @@ import sys
 import time
 from dataclasses import dataclass
 
-import gymnasium as gym
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +21,7 @@ from PIL import Image
 
 from ceril_jax import cli, sim
 from ceril_jax.cli import check
+from ceril_jax.sim.gym_bridge import make_host_env
 from ceril_jax.timing import machine, median_seconds
 
 GYM_IDS = {"cartpole": "CartPole-v1", "pendulum": "Pendulum-v1", "mountaincar": "MountainCar-v0"}
@@ -59,7 +59,7 @@ def time_jax(env, num_envs, steps, repeats, make_run=None):
 
 
 def time_gym(name, resolution, seconds, repeats):
-    env = gym.make(GYM_IDS[name], render_mode="rgb_array")
+    env = make_host_env(GYM_IDS[name], render_mode="rgb_array")
     env.reset(seed=0)
     env.render()
     rates = []

@@ -45,6 +45,7 @@ from ceril_jax.events.simulator import EventConfig
 from ceril_jax.nets import ENCODER_OPTIONS
 from ceril_jax.ppo.trainer import make_train
 from ceril_jax.sim import render as R
+from ceril_jax.sim.gym_bridge import make_host_env
 from ceril_jax.timing import TrainerOptions, encoder_flops, machine, matmul_gflops, median_seconds
 
 SB3_NATURECNN_CHANNELS = (32, 64, 64)  # stable_baselines3.common.torch_layers.NatureCNN
@@ -62,7 +63,7 @@ class GymEventFrames(gym.Wrapper):
 
     def __init__(self, cfg: C.TrainConfig):
         s, e = cfg.sim, cfg.events
-        env = gym.make("CartPole-v1", render_mode="rgb_array", max_episode_steps=500 * s.substeps)
+        env = make_host_env("CartPole-v1", render_mode="rgb_array", max_episode_steps=500 * s.substeps)
         env.unwrapped.tau /= s.substeps
         super().__init__(env)
         self.substeps, self.size = s.substeps, (s.width, s.height)

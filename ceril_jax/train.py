@@ -44,7 +44,6 @@ from ceril_jax.run_folder import (
     remove_temporaries,
     written,
 )
-from ceril_jax.sim.gym_bridge import HOST_ENV_RAISED
 
 METRIC_KEYS = (
     "update",
@@ -306,14 +305,11 @@ class _Record:
         )
         return fresh_episodes(runner)
 
-    def stop_on_error(self, error: Exception, runner) -> None:
-        """Save `runner` (the last good state) and say why the run stopped."""
-        lines = [line for line in str(error).splitlines() if line.strip()]
-        # A host env's own message (it names the env and the step) is the useful line of
-        # the runtime error that carries it out of the compiled program.
-        reason = next((line for line in lines if HOST_ENV_RAISED in line), lines[0] if lines else type(error).__name__)
+    def stop_on_error(self, fault: Exception, runner) -> None:
+        """Save `runner` (the last good state) and say why the run stopped (a host env's
+        `HostEnvError`, which names the env and the step)."""
         self.save(runner)
-        self.fail(f"stopped: {reason.strip()}; checkpoint saved at update {self.update}")
+        self.fail(f"stopped: {fault}; checkpoint saved at update {self.update}")
 
     def fail(self, status: str) -> None:
         self.status = status
@@ -411,12 +407,6 @@ def nonfinite(metrics: dict, finite_leaves: np.ndarray, tree) -> tuple[int, str]
         return None
     first = min(bad.values())
     return first, "; ".join(k for k, v in bad.items() if v == first)
-
-
-def host_env_failed(error: Exception) -> bool:
-    """Whether a runtime error carries a host env's own exception (the fault a bridged env
-    may meet at run time), not a fault of the program."""
-    return HOST_ENV_RAISED in str(error)
 
 
 def _first_token(runner) -> int:
@@ -584,11 +574,13 @@ class _Program:
         """`compute()`, or None where a host env raised (then the runs stop, saving)."""
         try:
             return compute()
-        except jax.errors.JaxRuntimeError as e:
-            if not host_env_failed(e):
+        except jax.errors.JaxRuntimeError:
+            envs = {id(e.base): e.base for e in (self.trainer.env, self.trainer.eval_env) if e.host_backed}
+            faults = [env.fault for env in envs.values() if env.fault is not None]
+            if not faults:  # not a host env's own error: a fault of the program
                 raise
             for i in training:  # the host env raised: keep what was learnt
-                self.records[i].stop_on_error(e, self.pick(self.runner, i))
+                self.records[i].stop_on_error(faults[0], self.pick(self.runner, i))
             return None
 
     def _chunk(self, training: list[int]) -> bool:

@@ -2,6 +2,7 @@ import os
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # gymnasium's pygame renders headless (references in the tests)
 
 # Most of the suite's time is XLA compiling small programs, and most of that is LLVM
 # optimising them. The tests check numbers, not speed: compile without LLVM's

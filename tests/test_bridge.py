@@ -4,6 +4,7 @@ Pong frames, jit and vmap, auto-reset, and the error cases (also inside the trai
 import json
 from pathlib import Path
 
+import ale_py
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ import pytest
 
 from ceril_jax import events as ev
 from ceril_jax import sim
-from ceril_jax.sim.gym_bridge import PONG_LABELS, host_seed
+from ceril_jax.sim.gym_bridge import PONG_LABELS, HostEnvError, host_seed
 from ceril_jax.train import main
 
 from tiny import assert_it_learnt
@@ -52,6 +53,7 @@ class _NoRender(_Toy):
     metadata = {"render_modes": ["human"], "render_fps": 50}
 
 
+gym.register_envs(ale_py)  # gymnasium's own Pong, the reference
 gym.register("CerilTest/Toy-v0", entry_point=_Toy)
 gym.register("CerilTest/Failing-v0", entry_point=_Toy, kwargs={"fail_at": 6})
 gym.register("CerilTest/NoRender-v0", entry_point=_NoRender)
@@ -256,14 +258,49 @@ def test_bad_physics_index_is_a_clear_error():
         sim.make("gym:CartPole-v1", physics_index=(4,))
 
 
+def test_importing_the_package_changes_nothing_outside_it():
+    """No side effects on import: SDL's video driver is set and ALE's ids registered
+    where a host env is made, not when `ceril_jax` is imported."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os, gymnasium as gym, ceril_jax.sim, ceril_jax.train, ceril_jax.gym\n"
+        "print('SDL_VIDEODRIVER' in os.environ, 'ALE/Pong-v5' in gym.registry)\n"
+        "ceril_jax.sim.make('pong', resolution=(21, 16))\n"
+        "print('SDL_VIDEODRIVER' in os.environ, 'ALE/Pong-v5' in gym.registry)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("SDL_VIDEODRIVER", "DISPLAY", "WAYLAND_DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False", "True", "True"]
+
+
 def test_host_error_names_env_and_step():
     env = sim.make("gym:CerilTest/Failing-v0", substeps=2, resolution=16)
     state = env.reset(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     state = step(state, 1)
     state = step(state, 1)
+    assert env.fault is None
     with pytest.raises(Exception, match=r"CerilTest/Failing-v0.*raised during step 2.*toy emulator fault"):
         jax.block_until_ready(step(state, 1))
+    # XLA carries the text out of the callback; the env keeps the error itself, typed, for the trainer
+    assert isinstance(env.fault, HostEnvError) and isinstance(env.fault.__cause__, FloatingPointError)
+    assert "host env 0" in str(env.fault)
+
+
+def test_a_program_error_that_quotes_a_host_message_is_not_a_host_fault(tmp_path):
+    """The trainer stops on a host env's own error only: a runtime error of the program
+    whose text merely reads like one keeps its traceback."""
+    from ceril_jax import train
+
+    def failing(*args):
+        raise jax.errors.JaxRuntimeError("host env 0 raised during step 3 (frame 3 of its episode): a quote")
+
+    program = train._Program([train.load_config(BRIDGED_STATE + [f"out={tmp_path / 'run'}"])])
+    with pytest.raises(jax.errors.JaxRuntimeError, match="a quote"):
+        program._guarded([0], failing)
 
 
 TINY = [

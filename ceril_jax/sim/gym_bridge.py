@@ -43,21 +43,28 @@ from ceril_jax.sim import render as R
 from ceril_jax.sim.base import FrameEnv, step_info
 from ceril_jax.sim.env_api import State
 
-# gymnasium's `rgb_array` rendering (pygame) draws off-screen: without a display, SDL's
-# dummy video driver, rather than its probing for one (which prints XDG_RUNTIME_DIR
-# errors on a headless machine).
-if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-try:  # Atari ids ("ALE/...") are registered by ale-py
-    import ale_py
+def make_host_env(env_id: str, **kwargs):
+    """`gymnasium.make(env_id, **kwargs)` as the bridge makes its envs: Atari ids
+    ("ALE/...") registered by ale-py first, and without a display SDL's dummy video
+    driver for pygame's off-screen `rgb_array` rendering (rather than its probing for one,
+    which prints XDG_RUNTIME_DIR errors on a headless machine). Done here, where an env
+    is made, not on import."""
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    if env_id.startswith("ALE/") and env_id not in gym.registry:
+        import ale_py
 
-    gym.register_envs(ale_py)
-except ImportError:  # pragma: no cover - ale-py is a dependency
-    ale_py = None
+        gym.register_envs(ale_py)
+    return gym.make(env_id, **kwargs)
 
-# What the error of a host env's own exception says (the trainer stops on it, saving).
-HOST_ENV_RAISED = "raised during step"
+
+class HostEnvError(RuntimeError):
+    """A host env's own exception in its step, naming the env, the host env and the step.
+    XLA carries only its text out of the callback, so the env that raised it also keeps
+    it (`GymBridge.fault`): the trainer stops on it, saving, and on nothing else."""
+
+
 PRESETS = {"pong": ("ALE/Pong-v5", {"frameskip": 1}, (84, 84))}
 assert tuple(PRESETS) == BRIDGED_ENVS  # ceril_jax/registry.py names them for the config
 # Labelled Pong RAM bytes (AtariARI, Anand et al. 2019): ball x / y, player and enemy
@@ -161,7 +168,7 @@ def _probe(name: str, gym_items: tuple, physics_index: tuple[int, ...]) -> HostS
     env_id, kwargs, resolution = resolve(name)
     kwargs = {**kwargs, **dict(gym_items)}
     try:
-        env = gym.make(env_id, render_mode="rgb_array", **kwargs)
+        env = make_host_env(env_id, render_mode="rgb_array", **kwargs)
     except gym.error.Error as e:
         raise ValueError(f"env={name!r}: gymnasium cannot make {env_id!r}: {e}") from None
     except TypeError as e:
@@ -247,6 +254,8 @@ def restore(env, saved: dict) -> None:
     """Put a `snapshot` back into an env made with the same id and options."""
     base = env.unwrapped
     if "ale" in saved:
+        import ale_py
+
         base.ale.restoreState(ale_py.ALEState(saved["ale"]))
     else:
         for name, value in saved["attributes"].items():
@@ -303,7 +312,7 @@ class HostVector:
             env.close()
         self.envs = self.envs[:count]
         while len(self.envs) < count:
-            self.envs.append(gym.make(self.spec.env_id, render_mode="rgb_array", **self.spec.kwargs))
+            self.envs.append(make_host_env(self.spec.env_id, render_mode="rgb_array", **self.spec.kwargs))
         self.direct = all(ale_direct(env) for env in self.envs)
         if self.direct:  # the emulator's own screen buffer is read into this one
             height, width = self.spec.screen
@@ -380,8 +389,8 @@ class HostVector:
                             _, reward, term, trunc, _ = env.step(action)
                             frame = self._frame(env)
                     except Exception as e:  # the host env's own error, with where it happened
-                        raise RuntimeError(
-                            f"env={self.name!r} ({self.spec.env_id}): host env {i} {HOST_ENV_RAISED} "
+                        raise HostEnvError(
+                            f"env={self.name!r} ({self.spec.env_id}): host env {i} raised during step "
                             f"{self.steps} (frame {self.clock[i]} of its episode): {type(e).__name__}: {e}"
                         ) from e
                     self.clock[i] += 1
@@ -463,6 +472,7 @@ class GymBridge(FrameEnv):
         self.hosts: dict[int, HostVector] = {}  # per shard (see HostState.vector)
         # The mesh axis a trainer shards the env batch over (each shard its own host vector).
         self.shard_axis = shard_axis
+        self.fault: HostEnvError | None = None  # the first host env error of a step, kept
         self._resize_ops = self._resize_matrices()
         self.discrete, self.num_actions = spec.discrete, spec.num_actions
         self.max_steps = -(-spec.max_episode_steps // substeps)
@@ -594,7 +604,14 @@ class GymBridge(FrameEnv):
             next_physics=jax.ShapeDtypeStruct((p,), jnp.float32),
             token=jax.ShapeDtypeStruct((), jnp.int32),
         )
-        step = lambda action, counts, token, vector: self._vector(vector).step(action, counts, token)  # noqa: E731
+
+        def step(action, counts, token, vector):
+            try:
+                return self._vector(vector).step(action, counts, token)
+            except HostEnvError as e:
+                self.fault = self.fault or e
+                raise
+
         return jax.pure_callback(step, shapes, action, counts, token, vector, vmap_method="broadcast_all")
 
     # ------------------------------------------------------------------ brax contract
