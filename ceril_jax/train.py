@@ -22,7 +22,6 @@ import os
 import signal
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -376,33 +375,24 @@ def evaluation_key(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(seed), EVALUATION_STREAM)
 
 
-def leaf_finiteness(tree, seeds: bool = False) -> jax.Array:
-    """[leaves] (with `seeds`: [leaves, seeds]) whether each float leaf of `tree` is finite."""
-    leaves = [x for x in jax.tree.leaves(tree) if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)]
-    axes = lambda x: tuple(range(1 if seeds else 0, x.ndim))  # noqa: E731
-    return jax.numpy.stack([jax.numpy.all(jax.numpy.isfinite(x), axis=axes(x)) for x in leaves])
-
-
-def nonfinite(metrics: dict, finite_leaves: np.ndarray, tree) -> tuple[int, str] | None:
+def nonfinite(metrics: dict, learnt) -> tuple[int, str] | None:
     """The first update of a chunk (its index) with a non-finite metric or non-finite
-    parameters or optimiser state (the metric `finite_state` of each update, and
-    `finite_leaves`, by the float leaves of `tree`, after the chunk), and what went
-    non-finite; None when all is finite."""
+    parameters, statistics or optimiser state (the update's own check, its metric
+    `finite_state`), and what went non-finite (the leaves of `learnt`, one run's
+    `Runner.learnt` after the chunk, named on this path only); None when all is finite."""
     performed = int(np.sum(metrics.get("performed", 1)))  # the updates past the budget are zeros
     metrics = {k: np.asarray(v)[:performed] for k, v in metrics.items()}
-    last = performed - 1
     bad = {k: np.flatnonzero(~np.isfinite(np.asarray(v, np.float64))) for k, v in metrics.items()}
     bad = {f"metric {k}": int(v[0]) for k, v in bad.items() if v.size}
-    state = np.flatnonzero(np.asarray(metrics.get("finite_state", np.ones(last + 1))) == 0)
-    if state.size or not np.all(finite_leaves):
-        paths = [
-            "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
-            for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]
-            if jax.numpy.issubdtype(x.dtype, jax.numpy.inexact)
+    state = np.flatnonzero(np.asarray(metrics.get("finite_state", np.ones(performed))) == 0)
+    if state.size:
+        broken = [
+            jax.tree_util.keystr(path, simple=True, separator="/")
+            for path, x in jax.tree_util.tree_flatten_with_path(jax.device_get(learnt))[0]
+            if np.issubdtype(np.asarray(x).dtype, np.inexact) and not np.all(np.isfinite(x))
         ]
-        broken = [path for path, ok in zip(paths, finite_leaves) if not ok]
         named = f", e.g. {', '.join(broken[:3])}" if broken else ""
-        bad[f"parameters or optimiser state{named}"] = int(state[0]) if state.size else last
+        bad[f"parameters or optimiser state{named}"] = int(state[0])
     if not bad:
         return None
     first = min(bad.values())
@@ -531,7 +521,6 @@ class _Program:
         runner = self.runner
         self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
         self.evaluate = self.evaluate.lower(runner.policy_params, self.eval_keys()).compile()
-        self.finiteness = jax.jit(partial(leaf_finiteness, seeds=self.vmapped)).lower(runner.learnt).compile()
 
     def train(self, progress: bool, stop: dict) -> None:
         """Chunks until every run is done or stopped (a signal in `stop["signal"]`)."""
@@ -599,10 +588,9 @@ class _Program:
             return False
         new_runner, metrics = result
         elapsed = time.perf_counter() - t_chunk
-        finite = np.asarray(jax.device_get(self.finiteness(new_runner.learnt)))
         for i in list(training):
             record, mine = records[i], self.pick(metrics, i)
-            fault = nonfinite(mine, finite[:, i] if self.vmapped else finite, new_runner.learnt)
+            fault = nonfinite(mine, self.pick(new_runner.learnt, i))
             if fault is None:
                 record.log_chunk(mine, elapsed)
                 continue

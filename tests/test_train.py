@@ -257,7 +257,7 @@ def _poison_one_parameter(params, update):
     [
         ("loss", "metric loss"),
         ("projection_loss", "metric projection_loss"),  # the encoder's loss alone (a detached encoder)
-        ("parameter", "parameters or optimiser state, e.g. params/params/heads/"),
+        ("parameter", "parameters or optimiser state, e.g. params/params/heads/"),  # named by its key path
     ],
 )
 def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
@@ -267,21 +267,16 @@ def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
     naming the update and what went non-finite; nothing of update 3 is written."""
     from ceril_jax.ppo import trainer as T
 
-    real = T.make_train
+    real = T._learn
 
-    def poisoned(cfg, *args, **kwargs):
-        trainer = real(cfg, *args, **kwargs)
+    def poisoned(setup, runner, *args):  # inside the update, as a diverging step would be
+        params, opt_state, metrics = real(setup, runner, *args)
+        done = runner.update + 1
+        if poison == "parameter":
+            return _poison_one_parameter(params, done), opt_state, metrics
+        return params, opt_state, {**metrics, poison: jnp.where(done >= 3, jnp.nan, metrics[poison])}
 
-        @jax.jit
-        def chunk(runner, until):
-            runner, metrics = trainer.train_chunk(runner, until)
-            if poison == "parameter":
-                return runner.replace(params=_poison_one_parameter(runner.params, runner.update)), metrics
-            return runner, {**metrics, poison: jnp.where(runner.update >= 3, jnp.nan, metrics[poison])}
-
-        return trainer._replace(train_chunk=chunk)
-
-    monkeypatch.setattr(T, "make_train", poisoned)
+    monkeypatch.setattr(T, "_learn", poisoned)
     out = tmp_path / "nan"
     assert main(TINY + ["model=state", "total_steps=256", "eval_points=1", f"out={out}"]) == 1
     err = capsys.readouterr().err
