@@ -49,7 +49,7 @@ from ceril_jax import cli, plots, stats
 from ceril_jax import config as C
 from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
-from ceril_jax.ppo.trainer import make_train
+from ceril_jax.ppo.trainer import make_policy, make_setup, run_episodes
 from ceril_jax.table import check_tuning_seeds
 from ceril_jax.timing import machine
 
@@ -117,35 +117,26 @@ def training_table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def record(trainer, policy_params, episodes: int, seed: int) -> dict:
-    """Greedy episodes of `trainer`'s evaluation envs (their disturbances included):
-    per decision the clock after it (sub-steps), the action, whether the episode was
-    alive, the per-sub-step impulses, the reward."""
-    max_decisions = trainer.max_decisions
-    n = episodes
-    model = trainer.model
+def record(setup, policy_params, episodes: int, seed: int) -> dict:
+    """Greedy episodes of `setup`'s evaluation envs (their disturbances included), by the
+    evaluation's env loop: per decision the clock after it (sub-steps), the action,
+    whether the episode was alive, the per-sub-step impulses, the reward."""
+
+    def row(before, state, out, action, alive):
+        return dict(
+            clock=state.info["substep"],
+            action=action,
+            alive=alive,
+            impulse=state.info.get("frame_impulse", jnp.zeros(state.info["frame_substep"].shape)),  # none at rest
+            frame_clock=state.info["frame_substep"],
+            reward=state.reward * alive,
+            terminated=state.info["terminated"],
+        )
 
     @jax.jit
     def run(key):
-        k_reset, k_run = jax.random.split(key)
-        state = jax.vmap(trainer.eval_env.reset)(jax.random.split(k_reset, n))
-
-        def body(c, key):
-            state, carry, reset, alive = c
-            state, out, action = trainer.eval_step(policy_params, state, carry, reset, key)
-            row = dict(
-                clock=state.info["substep"],
-                action=action,
-                alive=alive,
-                impulse=state.info.get("frame_impulse", jnp.zeros(state.info["frame_substep"].shape)),  # none at rest
-                frame_clock=state.info["frame_substep"],
-                reward=state.reward * alive,
-                terminated=state.info["terminated"],
-            )
-            return (state, out.carry, jnp.zeros(n, bool), alive * (1.0 - state.done)), row
-
-        init = (state, model.initial_carry(n), jnp.ones(n, bool), jnp.ones(n))
-        return jax.lax.scan(body, init, jax.random.split(k_run, max_decisions))[1]
+        policy = make_policy(setup, policy_params, deterministic=True)
+        return run_episodes(setup, policy, key, episodes, setup.max_decisions, record=row)[1]
 
     return jax.tree.map(np.asarray, run(jax.random.PRNGKey(seed)))
 
@@ -198,19 +189,19 @@ def summary(env: str, rows: dict, substep_dt: float) -> dict:
     )
 
 
-def controller_latency(trainer, params, repeats: int = 2000) -> tuple[float, float]:
+def controller_latency(setup, params, repeats: int = 2000) -> tuple[float, float]:
     """Wall time (us) from one event bin to an action: the agent on one bin, batch 1,
     its carry kept (the streaming form), jitted; median and p99 of `repeats`."""
-    obs_shape = trainer.env.env.observation_size  # [N, H, W, 2]
+    obs_shape = setup.model.obs_shape  # [N, H, W, 2]
     one_bin = jnp.zeros((1, 1) + tuple(obs_shape[1:]), jnp.float32)
     valid = jnp.ones((1, 1), bool)
 
     @jax.jit
     def act(carry, x):
-        out = trainer.model.module.apply(params, x, carry, jnp.zeros(1, bool), valid)
+        out = setup.agent.apply(params, x, carry, jnp.zeros(1, bool), valid)
         return out.carry, out.policy.mode()
 
-    carry = trainer.model.initial_carry(1)
+    carry = setup.model.initial_carry(1)
     carry, action = jax.block_until_ready(act(carry, one_bin))
     times = []
     for _ in range(repeats):
@@ -291,9 +282,9 @@ def measure(env: str, args) -> tuple[list[str], dict]:
         for magnitude in [0.0] + MAGNITUDES[env]:
             disturbance = C.DisturbanceConfig(rate=args.rate if magnitude else 0.0, magnitude=magnitude)
             cfg = trained.config
-            trainer = make_train(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance)))
-            dt_ms = trainer.env.base.substep_dt * 1000
-            s = summary(env, record(trainer, runner.policy_params, args.episodes, seed=1000), dt_ms / 1000)
+            setup = make_setup(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, disturbance=disturbance)))
+            dt_ms = setup.env.base.substep_dt * 1000
+            s = summary(env, record(setup, runner.policy_params, args.episodes, seed=1000), dt_ms / 1000)
             figure[(policy, magnitude)] = s
             lat = (
                 f"{s['decision_median']:.1f} / {s['decision_p90']:.1f}; "
@@ -306,7 +297,7 @@ def measure(env: str, args) -> tuple[list[str], dict]:
                 f"| {s['survived']:.0%} |"
             )
         if policy == "events":
-            median, p99 = controller_latency(trainer, runner.params)
+            median, p99 = controller_latency(setup, runner.params)
             latency.append(f"Controller latency ({policy}, one bin, batch 1): median {median:.0f} us, p99 {p99:.0f} us")
     lines += [""] + latency + ["", f"Training, seeds {', '.join(map(str, args.seeds))}:", ""]
     return lines + training_table(training) + [""], figure

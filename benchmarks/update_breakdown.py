@@ -10,7 +10,7 @@ At each model's preset (with the overrides given), after compilation, medians of
   state can be stepped once), as the rollout's do;
 - the rollout alone (`Trainer.rollout`, jitted: physics, rendering, events and the
   encoder's forward pass, decision by decision);
-- one evaluation decision of the `eval_episodes` greedy envs (`Trainer.eval_step`, 100
+- one evaluation decision of the `eval_episodes` greedy envs (the evaluation's env loop, `run_episodes`, 100
   of them in a `lax.scan`), from which the cost of an evaluation whose episodes all run
   to the env's step limit follows.
 
@@ -27,11 +27,10 @@ import sys
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 
 from ceril_jax import cli
 from ceril_jax import config as C
-from ceril_jax.ppo.trainer import make_train
+from ceril_jax.ppo.trainer import make_policy, make_train, run_episodes
 from ceril_jax.timing import TrainerOptions, machine, median_seconds, median_seconds_chained
 
 EVAL_DECISIONS = 100
@@ -48,20 +47,11 @@ def breakdown(cfg: C.TrainConfig, repeats: int, updates_between_evals: float) ->
     rollout_s, runner = median_seconds_chained(rollout, runner, repeats)
 
     n = cfg.eval_episodes
-    env, model = trainer.eval_env, trainer.model
 
     @jax.jit
-    def eval_decisions(policy_params, key):
-        k_reset, k_run = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-
-        def body(c, k):
-            state, carry, reset = c
-            state, out, _ = trainer.eval_step(policy_params, state, carry, reset, k)
-            return (state, out.carry, jnp.zeros(n, bool)), None
-
-        init = (state, model.initial_carry(n), jnp.ones(n, bool))
-        return jax.lax.scan(body, init, jax.random.split(k_run, EVAL_DECISIONS))[0][0].reward
+    def eval_decisions(policy_params, key):  # the evaluation's env loop for a fixed count of decisions
+        policy = make_policy(trainer.setup, policy_params, cfg.eval_deterministic)
+        return run_episodes(trainer.setup, policy, key, n, EVAL_DECISIONS, record=lambda *_: {})[0]
 
     eval_s = median_seconds(eval_decisions, runner.policy_params, jax.random.PRNGKey(1), repeats=repeats)
     eval_s /= EVAL_DECISIONS

@@ -20,10 +20,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from functools import partial
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
@@ -69,9 +69,10 @@ class Options:
 
 
 def load_run(out: Path, checkpoint: str = "best", **overrides):
-    """A run folder's trainer (its saved config, with `overrides`) and the runner state
-    of its `best` (if any was saved, else `latest`) or `latest` checkpoint."""
-    from ceril_jax.ppo.trainer import from_older_layout, make_train, runner_template
+    """A run folder's `Setup` (its saved config, with `overrides`: envs, model, nothing
+    compiled) and the runner state of its `best` (if any was saved, else `latest`) or
+    `latest` checkpoint."""
+    from ceril_jax.ppo.trainer import from_older_layout, make_setup, runner_template
 
     out = Path(out)
     if not (out / "config.yaml").exists():
@@ -88,67 +89,65 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
         raise RunFolderError(
             f"out={out} has no checkpoint (checkpoints/ and best/ are empty): train it first, or resume={out}"
         )
-    trainer = make_train(dataclasses.replace(cfg, **overrides))  # its programs compile when first called
-    _, runner = ckpt.restore_latest_good(manager, runner_template(trainer.setup), set_aside=False)
-    return trainer, runner
+    setup = make_setup(dataclasses.replace(cfg, **overrides))
+    _, runner = ckpt.restore_latest_good(manager, runner_template(setup), set_aside=False)
+    return setup, runner
 
 
-def make_film(trainer, max_decisions=None):
+def make_film(setup, max_decisions=None):
     """A jitted `film(policy_params, key) -> dict` of one evaluation episode (its first
-    `max_decisions` decisions at most), stepped as the trainer's evaluation steps it. Per
-    decision k: `frames` [K, N, ...] and, for event models, `events` [K, N, H, W, 2] per
-    sub-step; `valid`, `frame_time` [K, N]; `action`, `done`; `physics` (mu when the
-    decision was taken) and `estimate` (the projection head's estimate of it, in mu's
-    units; dropped by `film_episode` for model=state, which reads mu itself)."""
-    env = trainer.eval_env
-    steps = min(trainer.max_decisions, max_decisions or trainer.max_decisions)
+    `max_decisions` decisions at most), stepped by the evaluation's env loop
+    (`ppo.trainer.run_episodes`). Per decision k: `frames` [K, N, ...] and, for event
+    models, `events` [K, N, H, W, 2] per sub-step; `valid`, `frame_time` [K, N]; `action`,
+    `done`; `physics` (mu when the decision was taken) and `estimate` (the projection
+    head's estimate of it, in mu's units; dropped by `film_episode` for model=state,
+    which reads mu itself)."""
+    from ceril_jax.ppo.trainer import make_policy, run_episodes
+
+    env, deterministic = setup.eval_env, setup.config.eval_deterministic
+    steps = min(setup.max_decisions, max_decisions or setup.max_decisions)
 
     def film(policy_params, key):
-        k_reset, key = jax.random.split(key)
-
-        def body(carry, k):
-            state, enc, reset = carry
-            nxt, out, action = trainer.eval_step(policy_params, state, enc, reset, k)
-            estimate = running.projection_in_mu_units(policy_params.normalizer, out.projection[0])
+        def row(before, after, out, action, alive):
             frames = {
-                "frames": jax.vmap(env.film_frames)(nxt)[0],
-                "valid": nxt.info["frame_valid"][0],
-                "frame_time": nxt.info["frame_time"][0],
+                "frames": jax.vmap(env.film_frames)(after)[0],
+                "valid": after.info["frame_valid"][0],
+                "frame_time": after.info["frame_time"][0],
                 "action": action[0],
-                "done": nxt.done[0],
-                "physics": state.info["physics"][0],
-                "estimate": estimate,
+                "done": after.done[0],
+                "physics": before.info["physics"][0],
+                "estimate": running.projection_in_mu_units(policy_params.normalizer, out.projection[0]),
             }
             if env.kind.reads_events:
-                frames["events"] = nxt.obs[0]
-            return (nxt, out.carry, jnp.zeros(1, bool)), frames
+                frames["events"] = after.obs[0]
+            return frames
 
-        init = (jax.vmap(env.reset)(k_reset[None]), trainer.model.initial_carry(1), jnp.ones(1, bool))
-        return jax.lax.scan(body, init, jax.random.split(key, steps))[1]
+        policy = make_policy(setup, policy_params, deterministic)
+        return run_episodes(setup, policy, key, 1, steps, record=row)[1]
 
     return jax.jit(film)
 
 
-def film_episode(trainer, policy_params, key, max_decisions=None, film=None) -> dict:
+def film_episode(setup, policy_params, key, max_decisions=None, film=None) -> dict:
     """One evaluation episode of the policy `policy_params` (`Runner.policy_params`) as
     numpy arrays (see `make_film`; `film`: one made before)."""
-    out = jax.device_get((film or make_film(trainer, max_decisions))(policy_params, key))
-    if not trainer.eval_env.kind.has_estimate:
+    out = jax.device_get((film or make_film(setup, max_decisions))(policy_params, key))
+    if not setup.eval_env.kind.has_estimate:
         out.pop("estimate")
     return out
 
 
-def video_frames(trainer, film: dict, scale=None, only=None):
+def video_frames(setup, film: dict, scale=None, only=None):
     """The episode video's frames, a generator (see `viz.episode_frames`)."""
-    base = trainer.env.base
+    base = setup.env.base
     actions = base.num_actions if base.discrete else 0
     return viz.episode_frames(film, scale=scale, num_actions=actions, action_limit=base.action_limit(), only=only)
 
 
-def still(trainer, film: dict, scale=None) -> np.ndarray:
+def still(setup, film: dict, scale=None) -> np.ndarray:
     """Four frames evenly spaced through a filmed episode, two by two (`episode.png`, and
     TensorBoard's image of an evaluation)."""
-    frames = list(video_frames(trainer, film, scale, only=set(viz.spread(viz.film_length(film), 4))))
+    frames = list(video_frames(setup, film, scale, only=set(viz.spread(viz.film_length(film), 4))))
     return viz.vstack([viz.hstack(frames[i : i + 2]) for i in range(0, len(frames), 2)])
 
 
@@ -158,15 +157,17 @@ def evaluate(options: Options) -> None:
     if options.deterministic is not None:
         overrides["eval_deterministic"] = options.deterministic
     try:
-        trainer, runner = load_run(out, options.checkpoint, **overrides)
+        setup, runner = load_run(out, options.checkpoint, **overrides)
     except RunFolderError as e:
         raise UsageError(e) from None
+    from ceril_jax.ppo.trainer import evaluate as returns_of
+
     key = jax.random.PRNGKey(options.seed)
-    returns = np.asarray(trainer.evaluate(runner.policy_params, key))
+    returns = np.asarray(jax.jit(partial(returns_of, setup))(runner.policy_params, key))
     result = {
         "checkpoint": options.checkpoint,
         "update": int(runner.update),
-        "deterministic": trainer.config.eval_deterministic,
+        "deterministic": setup.config.eval_deterministic,
         "mean_return": float(returns.mean()),
         "std_return": float(returns.std()),
         "episodes": int(returns.size),
@@ -174,11 +175,11 @@ def evaluate(options: Options) -> None:
     }
     atomic_write(out / "evaluate.json", json.dumps(result, indent=1))
     if options.video:
-        film = film_episode(trainer, runner.policy_params, key, options.video_decisions)
-        frames = video_frames(trainer, film, options.scale or None)
+        film = film_episode(setup, runner.policy_params, key, options.video_decisions)
+        frames = video_frames(setup, film, options.scale or None)
         suffix = "" if options.video_format == "auto" else f".{options.video_format}"
         result["video"] = str(viz.write_video(out / f"episode{suffix}", frames, options.fps))
-        atomic_write(out / "episode.png", viz.png_bytes(still(trainer, film, options.scale or None)))
+        atomic_write(out / "episode.png", viz.png_bytes(still(setup, film, options.scale or None)))
     print(json.dumps({k: v for k, v in result.items() if k != "returns"}))
 
 

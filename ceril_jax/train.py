@@ -494,7 +494,7 @@ class _Program:
             self.devices["program_seeds"] = [c.seed for c in cfgs]
         print(f"training on {self.devices['backend']}: {', '.join(self.devices['devices'])}", file=sys.stderr)
         filmed = cfg.tb_video_decisions and not trainer.env.host_backed
-        self.film = make_film(trainer, cfg.tb_video_decisions) if filmed else None
+        self.film = make_film(trainer.setup, cfg.tb_video_decisions) if filmed else None
         # Evaluations at `eval_points` evenly spaced points of the budget (sub-steps), the
         # last at its end: each chunk stops at the next point, so every run evaluates at the
         # same fractions of its budget, and a resumed run where an uninterrupted one does.
@@ -623,8 +623,8 @@ class _Program:
             record.log_evaluation(self.pick(returns, i), self.pick(runner, i))
             if self.film is not None:
                 key = jax.random.fold_in(record.eval_key, record.update)
-                filmed = film_episode(self.trainer, self.pick(runner.policy_params, i), key, film=self.film)
-                picture = still(self.trainer, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
+                filmed = film_episode(self.trainer.setup, self.pick(runner.policy_params, i), key, film=self.film)
+                picture = still(self.trainer.setup, filmed, viz.scale_for((cfg.sim.height, cfg.sim.width), 160))
                 record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
         return True
 

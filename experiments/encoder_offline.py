@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -30,12 +31,13 @@ from ceril_jax import cli
 from ceril_jax import config as C
 from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
+from ceril_jax.ppo import trainer as T
 from ceril_jax.ppo.trainer import ProjectionBatch, make_train
 
 
 def collect(run: Path, rollouts: int):
-    trainer, runner = load_run(run, "best")
-    rollout = jax.jit(trainer.rollout)
+    setup, runner = load_run(run, "best")
+    rollout = jax.jit(partial(T.rollout, setup))
     parts = []
     for _ in range(rollouts):
         runner, traj = rollout(runner)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -23,6 +24,7 @@ from ceril_jax import cli
 from ceril_jax.cli import check
 from ceril_jax.evaluate import load_run
 from ceril_jax.ppo import normalize as running
+from ceril_jax.ppo import trainer as T
 
 
 @dataclass(frozen=True)
@@ -50,9 +52,9 @@ def main(argv: list[str]) -> int:
 
 
 def benchmark(args: Options) -> None:
-    trainer, runner = load_run(Path(args.run), args.checkpoint)
-    rollout = jax.jit(trainer.rollout)
-    agent = trainer.model.module
+    setup, runner = load_run(Path(args.run), args.checkpoint)
+    rollout = jax.jit(partial(T.rollout, setup))
+    agent = setup.agent
 
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])

@@ -237,13 +237,15 @@ def test_evaluation_acts_greedily_unless_told_to_sample(deterministic):
     """`eval_deterministic` picks each env's most likely action (NumPy argmax of the
     logits); `false` samples, so near the start, where the policy is near uniform, many
     of 256 envs act otherwise."""
-    from ceril_jax.ppo.trainer import make_train
+    from ceril_jax.ppo.trainer import make_policy, make_train
 
     trainer = make_train(tiny(model="state", eval_deterministic=deterministic))
-    policy, n = trainer.init(jax.random.PRNGKey(0)).policy_params, 256
+    params, n = trainer.init(jax.random.PRNGKey(0)).policy_params, 256
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
-    step = jax.jit(trainer.eval_step)
-    _, out, action = step(policy, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2))
+    policy = jax.jit(make_policy(trainer.setup, params, deterministic))  # observations to actions, no env
+    action, out = policy(
+        state.obs, state.info["frame_valid"], trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
+    )
     argmax = np.argmax(np.asarray(out.policy.logits), axis=-1)
     differs = np.mean(np.asarray(action) != argmax)
     if deterministic:
@@ -380,7 +382,7 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     """ppo.normalize_obs: the rollout merges each batch of mu into the statistics (count:
     one per env and decision) and stores the normalised input; evaluation acts on mu
     normalised by the saved statistics, unchanged."""
-    from ceril_jax.ppo.trainer import make_train
+    from ceril_jax.ppo.trainer import make_policy, make_train
 
     trainer = make_train(tiny(model="state", **{"ppo.normalize_obs": True, "ppo.num_steps": 32}))
     runner = trainer.init(jax.random.PRNGKey(0))
@@ -394,8 +396,8 @@ def test_observation_statistics_are_learnt_in_the_rollout_and_used_in_evaluation
     assert np.abs(np.asarray(traj.obs)[-1] - np.asarray(traj.physics)[-1]).max() > 0.1  # stored normalised
     n = 8
     state = jax.vmap(trainer.eval_env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
-    _, out, _ = jax.jit(trainer.eval_step)(
-        after.policy_params, state, trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
+    _, out = jax.jit(make_policy(trainer.setup, after.policy_params))(
+        state.obs, state.info["frame_valid"], trainer.model.initial_carry(n), jnp.ones(n, bool), jax.random.PRNGKey(2)
     )
     x = np.clip((np.asarray(state.obs) - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
     want = trainer.model.module.apply(after.params, jnp.asarray(x), trainer.model.initial_carry(n), jnp.ones(n, bool))

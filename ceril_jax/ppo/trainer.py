@@ -40,6 +40,7 @@ __all__ = [
     "join_params",
     "make_policy",
     "make_setup",
+    "run_episodes",
     "make_train",
     "runner_template",
     "split_params",
@@ -271,8 +272,6 @@ class Trainer(NamedTuple):
     # (runner, until) -> up to updates_per_chunk updates, stopping once `until` sub-steps
     # (default: the budget) are done, and their metrics
     train_chunk: Callable[..., tuple[Runner, dict[str, jax.Array]]]
-    # (policy params, batched state, carry, reset, key) -> (state, AgentOutput, action)
-    eval_step: Callable[[PolicyParams, State, Any, jax.Array, jax.Array], tuple[State, nets.AgentOutput, jax.Array]]
     # (params, normalizer, Transition [T, E]) -> the encoder's projection loss on a rollout (detached encoder)
     projection_loss: Callable[[Params, Normalizer, Transition], jax.Array]
     # (policy params, key) -> per-episode returns [eval_episodes]
@@ -421,21 +420,66 @@ def decision_interval(setup: Setup, state: State, key) -> jax.Array:
 
 
 def make_policy(setup: Setup, policy_params: PolicyParams, deterministic: bool = True):
-    """`policy(state, carry, reset, key) -> (next state, AgentOutput, action)`: one
-    decision of a batch of evaluation envs (no auto-reset) at the configured decision
-    intervals, greedy or sampled; needs no trainer (brax's `make_policy`)."""
+    """`policy(obs, valid, carry, reset, key) -> (action, AgentOutput)`: the agent's
+    actions, greedy or sampled, for a batch of the evaluation envs' observations `obs`
+    (`valid`: the bins inside their decision intervals) with the encoder's `carry`
+    (`reset`: where an episode starts). Acting needs no env and no trainer (brax's
+    `make_policy`); `run_episodes` steps envs with it."""
     params, normalizer = policy_params
 
-    def policy(state, carry, reset, key):
-        k_act, k_interval = jax.random.split(key)
-        obs = observe(setup, normalizer, state.obs, setup.eval_env)
-        out, action = act(
-            setup, params, obs, carry, reset, k_act, greedy=deterministic, valid=state.info["frame_valid"]
-        )
-        state = jax.vmap(setup.eval_env.step_one)(state, action, decision_interval(setup, state, k_interval))
-        return state, out, action
+    def policy(obs, valid, carry, reset, key):
+        obs = observe(setup, normalizer, obs, setup.eval_env)
+        out, action = act(setup, params, obs, carry, reset, key, greedy=deterministic, valid=valid)
+        return action, out
 
     return policy
+
+
+def run_episodes(setup: Setup, policy, key, episodes: int, decisions: int, record=None):
+    """The env loop of evaluation: `episodes` fresh evaluation envs (their seeds from
+    `key`), each decision `policy`'s (`make_policy`) action held for the configured
+    interval, no auto-reset. Without `record`, until every episode ended or `decisions`
+    were made; with `record(before, after, out, action, alive) -> dict` of arrays, for
+    `decisions` decisions, its rows stacked [decisions, ...] (an ended episode's env goes
+    on being stepped; `alive` says which). Returns (returns [episodes], rows or None)."""
+    n = episodes
+    k_reset, k_run = jax.random.split(key)
+
+    def step(c: EvalCarry):
+        k_step, key = jax.random.split(c.key)
+        k_act, k_interval = jax.random.split(k_step)
+        action, out = policy(c.state.obs, c.state.info["frame_valid"], c.carry, c.reset, k_act)
+        state = jax.vmap(setup.eval_env.step_one)(c.state, action, decision_interval(setup, c.state, k_interval))
+        after = EvalCarry(
+            state=state,
+            carry=out.carry,
+            reset=jnp.zeros(n, bool),
+            episode_return=c.episode_return + c.alive * state.reward,
+            alive=c.alive * (1.0 - state.done),
+            decisions=c.decisions + 1,
+            key=key,
+        )
+        return after, out, action
+
+    start = EvalCarry(
+        state=jax.vmap(setup.eval_env.reset)(jax.random.split(k_reset, n)),
+        carry=setup.model.initial_carry(n),
+        reset=jnp.ones(n, bool),
+        episode_return=jnp.zeros(n),
+        alive=jnp.ones(n),
+        decisions=jnp.int32(0),
+        key=k_run,
+    )
+    if record is None:
+        going = lambda c: jnp.any(c.alive > 0) & (c.decisions < decisions)  # noqa: E731
+        return jax.lax.while_loop(going, lambda c: step(c)[0], start).episode_return, None
+
+    def recorded(c, _):
+        after, out, action = step(c)
+        return after, record(c.state, after.state, out, action, c.alive)
+
+    end, rows = jax.lax.scan(recorded, start, None, length=decisions)
+    return end.episode_return, rows
 
 
 # ----------------------------------------------------------------------------- training
@@ -648,45 +692,12 @@ def projection_loss(setup: Setup, params: Params, normalizer: Normalizer, traj: 
 
 
 # ----------------------------------------------------------------------------- evaluation
-def eval_step(setup: Setup, policy_params: PolicyParams, state: State, carry, reset, key):
-    """One decision of a batch of evaluation envs (no auto-reset), greedy unless
-    `eval_deterministic=false`: (next state, agent output, action)."""
-    return make_policy(setup, policy_params, setup.config.eval_deterministic)(state, carry, reset, key)
-
-
 def evaluate(setup: Setup, policy_params: PolicyParams, key) -> jax.Array:
-    """The policy's returns on `eval_episodes` fresh envs with their own seeds, run
-    until every episode has ended (at most `max_decisions` decisions)."""
-    n = setup.config.eval_episodes
+    """The policy's returns on `eval_episodes` fresh envs with their own seeds, greedy
+    unless `eval_deterministic=false`, run until every episode has ended (at most
+    `max_decisions` decisions)."""
     policy = make_policy(setup, policy_params, setup.config.eval_deterministic)
-    k_reset, k_run = jax.random.split(key)
-
-    def going(c: EvalCarry):
-        return jnp.any(c.alive > 0) & (c.decisions < setup.max_decisions)
-
-    def body(c: EvalCarry):
-        k_step, key = jax.random.split(c.key)
-        state, out, _ = policy(c.state, c.carry, c.reset, k_step)
-        return EvalCarry(
-            state=state,
-            carry=out.carry,
-            reset=jnp.zeros(n, bool),
-            episode_return=c.episode_return + c.alive * state.reward,
-            alive=c.alive * (1.0 - state.done),
-            decisions=c.decisions + 1,
-            key=key,
-        )
-
-    start = EvalCarry(
-        state=jax.vmap(setup.eval_env.reset)(jax.random.split(k_reset, n)),
-        carry=setup.model.initial_carry(n),
-        reset=jnp.ones(n, bool),
-        episode_return=jnp.zeros(n),
-        alive=jnp.ones(n),
-        decisions=jnp.int32(0),
-        key=k_run,
-    )
-    return jax.lax.while_loop(going, body, start).episode_return
+    return run_episodes(setup, policy, key, setup.config.eval_episodes, setup.max_decisions)[0]
 
 
 # ----------------------------------------------------------------------------- the trainer
@@ -720,7 +731,6 @@ def make_train(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         rollout=partial(rollout, setup),
         targets=partial(targets, setup),
         train_chunk=train_chunk,
-        eval_step=partial(eval_step, setup),
         projection_loss=jax.jit(partial(projection_loss, setup)),
         evaluate=jax.jit(partial(evaluate, setup)),
         setup=setup,
