@@ -14,9 +14,7 @@ its own (`resume=out/seed<S>`).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import os
 import signal
@@ -27,57 +25,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ceril_jax import cli, plots, sim, viz
+from ceril_jax import cli, sim, viz
 from ceril_jax import config as C
 from ceril_jax.ppo.devices import check, mesh_devices
-from ceril_jax.provenance import code_version
-from ceril_jax.run_folder import (
-    Checkpoints,
-    DiskFullError,
-    RunFolderError,
-    atomic_write,
-    check_fresh,
-    decode_host_state,
-    encode_host_state,
-    numbered_folder,
-    remove_temporaries,
-    written,
-)
-
-METRIC_KEYS = (
-    "update",
-    "env_steps",
-    "decisions",
-    "wall_s",
-    "episode_return",
-    "episode_length",
-    "episodes",
-    "loss",
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "projection_loss",
-    "approx_kl",
-    "events_per_frame",
-    "dropped_events",
-    "steps_per_s",
-)
-
-
-def _read_rows(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [{k: int(v) if k == "update" else float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-
-
-def _csv_text(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=METRIC_KEYS)
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: row[k] for k in METRIC_KEYS})
-    return buf.getvalue()
+from ceril_jax.run_folder import DiskFullError, RunFolderError, RunRecord, check_fresh, numbered_folder
 
 
 def _coordinated(cfg: C.TrainConfig) -> bool:
@@ -122,259 +73,6 @@ def load_config(argv: list[str]) -> C.TrainConfig:
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
-class _Record:
-    """One run folder of a training program: its metrics rows, evaluations, checkpoints
-    and TensorBoard log, and how the run ended (`status`, None while it trains)."""
-
-    def __init__(self, cfg: C.TrainConfig, primary: bool, host=None):
-        self.cfg = cfg
-        self.out = Path(cfg.out)
-        self.primary = primary
-        self.host = host  # a host-bridged env, whose host state is saved beside each checkpoint
-        self.write = atomic_write if primary else lambda path, data: None
-        self.rows: list[dict] = []
-        self.evals: list[dict] = []
-        self.status: str | None = None
-        self.update = 0  # updates done
-        self.substeps = 0  # sub-steps done (env steps: substeps / N, exactly)
-        self.saved = None  # the update of the newest checkpoint on disk
-        self.eval_key = evaluation_key(cfg.seed)
-
-    def open(self) -> None:
-        from omegaconf import OmegaConf
-
-        from ceril_jax.ppo.trainer import from_older_layout
-
-        self.out.mkdir(parents=True, exist_ok=True)
-        for leftover in remove_temporaries(self.out) if self.primary else ():
-            print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
-        # The code of every process that trained the run, oldest first (a resume adds one).
-        path = self.out / "config.yaml"
-        before = OmegaConf.to_container(OmegaConf.load(path)).get("provenance", []) if self.cfg.resume else []
-        self.provenance = before + [code_version()]
-        folders = {k: recorded_folder(getattr(self.cfg, k)) for k in ("out", "resume")}
-        saved = {**C.to_dict(self.cfg), **folders, "provenance": self.provenance}
-        self.write(path, OmegaConf.to_yaml(OmegaConf.create(saved)))
-        self.ckpt = Checkpoints(self.out, older_layout=from_older_layout)
-
-    def restore(self, runner, fresh_episodes=None):
-        """The runner to continue from: the last good checkpoint for `cfg.resume` (the
-        logs cut back to it), else `runner` itself. A host-bridged env's host state
-        saved with that checkpoint is put back (the run goes on exactly); where there is
-        none, `fresh_episodes(restored)` gives the runner new episodes."""
-        step, restored = self.ckpt.restore_latest_good(self.ckpt.latest, runner) if self.cfg.resume else (None, None)
-        if step is not None and self.host is not None:
-            restored = self._restore_host(step, restored, fresh_episodes)
-        if step is not None:
-            runner, self.saved = restored, step
-            done = int(runner.update)
-            self.rows = [r for r in _read_rows(self.out / "metrics.csv") if r["update"] <= done]
-            evals_path = self.out / "evals.json"
-            if evals_path.exists():
-                self.evals = [e for e in json.loads(evals_path.read_text()) if e["update"] <= done]
-            self.draw_curve()  # the killed process may have died before drawing it
-        self.update, self.substeps = int(runner.update), int(runner.substeps)
-        return runner
-
-    def start(self, t0: float) -> None:
-        from tensorboardX import SummaryWriter
-
-        self.t0 = t0 - (self.rows[-1]["wall_s"] if self.rows else 0.0)  # a resumed run's clock goes on
-        self.writer = SummaryWriter(str(self.out / "tb")) if self.primary else _Quiet()
-
-    @property
-    def env_steps(self) -> float:
-        return self.substeps / self.cfg.sim.substeps
-
-    @property
-    def training(self) -> bool:
-        return self.status is None and self.substeps < self.cfg.total_steps * self.cfg.sim.substeps
-
-    def log_chunk(self, metrics: dict, elapsed: float) -> None:
-        """The rows of one chunk of updates (`metrics`: this run's [updates_per_chunk]
-        arrays; the updates past the budget, not performed, are not rows)."""
-        chunk = int(np.sum(metrics["performed"]))
-        for i in range(chunk):
-            self.substeps += int(metrics["substeps"][i])
-            row = {k: float(metrics[k][i]) for k in metrics if k in METRIC_KEYS}
-            row.update(
-                update=self.update + i + 1,
-                env_steps=self.env_steps,
-                wall_s=time.perf_counter() - self.t0,
-                steps_per_s=float(np.sum(metrics["env_steps"])) / elapsed,
-            )
-            self.rows.append(row)
-            for k, v in row.items():
-                if k != "update":
-                    self.writer.add_scalar(k, v, int(row["env_steps"]))
-        self.update += chunk
-        self.write(self.out / "metrics.csv", _csv_text(self.rows))
-        written("metrics.csv")
-
-    def log_evaluation(self, returns: np.ndarray, runner) -> None:
-        """An evaluation of the policy in `runner` (this run's): evals.json, the curve,
-        and the best checkpoint when it is the best so far."""
-        row = self.rows[-1]
-        self.evals.append(
-            {
-                "update": self.update,
-                "env_steps": row["env_steps"],
-                "mean_return": float(returns.mean()),
-                "std_return": float(returns.std()),
-                "wall_s": row["wall_s"],
-            }
-        )
-        self.writer.add_scalar("eval_return", self.evals[-1]["mean_return"], int(row["env_steps"]))
-        if self.evals[-1]["mean_return"] >= max(e["mean_return"] for e in self.evals):
-            self.ckpt.save(self.ckpt.best, self.update, runner)
-            written("best")
-        self.write(self.out / "evals.json", json.dumps(self.evals, indent=1))
-        written("evals.json")
-        self.draw_curve()
-
-    def draw_curve(self) -> None:
-        if self.primary and self.evals:
-            cfg = self.cfg
-            plots.run_curve(self.evals, self.out / "curve.png", cfg.env, f"{cfg.env} / {cfg.model} / seed {cfg.seed}")
-            written("curve.png")
-
-    def evaluation_missing(self, budget: int) -> bool:
-        """Whether the evaluation point the run has passed last has no evaluation: a run
-        killed after its checkpoint and before its evaluation's writes resumes there."""
-        k = C.evaluation_points_reached(self.substeps, budget, self.cfg.eval_points)
-        point = -(-k * budget // self.cfg.eval_points)  # its sub-steps
-        n = self.cfg.sim.substeps
-        return k > 0 and (not self.evals or round(self.evals[-1]["env_steps"] * n) < point)
-
-    def save(self, runner) -> None:
-        """The checkpoint of the update done, with the host envs' state written first
-        (a kill between the two leaves the older checkpoint with its own host state)."""
-        if self.saved == self.update:  # already on disk (a stop right after a checkpoint)
-            return
-        if self.host is not None:
-            self._save_host(runner)
-        self.ckpt.save(self.ckpt.latest, self.update, runner)
-        written("checkpoint")
-        self.saved = self.update
-        if self.host is not None:  # the files of checkpoints orbax has removed go too
-            kept = {self._host_path(s).name for s in self.ckpt.latest.all_steps()}
-            for path in (self.out / "host_state").glob(f"*.process{jax.process_index()}.*"):
-                if path.name not in kept:
-                    path.unlink()
-
-    def _host_path(self, step: int) -> Path:
-        return self.out / "host_state" / f"{step}.process{jax.process_index()}.json"
-
-    def _save_host(self, runner) -> None:
-        """The host envs' state of the update done (every process its own envs'), where
-        they can save it and it is the state `runner` steps on, as data."""
-        saved = self.host.host_state(_first_token(runner))
-        if saved is not None:
-            (self.out / "host_state").mkdir(exist_ok=True)
-            atomic_write(self._host_path(self.update), encode_host_state(saved))
-            written("host_state")
-
-    def _restore_host(self, step: int, runner, fresh_episodes):
-        path = self._host_path(step)
-        if not path.exists():
-            older = path.with_suffix(".pkl")  # written before host state was data: never unpickled
-            reason = (
-                f"its host state {older} is a pickle, which is not read (it could run code)"
-                if older.exists()
-                else "it cannot save its emulator state"
-            )
-        else:
-            try:
-                exact = self.host.restore_host_state(decode_host_state(path.read_bytes()))
-            except (ValueError, KeyError) as e:  # a damaged file or another vector's: the episodes start anew
-                reason = f"its saved host state {path} is unusable ({type(e).__name__}: {e})"
-            else:
-                if not exact:
-                    print(
-                        f"warning: env={self.cfg.env!r}: the episodes go on from the saved emulator state, but ALE "
-                        "does not save the action its sticky actions repeat: the first frames may differ from an "
-                        "uninterrupted run's",
-                        file=sys.stderr,
-                    )
-                return runner
-        print(
-            f"warning: env={self.cfg.env!r}: {reason}; the resumed run starts new episodes "
-            f"(parameters, optimiser, key and counters restored at update {step})",
-            file=sys.stderr,
-        )
-        return fresh_episodes(runner)
-
-    def stop_on_error(self, fault: Exception, runner) -> None:
-        """Save `runner` (the last good state) and say why the run stopped (a host env's
-        `HostEnvError`, which names the env and the step)."""
-        self.save(runner)
-        self.fail(f"stopped: {fault}; checkpoint saved at update {self.update}")
-
-    def fail(self, status: str) -> None:
-        self.status = status
-        print(f"error: {status}" if status.startswith("stopped") else status, file=sys.stderr)
-
-    def disk_full(self, error: DiskFullError) -> None:
-        kept = (
-            f"the last good checkpoint (update {self.saved}) is kept"
-            if self.saved is not None
-            else "no checkpoint had been written"
-        )
-        self.fail(f"stopped: no space left on device writing {error.filename}; {kept}")
-
-    def summary(self, final_returns, devices: dict) -> dict:
-        """eval.json: how the run ended and, when it finished, its final and best
-        evaluations (`final_returns()` evaluates the final policy when no evaluation was
-        made at the last update)."""
-        status = self.status or "finished"
-        summary = {"status": status, "updates": self.update}
-        if status == "finished":
-            if self.evals and self.evals[-1]["update"] == self.update:
-                final = self.evals[-1]
-            else:
-                returns = final_returns()
-                final = {"mean_return": float(returns.mean()), "std_return": float(returns.std())}
-                final["env_steps"] = self.env_steps
-            best = max(self.evals, key=lambda e: e["mean_return"]) if self.evals else final
-            summary.update(
-                mean_return=final["mean_return"],
-                std_return=final["std_return"],
-                episodes=self.cfg.eval_episodes,
-                env_steps=final["env_steps"],
-                wall_s=self.rows[-1]["wall_s"],
-                best_mean_return=best["mean_return"],
-                best_env_steps=best["env_steps"],
-                **devices,
-                code=self.provenance,
-            )
-            try:
-                self.write(self.out / "eval.json", json.dumps(summary, indent=1))
-                written("eval.json")
-            except DiskFullError as e:
-                self.disk_full(e)
-                summary["status"] = self.status
-        return summary
-
-
-def recorded_folder(folder: str) -> str:
-    """How config.yaml records a run folder: relative to the working directory the run
-    was started in, or by its name where it lies elsewhere (no path of the machine that
-    trained it)."""
-    if not folder:
-        return folder
-    path = Path(folder).absolute()
-    return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else path.name
-
-
-# The evaluation envs' stream of a seed's key (`fold_in`): no seed's training key.
-EVALUATION_STREAM = 1
-
-
-def evaluation_key(seed: int) -> jax.Array:
-    """The key a run's evaluations start from (folded with the update count at each)."""
-    return jax.random.fold_in(jax.random.PRNGKey(seed), EVALUATION_STREAM)
-
-
 def nonfinite(metrics: dict, learnt) -> tuple[int, str] | None:
     """The first update of a chunk (its index) with a non-finite metric or non-finite
     parameters, statistics or optimiser state (the update's own check, its metric
@@ -397,15 +95,6 @@ def nonfinite(metrics: dict, learnt) -> tuple[int, str] | None:
         return None
     first = min(bad.values())
     return first, "; ".join(k for k, v in bad.items() if v == first)
-
-
-def _first_token(runner) -> int:
-    """The host-call token of a runner's env states (this process's first; all equal)."""
-    from ceril_jax.sim.gym_bridge import HostState
-
-    is_host = lambda x: isinstance(x, HostState)  # noqa: E731 (under the event camera's state too)
-    (host,) = [x for x in jax.tree.leaves(runner.env_state, is_leaf=is_host) if is_host(x)]
-    return int(np.asarray(host.token.addressable_shards[0].data).ravel()[0])
 
 
 def run(cfg: C.TrainConfig, progress: bool = True, observation_transform=None) -> dict:
@@ -468,7 +157,7 @@ class _Program:
         trainer = self.trainer = make_train(cfg, observation_transform)
         host = trainer.env.base if trainer.env.host_backed else None  # its state saved beside checkpoints
         primary = jax.process_index() == 0
-        self.records = [_Record(c, primary, host) for c in cfgs]
+        self.records = [RunRecord(c, primary, host) for c in cfgs]
         for record in self.records:
             record.open()
         keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
@@ -628,7 +317,7 @@ class _Program:
                 record.writer.add_image("eval_video", picture, int(record.env_steps), dataformats="HWC")
         return True
 
-    def _show(self, bar, shown: list[_Record]) -> None:
+    def _show(self, bar, shown: list[RunRecord]) -> None:
         """The progress bar: the slowest run's env steps, recent returns, speed, evaluation."""
         bar.update(int(min(r.env_steps for r in shown)) - bar.n)
         chunk = self.cfg.updates_per_chunk
@@ -671,13 +360,6 @@ def check_group(cfgs: list[C.TrainConfig]) -> None:
         )
     if len(mesh_devices(cfg.devices)) > 1:
         raise ValueError("seeds= trains on one device: give devices=1 (the seeds share it)")
-
-
-class _Quiet:
-    """TensorBoard's writer on processes other than 0: logs nothing."""
-
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: None
 
 
 def start_processes(cfg: C.TrainConfig) -> None:

@@ -573,7 +573,7 @@ def test_ppo_learns_cartpole_from_the_state():
 def test_evaluation_keys_are_no_seeds_training_key():
     """A run's evaluations start from its seed's key folded with a stream of their own,
     not from another seed's training key (threefry's `PRNGKey(s)` is [0, s])."""
-    from ceril_jax.train import evaluation_key
+    from ceril_jax.run_folder import evaluation_key
 
     keys = [np.asarray(jax.random.key_data(evaluation_key(seed))) for seed in range(4)]
     assert all(int(k[0]) != 0 for k in keys) and len({tuple(k) for k in keys}) == 4
