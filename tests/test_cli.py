@@ -54,8 +54,21 @@ SCRIPTS = {
 
 
 def _keys(name: str) -> list[str]:
+    """The entry point's keys, walked from its options dataclass here (not by the code
+    that writes the help): each field, a nested dataclass's as `section.field`."""
+    import dataclasses
+
+    def walk(cls, prefix=""):
+        for f in dataclasses.fields(cls):
+            kind = cls.__annotations__.get(f.name) if isinstance(f.type, str) else f.type
+            nested = f.default_factory if f.default_factory is not dataclasses.MISSING else None
+            if nested is not None and dataclasses.is_dataclass(nested):
+                yield from walk(nested, f"{prefix}{f.name}.")
+            elif not (isinstance(kind, type) and dataclasses.is_dataclass(kind)):
+                yield prefix + f.name
+
     module = importlib.import_module(name)
-    return [k for k, _, _ in (C.keys() if name == "ceril_jax.train" else cli.keys(module.Options))]
+    return list(walk(C.TrainConfig if name == "ceril_jax.train" else module.Options))
 
 
 @pytest.mark.parametrize("name", ENTRY_POINTS)

@@ -7,7 +7,6 @@ from pathlib import Path
 import pytest
 
 from ceril_jax import config as C
-from ceril_jax.train import main
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DOC = ROOT / "docs" / "CONFIG.md"
@@ -136,12 +135,6 @@ def test_one_list_of_keys_that_leave_a_runs_numbers_unchanged():
     assert set(C.RESUMABLE) <= names and set(C.NOT_COMPARED) <= names
     assert set(C.RESUMABLE) - set(C.NOT_COMPARED) == {"eval_deterministic"}
     assert set(C.NOT_COMPARED) - set(C.RESUMABLE) == {"out", "resume", "seeds", "net.sparse_blocks"}
-
-
-def test_help_lists_every_key(capsys):
-    assert main(["--help"]) == 0
-    printed = capsys.readouterr().out
-    assert all(f"  {name}=" in printed for name, _, _ in C.keys())
 
 
 def test_model_registry_options_are_config_fields():

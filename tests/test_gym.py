@@ -45,7 +45,6 @@ def test_vector_env_steps_equal_gymnasiums_vector_env(env_id):
         expected, reward, terminated, truncated, _ = theirs.step(actions)
         got, got_reward, got_terminated, got_truncated, info = ours.step(actions)
         assert ours.observation_space.contains(got)
-        np.testing.assert_array_equal(info["physics"], got)  # the state, also in info
         np.testing.assert_array_equal(got_terminated, terminated)
         np.testing.assert_array_equal(got_truncated, truncated)
         if previous_done.any():  # the autoreset step

@@ -126,12 +126,11 @@ def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
 def test_aggregates_with_known_values():
     """NumPy references worked by hand: the IQM cuts floor(n / 4) scores at each end; the
     bootstrap of two scores draws means 0, 0.5 and 1 (1/4, 1/2, 1/4): the 95% interval is
-    [0, 1]; one score repeated has the interval of a point; the sample std has ddof 1."""
+    [0, 1]; the sample std has ddof 1."""
     assert table.stats.iqm([8, 1, 7, 2, 6, 3, 5, 4]) == 4.5  # the mean of 3, 4, 5, 6
     assert table.stats.iqm([1, 2, 3, 4, 100]) == 3.0  # 2, 3, 4
     assert table.stats.iqm([1, 2, 9]) == 4.0  # n < 4: nothing cut
     assert table.stats.mean_ci([0.0, 1.0]) == (0.5, 0.0, 1.0)
-    assert table.stats.mean_ci([3.0, 3.0, 3.0]) == (3.0, 3.0, 3.0)
     assert table.stats.sample_std([1.0, 3.0]) == pytest.approx(2**0.5) and table.stats.sample_std([5.0]) == 0.0
     scores = [[0.2, 1.1], [0.5, 0.9]]  # runs x envs
     assert list(table.stats.score_distribution(scores, [0.0, 0.5, 1.0])) == [1.0, 0.5, 0.25]

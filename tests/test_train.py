@@ -20,7 +20,7 @@ from ceril_jax.train import main
 
 from tiny import TINY, _final_params, _numbers, assert_it_learnt
 
-pytestmark = pytest.mark.slow  # every test here trains through the CLI
+slow = pytest.mark.slow  # the tests that train (the bad-input ones compile nothing)
 
 
 @pytest.mark.parametrize(
@@ -66,6 +66,7 @@ def test_unknown_key_lists_allowed_keys():
 OUTPUTS = ("config.yaml", "metrics.csv", "eval.json", "evals.json", "curve.png", "checkpoints", "best", "tb")
 
 
+@slow
 @pytest.mark.parametrize("model", ["ceril", "naturecnn", "naturecnn_e", "snn", "state"])
 def test_smoke_run_writes_every_output(model, tmp_path):
     out = tmp_path / model
@@ -150,6 +151,7 @@ def tensorboard_images(folder: Path) -> list[str]:
     return tags
 
 
+@slow
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     out = tmp_path / "term"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -180,6 +182,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     assert any((out / "checkpoints").glob("*"))
 
 
+@slow
 def test_irregular_decision_intervals(tmp_path):
     """control.mode=random through the CLI (the event-triggered mode's semantics:
     tests/test_ppo.py, on the trainer's own rollout)."""
@@ -195,6 +198,7 @@ def test_irregular_decision_intervals(tmp_path):
     assert sum(steps) < sum(decisions)
 
 
+@slow
 def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
     """seeds=0,1 trains both seeds in one vmapped program: each seed's folder holds what
     its run alone writes, up to float reassociation."""
@@ -252,6 +256,7 @@ def _poison_one_parameter(params, update):
     return jax.tree.unflatten(tree, leaves)
 
 
+@slow
 @pytest.mark.parametrize(
     "poison,named",
     [
@@ -286,6 +291,7 @@ def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 2 and not (out / "eval.json").exists()
 
 
+@slow
 @pytest.mark.parametrize("where", ["train_chunk", "evaluate"])
 def test_a_programming_error_keeps_its_traceback(where, tmp_path, monkeypatch):
     """A shape bug in the compiled programs is raised as itself (a traceback, a non-zero
@@ -304,6 +310,7 @@ def test_a_programming_error_keeps_its_traceback(where, tmp_path, monkeypatch):
         main(TINY + ["model=state", f"out={tmp_path / 'bug'}"])
 
 
+@slow
 def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
     """A plain CartPole run on a machine without a display: stderr holds the trainer's own
     lines and nothing from the libraries it imports (MuJoCo's warp notice, SDL's
