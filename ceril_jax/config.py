@@ -490,6 +490,19 @@ BEST: dict[Any, dict[str, Any]] = {
 }
 
 
+def load_saved(path) -> TrainConfig:
+    """A run folder's config.yaml as a config; `ValueError` naming the file where it was
+    written by an incompatible version (an unknown key, a value of the wrong type, one
+    that fails a check) or is no YAML mapping."""
+    import yaml
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        return from_dict(OmegaConf.to_container(OmegaConf.load(path)))
+    except (OmegaConfBaseException, yaml.YAMLError, ValueError, TypeError) as e:
+        raise ValueError(f"{path} was written by an incompatible version of ceril_jax ({e})") from None
+
+
 def preset(env: str, model: str, name: str = "best") -> dict[str, Any]:
     """The preset `name` of (env, model) as nested overrides of the defaults."""
     layers = [ENV_SETTINGS.get(env, {})]

@@ -25,7 +25,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from omegaconf import OmegaConf
 
 from ceril_jax import cli, viz
 from ceril_jax import config as C
@@ -78,11 +77,9 @@ def load_run(out: Path, checkpoint: str = "best", **overrides):
     if not (out / "config.yaml").exists():
         raise RunFolderError(f"out={out} is not a run folder: it has no config.yaml")
     try:
-        cfg = C.from_dict(OmegaConf.to_container(OmegaConf.load(out / "config.yaml")))
-    except Exception as e:
-        raise RunFolderError(
-            f"out={out}: config.yaml was written by an incompatible version of ceril_jax ({e})"
-        ) from None
+        cfg = C.load_saved(out / "config.yaml")
+    except ValueError as e:
+        raise RunFolderError(f"out={out}: {e}") from None
     ckpt = Checkpoints(out, create=False, older_layout=from_older_layout)
     manager = ckpt.best if checkpoint == "best" and ckpt.best.latest_step() is not None else ckpt.latest
     if manager.latest_step() is None:

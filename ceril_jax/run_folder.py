@@ -63,6 +63,13 @@ def written(name: str) -> None:
             os._exit(EXIT_CODE)
 
 
+# What orbax raises for a checkpoint it cannot read (a truncated or emptied file: a JSON
+# or tensorstore ValueError; a missing one) or cannot match to the template: such a
+# checkpoint is damaged or another layout's. Anything else (a transient OSError, a
+# MemoryError, a bug) is no sign of damage and keeps its traceback.
+UNREADABLE = (ValueError, KeyError, FileNotFoundError, EOFError)
+
+
 class RunFolderError(ValueError):
     """A run folder cannot be used as asked (the message says why and what to do)."""
 
@@ -176,13 +183,13 @@ class Checkpoints:
 
         try:
             return restore(runner_template)
-        except Exception as error:  # orbax raises many types for a tree it cannot match
+        except UNREADABLE as error:
             if self.older_layout is None:
                 raise
             older, convert = self.older_layout(runner_template)
             try:
                 restored = restore(older)
-            except Exception:
+            except UNREADABLE:
                 raise error from None  # not the older layout either: the first reason stands
             return convert(restored)
 
@@ -196,7 +203,7 @@ class Checkpoints:
         for step in steps:
             try:
                 runner = self.restore(manager, runner_template, step)
-            except Exception as e:  # orbax raises many types for unreadable files
+            except UNREADABLE as e:  # known to be damaged (or another version's)
                 failures.append((step, _first_line(e)))
                 continue
             for bad, reason in failures:

@@ -48,18 +48,15 @@ def load_config(argv: list[str]) -> C.TrainConfig:
         if not cfg.out and not _coordinated(cfg):
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
-    from omegaconf import OmegaConf
 
     folder = resume[-1]
     path = Path(folder) / "config.yaml"
     if not path.exists():
         raise RunFolderError(f"resume={folder!r} is invalid: {path} does not exist")
     try:
-        saved = C.from_dict(OmegaConf.to_container(OmegaConf.load(path)))
-    except Exception as e:
-        raise RunFolderError(
-            f"resume={folder!r} is invalid: {path} was written by an incompatible version of ceril_jax ({e})"
-        ) from None
+        saved = C.load_saved(path)
+    except ValueError as e:
+        raise RunFolderError(f"resume={folder!r} is invalid: {e}") from None
     extra = [a for a in argv if not a.startswith("resume=")]
     for a in extra:
         key = a.split("=", 1)[0]

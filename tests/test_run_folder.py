@@ -110,6 +110,24 @@ def test_resume_refuses_overrides_that_change_the_program(finished_run, tmp_path
     assert tree_digest(out) == before
 
 
+def test_a_transient_read_error_sets_no_checkpoint_aside(finished_run, tmp_path, monkeypatch):
+    """An error that is no sign of damage (here the disk's EIO while orbax reads) stops
+    the resume with its traceback; the checkpoint stays where it is."""
+    out = copy_of(finished_run, tmp_path)
+    before = tree_digest(out)
+
+    def failing(self, manager, template, step=None):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(run_folder.Checkpoints, "restore", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        main([f"resume={out}", "total_steps=192"])
+    assert not (out / "damaged").exists()
+    assert {k: v for k, v in tree_digest(out).items() if k.startswith("checkpoints")} == {
+        k: v for k, v in before.items() if k.startswith("checkpoints")
+    }
+
+
 def test_truncated_latest_checkpoint_resumes_from_the_previous_one(finished_run, tmp_path, capsys):
     damaged, direct = copy_of(finished_run, tmp_path, "damaged"), copy_of(finished_run, tmp_path, "direct")
     latest = max(int(p.name) for p in (damaged / "checkpoints").iterdir())
