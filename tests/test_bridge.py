@@ -152,9 +152,20 @@ def test_pong_preset_resizes_and_feeds_the_event_camera():
     assert np.sum(counts) > 0
 
 
-def test_resize_equals_jax_image_resize():
-    """The two matmuls reproduce `jax.image.resize` (linear, antialiased): Pong's host grey
-    frames, Pong's RGB frames, and a classic-control env's RGB render made grey."""
+def numpy_resize_operator(n_in: int, n_out: int) -> np.ndarray:
+    """Antialiased linear resampling as a matrix [n_out, n_in], written out: output j's
+    centre at (j + 0.5) s - 0.5 input pixels (s = n_in / n_out), a triangle of half-width
+    max(s, 1) around it, the weights normalised to sum 1."""
+    s = n_in / n_out
+    x = np.arange(n_in)
+    weights = np.maximum(0.0, 1.0 - np.abs(x[None, :] - ((np.arange(n_out) + 0.5) * s - 0.5)[:, None]) / max(s, 1.0))
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def test_resize_is_antialiased_linear_resampling():
+    """The bridge's resize against the triangle filter written out in NumPy (float64,
+    rows then columns): Pong's host grey frames, Pong's RGB frames, and a classic-control
+    env's RGB render made grey (BT.601)."""
     rng = np.random.default_rng(0)
     cases = [
         ("pong", False, (2, 210, 160)),
@@ -164,10 +175,11 @@ def test_resize_equals_jax_image_resize():
     for name, rgb, shape in cases:
         x = rng.integers(0, 256, shape).astype(np.uint8)
         env = sim.make(name, resolution=(84, 60), rgb=rgb)
-        image = x.astype(np.float32) / 255
-        image = image @ LUMA if len(shape) == 4 and not rgb else image
-        want = jax.image.resize(image, (2, 84, 60) + ((3,) if rgb else ()), "linear", antialias=True)
-        np.testing.assert_allclose(env.process(x), np.clip(want, 0, 1), atol=1e-6)
+        image = x.astype(np.float64) / 255
+        image = image @ LUMA.astype(np.float64) if len(shape) == 4 and not rgb else image
+        rows, cols = numpy_resize_operator(shape[1], 84), numpy_resize_operator(shape[2], 60)
+        want = np.einsum("oh,bhw...,pw->bop...", rows, image, cols)
+        np.testing.assert_allclose(env.process(x), np.clip(want, 0, 1), atol=2e-5)
 
 
 @pytest.mark.parametrize("name", ["pong", "gym:CartPole-v1"])
