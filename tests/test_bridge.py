@@ -13,6 +13,7 @@ import pytest
 
 from ceril_jax import events as ev
 from ceril_jax import sim
+from ceril_jax.run_folder import decode_host_state, encode_host_state
 from ceril_jax.sim.gym_bridge import PONG_LABELS, HostEnvError, host_seed
 from ceril_jax.train import main
 
@@ -210,7 +211,8 @@ def test_saved_host_state_continues_the_episodes_exactly(name):
 
     resumed = sim.make(name, **options)  # a new process: its own host vector, reset, then restored
     jax.jit(jax.vmap(resumed.reset))(jax.random.split(jax.random.PRNGKey(9), 8))
-    assert resumed.restore_host_state(saved)  # exact
+    on_disk = decode_host_state(encode_host_state(saved))  # as the run folder writes and reads it
+    assert resumed.restore_host_state(on_disk)  # exact
     _, got = run(resumed, state, actions[15:])
     for a, b in zip(want, got):
         np.testing.assert_array_equal(a, b)
