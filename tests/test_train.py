@@ -210,7 +210,8 @@ def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
         alone = tmp_path / f"alone{seed}"
         assert main(args + [f"seed={seed}", f"out={alone}"]) == 0
         mine = group / f"seed{seed}"
-        assert C.from_dict(_yaml(mine / "config.yaml")) == C.parse(args + [f"seed={seed}", f"out={mine}"])
+        # its own config, its folder recorded by name (pytest's folder lies outside the working directory)
+        assert C.from_dict(_yaml(mine / "config.yaml")) == C.parse(args + [f"seed={seed}", f"out={mine.name}"])
         a, b = _numbers(alone / "metrics.csv"), _numbers(mine / "metrics.csv")
         assert a.keys() == b.keys() and len(a["update"]) == len(b["update"]) >= 2
         for k in a.keys() - {"wall_s", "steps_per_s"}:
