@@ -237,6 +237,11 @@ def scheduled_best(evals: list[dict], total_steps: int, points: int = C.TrainCon
     return max(e["mean_return"] for e in chosen), len(chosen)
 
 
+def env_eval_points(env: str) -> int:
+    """The evaluation schedule of an env's preset (the same for every model)."""
+    return C.parse([f"env={env}"]).eval_points
+
+
 def _run_result(cell: Cell) -> dict | None:
     """A finished run's eval.json, with its best over the scheduled evaluations."""
     path = cell.folder / "eval.json"
@@ -246,8 +251,23 @@ def _run_result(cell: Cell) -> dict | None:
     evals_path = cell.folder / "evals.json"
     evals = json.loads(evals_path.read_text()) if evals_path.exists() else []
     total = _saved_config(cell.folder)["total_steps"] if (cell.folder / "config.yaml").exists() else cell.total_steps
-    best, count = scheduled_best(evals, total) if evals else (summary["best_mean_return"], 0)
-    return summary | {"scheduled_best": best, "scheduled_evaluations": count}
+    points = env_eval_points(cell.env)
+    best, count = scheduled_best(evals, total, points) if evals else (summary["best_mean_return"], 0)
+    return summary | {"scheduled_best": best, "scheduled_evaluations": count, "budget": cell.total_steps}
+
+
+def in_flight(cell: Cell) -> float | None:
+    """The env steps an unfinished run has reached (its last metrics row), or None
+    where the cell has no run or a finished one."""
+    summary = cell.folder / "eval.json"
+    if summary.exists() and json.loads(summary.read_text()).get("status") == "finished":
+        return None
+    metrics = cell.folder / "metrics.csv"
+    if not metrics.exists():
+        return None
+    with open(metrics) as f:
+        rows = list(csv.DictReader(f))
+    return float(rows[-1]["env_steps"]) if rows else 0.0
 
 
 def collect(cells: list[Cell], stale: dict) -> list[dict]:
@@ -298,6 +318,10 @@ def _row(env: str, model: str, seed_set: str, cells: list[Cell], results: list[d
         program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
         paper=PAPER_TABLE.get(env, {}).get(model),
         older_code=sum(not current_code(r) for r in results),
+        # finished runs that stopped short of the table's budget (a `budget=` below 1)
+        short=sum(r["env_steps"] < r["budget"] for r in results),
+        in_flight=", ".join(f"{v / 1e3:,.0f}k" for c in cells if (v := in_flight(c)) is not None),
+        points=env_eval_points(env),
         finals=",".join(f"{v:.2f}" for v in final),
     )
 
@@ -347,7 +371,6 @@ def _same_training_code(commit: str) -> bool:
 
 def markdown(rows: list[dict]) -> str:
     f = lambda v, d=1: "-" if v is None else f"{v:,.{d}f}"  # noqa: E731
-    points = C.TrainConfig.eval_points
     lines = [
         "| env | model | seeds | final return: mean [95% CI] | std | IQM | best evaluation "
         "| env steps | wall per run | paper (Table 1) |",
@@ -357,6 +380,10 @@ def markdown(rows: list[dict]) -> str:
         seeds = f"{r['seed_set']} {r['seed_list']}"
         if r["seeds"] != r["of"]:
             seeds += f", {r['seeds']} finished"
+        if r.get("short"):
+            seeds += f"; {r['short']} short of the budget"
+        if r.get("in_flight"):
+            seeds += f"; in flight at {r['in_flight']}"
         if r["older_code"]:
             seeds += f"; {r['older_code']} by older code"
         if r["final_mean"] is None:
@@ -364,7 +391,7 @@ def markdown(rows: list[dict]) -> str:
         else:
             final = f"{f(r['final_mean'])} [{f(r['ci_low'])}, {f(r['ci_high'])}]"
         best = f(r["best_mean"])
-        if r["best_of"] is not None and r["best_of"] < points:
+        if r["best_of"] is not None and r["best_of"] < r.get("points", C.TrainConfig.eval_points):
             best += f" (of {r['best_of']})"
         wall = "-" if r["wall_s"] is None else f"{r['wall_s'] / 60:.1f} min"
         if r["program_seeds"] > 1:
@@ -379,8 +406,9 @@ def markdown(rows: list[dict]) -> str:
         "Final return: the greedy policy at the end of the budget, each seed's mean over its evaluation "
         "episodes; the mean over seeds with its 95% percentile bootstrap interval (rliable's); std: the "
         "sample std over seeds; IQM: the interquartile mean, with 5 seeds or more. Best evaluation: the "
-        f"best of the {points} evaluations at 1/{points}, 2/{points}, ... of the budget, the mean over "
-        f"seeds ('of n': runs evaluated less often, read at fewer points). Held-out seeds "
+        "best of the scheduled evaluations at 1/P, 2/P, ... of the budget (P = "
+        + ", ".join(f"{env}: {p}" for env, p in dict.fromkeys((r["env"], r.get("points")) for r in rows))
+        + "), the mean over seeds ('of n': runs evaluated less often, read at fewer points). Held-out seeds "
         f"{'-'.join(str(s) for s in SEED_SETS['held-out'][::4])}: no preset was chosen on them.",
     ]
     if any(r["older_code"] for r in rows):
@@ -390,6 +418,67 @@ def markdown(rows: list[dict]) -> str:
             "(ceril_jax/ less the table's own modules), by modified files, or before runs recorded their code "
             "(eval.json's `code`).",
         ]
+    return "\n".join(lines) + "\n"
+
+
+# The paper's statements about Pong (Walters & Hadfield, section "Results"): at 0.6M
+# steps CERiL is ahead of every other approach; NatureCNN overtakes it at about 1M.
+MILESTONES = {"pong": (600_000, 1_000_000)}
+
+
+def milestone_rows(cells: list[Cell], stale: dict, env: str) -> list[dict]:
+    """Per model: the greedy return of its runs (finished or in flight) at each of the
+    env's milestones (the first evaluation at or past it), the mean over runs with its
+    95% bootstrap interval."""
+    rows = []
+    for model in dict.fromkeys(c.model for c in cells if c.env == env):
+        row = {"model": model}
+        for at in MILESTONES[env]:
+            returns = []
+            for c in cells:
+                path = c.folder / "evals.json"
+                if (c.env, c.model) == (env, model) and c not in stale and path.exists():
+                    hit = next((e for e in json.loads(path.read_text()) if e["env_steps"] >= at), None)
+                    if hit is not None:
+                        returns.append(hit["mean_return"])
+            row[at] = (*stats.mean_ci(returns), len(returns)) if returns else None
+        rows.append(row)
+    return rows
+
+
+def milestone_markdown(env: str, rows: list[dict]) -> str:
+    """The milestone table and what it says of the paper's two statements."""
+    f = lambda m: "-" if m is None else f"{m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] ({m[3]} runs)"  # noqa: E731
+    first, second = MILESTONES[env]
+    lines = [
+        f"{env} at {first / 1e6:g}M and {second / 1e6:g}M decisions (greedy return, mean over runs [95% CI]):",
+        "",
+        f"| model | {first / 1e6:g}M | {second / 1e6:g}M |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {r['model']} | {f(r[first])} | {f(r[second])} |" for r in rows]
+    by = {r["model"]: r for r in rows}
+    ceril = by.get("ceril", {}).get(first)
+    others = {m: r[first] for m, r in by.items() if m not in ("ceril", "state") and r[first] is not None}
+    lines.append("")
+    if ceril is None or not others:
+        lines.append(f"Is CERiL ahead of every other approach at {first / 1e6:g}M? Not answered yet: too few runs.")
+    else:
+        best = max(others, key=lambda m: others[m][0])
+        ahead = ceril[0] > others[best][0]
+        lines.append(
+            f"Is CERiL ahead of every other approach at {first / 1e6:g}M? {'Yes' if ahead else 'No'}: "
+            f"{ceril[0]:.1f} against {others[best][0]:.1f} for {best}, the best of the others."
+        )
+    nature, ceril = by.get("naturecnn", {}).get(second), by.get("ceril", {}).get(second)
+    if nature is None or ceril is None:
+        lines.append(f"Has NatureCNN passed CERiL by {second / 1e6:g}M? Not answered yet: too few runs.")
+    else:
+        passed = nature[0] > ceril[0]
+        lines.append(
+            f"Has NatureCNN passed CERiL by {second / 1e6:g}M? {'Yes' if passed else 'No'}: "
+            f"{nature[0]:.1f} against {ceril[0]:.1f}."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -501,12 +590,15 @@ def build(opts: Options) -> int:
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = collect(cells, stale)
-    atomic_write(out / "table.md", markdown(rows))
+    text = markdown(rows)
+    for env in (e for e in dict.fromkeys(c.env for c in cells) if e in MILESTONES):
+        text += "\n" + milestone_markdown(env, milestone_rows(cells, stale, env))
+    atomic_write(out / "table.md", text)
     atomic_write(out / "table.csv", csv_text(rows))
     for env in opts.envs:
         plot(env, cells, stale, out / f"{env.replace(':', '_')}.png")
     profile(rows, out / "profile.png")
-    print(markdown(rows))
+    print(text)
     for group, log in failed:
         print(f"[table] failed: {', '.join(str(c.folder) for c in group)} (log: {log})", file=sys.stderr)
     return 1 if failed else 0

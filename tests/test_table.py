@@ -114,13 +114,48 @@ def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
     cells = table.grid(["cartpole"], ["state"], range(10, 10 + len(codes)), 1.0, tmp_path)
     for cell, code in zip(cells, codes):
         cell.folder.mkdir(parents=True)
-        summary = {"status": "finished", "mean_return": 1.0, "best_mean_return": 1.0, "env_steps": 10, "wall_s": 1}
+        summary = {"status": "finished", "mean_return": 1.0, "best_mean_return": 1.0, "env_steps": 720_000, "wall_s": 1}
         cell.folder.joinpath("eval.json").write_text(json.dumps(summary | ({"code": code} if code else {})))
     (row,) = table.collect(cells, {})
     assert row["older_code"] == 3 and row["seeds"] == 4
     assert "| other 10-13, 4 finished; 3 by older code |" in table.markdown([row | {"of": 5}])
     assert "| other 10-13; 3 by older code |" in table.markdown([row])
     assert "older code" not in table.markdown([row | {"older_code": 0}])
+
+
+def test_pong_milestones_answer_the_papers_statements(tmp_path):
+    """The return at the first evaluation at or past 0.6M and 1.0M decisions, per model
+    over its runs (finished or in flight), and the two statements answered from the
+    means; a run in flight and one short of the budget are said in the main table."""
+    evals = {  # (model, seed): [(env steps, greedy return)]
+        ("ceril", 0): [(500_000, -19.0), (600_000, -12.0), (1_000_000, -8.0), (1_200_000, -7.0)],
+        ("ceril", 1): [(620_000, -14.0), (1_050_000, -6.0)],  # in flight past 1.05M
+        ("naturecnn", 0): [(610_000, -15.0), (1_010_000, -2.0)],
+    }
+    cells = table.grid(["pong"], ["ceril", "naturecnn"], [0, 1], 1.0, tmp_path)
+    for cell in cells:
+        points = evals.get((cell.model, cell.seed))
+        if points is None:
+            continue
+        cell.folder.mkdir(parents=True)
+        cell.folder.joinpath("evals.json").write_text(
+            json.dumps([{"update": i, "env_steps": x, "mean_return": y} for i, (x, y) in enumerate(points)])
+        )
+        cell.folder.joinpath("metrics.csv").write_text(f"update,env_steps\n1,{points[-1][0]}\n")
+    done = tmp_path / "runs/pong/ceril/seed0/eval.json"
+    done.write_text(json.dumps({"status": "finished", "mean_return": -7.0, "best_mean_return": -7.0,
+                                "env_steps": 1_200_000, "wall_s": 1}))  # fmt: skip
+    rows = {r["model"]: r for r in table.milestone_rows(cells, {}, "pong")}
+    assert rows["ceril"][600_000][0] == -13.0 and rows["ceril"][600_000][3] == 2  # (-12 - 14) / 2
+    assert rows["ceril"][1_000_000][0] == -7.0 and rows["naturecnn"][1_000_000][:1] == (-2.0,)
+    text = table.milestone_markdown("pong", list(rows.values()))
+    assert "ahead of every other approach at 0.6M? Yes: -13.0 against -15.0 for naturecnn" in text
+    assert "passed CERiL by 1M? Yes: -2.0 against -7.0" in text
+    (row, nature) = table.collect(cells, {})
+    assert row["in_flight"] == "1,050k" and row["seeds"] == 1 and nature["in_flight"] == "1,010k"
+    assert "in flight at 1,050k" in table.markdown([row])
+    short = table.collect(table.grid(["pong"], ["ceril"], [0], 2.0, tmp_path), {})[0]  # twice the budget
+    assert short["short"] == 1 and "1 short of the budget" in table.markdown([short])
 
 
 def test_aggregates_with_known_values():
