@@ -519,10 +519,14 @@ def evaluation_points_reached(done: int, total: int, points: int) -> int:
     return min(points, done * points // total)
 
 
+def evaluation_point(k: int, total: int, points: int) -> int:
+    """The steps at which the k-th of the `points` evaluation points falls."""
+    return min(total, -(-k * total // points))
+
+
 def next_evaluation_point(done: int, total: int, points: int) -> int:
     """The steps at which the next evaluation point falls (`total` once all are reached)."""
-    k = evaluation_points_reached(done, total, points) + 1
-    return min(total, -(-k * total // points))
+    return evaluation_point(evaluation_points_reached(done, total, points) + 1, total, points)
 
 
 def keys(cls=None, prefix: str = "") -> list[tuple[str, Any, str | None]]:

@@ -444,7 +444,7 @@ class RunRecord:
         """Whether the evaluation point the run has passed last has no evaluation: a run
         killed after its checkpoint and before its evaluation's writes resumes there."""
         k = C.evaluation_points_reached(self.substeps, budget, self.cfg.eval_points)
-        point = -(-k * budget // self.cfg.eval_points)  # its sub-steps
+        point = C.evaluation_point(k, budget, self.cfg.eval_points)  # its sub-steps
         n = self.cfg.sim.substeps
         return k > 0 and (not self.evals or round(self.evals[-1]["env_steps"] * n) < point)
 
