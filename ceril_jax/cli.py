@@ -198,3 +198,9 @@ def check(cond: bool, key: str, value, allowed: str) -> None:
     """A named error for an option's value."""
     if not cond:
         raise ValueError(f"{key}={value!r} is invalid: allowed values are {allowed}")
+
+
+def check_int(key: str, value, minimum: int) -> int:
+    """An integer option >= `minimum` (a bool is not one), as an int."""
+    check(isinstance(value, int) and not isinstance(value, bool) and value >= minimum, key, value, f"integers >= {minimum}")
+    return int(value)

@@ -43,11 +43,8 @@ class DisturbanceConfig:
     target: str = ""
     """what an impulse kicks: CartPole `pole` (angular velocity, the default) or `cart`; Pendulum `torque`; MountainCar `velocity`"""
 
-    def __post_init__(self):
-        _check(
-            math.isfinite(self.rate) and self.rate >= 0, "sim.disturbance.rate", self.rate, ">= 0 (impulses per second)"
-        )
-        _check(math.isfinite(self.magnitude), "sim.disturbance.magnitude", self.magnitude, "finite numbers")
+    # Checked with the env's other options, by the env (`sim.validate_options`, through
+    # `ppo.trainer.env_options`): its targets are the env's.
 
 
 @dataclass(frozen=True)
@@ -65,7 +62,7 @@ class SimConfig:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
     def __post_init__(self):
-        _check(self.substeps >= 1, "sim.substeps", self.substeps, "integers >= 1")
+        cli.check_int("sim.substeps", self.substeps, 1)
         _check(self.height >= 8 and self.width >= 8, "sim.height/sim.width", (self.height, self.width), "integers >= 8")
 
 
@@ -349,7 +346,6 @@ class TrainConfig:
         _check_model_inputs(self)
         _check_control(self)
         _check_detached(self)
-        _check_disturbance(self)
 
 
 PRESET_NAMES = ("best", "paper")
@@ -697,16 +693,6 @@ def _check_detached(cfg: TrainConfig) -> None:
         p.proj_sequence,
         "1 unless model=ceril with a detached encoder",
     )
-
-
-def _check_disturbance(cfg: TrainConfig) -> None:
-    """Disturbances and `sim.physics_index` for the env (the disturbance's target is
-    checked against the env's own where the env is built: `ppo.trainer.env_options`)."""
-    s = cfg.sim
-    d = s.disturbance
-    if d.rate or d.magnitude or d.target:
-        _check(not is_bridged(cfg.env), "sim.disturbance.rate", d.rate, "0 for host-bridged envs")
-    _check(not s.physics_index or is_bridged(cfg.env), "sim.physics_index", s.physics_index, "[] for pure-JAX envs")
 
 
 def to_dict(cfg: TrainConfig) -> dict:

@@ -304,6 +304,8 @@ METRIC_KEYS = (
     "dropped_events",
     "steps_per_s",
 )
+# The metrics that time the run, not its numbers.
+CLOCK = ("wall_s", "steps_per_s")
 
 
 def _read_rows(path: Path) -> list[dict]:
@@ -548,6 +550,8 @@ class RunRecord:
                 best_env_steps=best["env_steps"],
                 **devices,
                 code=self.provenance,
+                # the numbers of its first update, for `ceril_jax.fingerprint` to train again
+                first_update={k: v for k, v in self.rows[0].items() if k not in CLOCK},
             )
             try:
                 self.write(self.out / "eval.json", json.dumps(summary, indent=1))

@@ -1,11 +1,14 @@
 """The paper's Table 1, rebuilt: every env x model x seed at its preset, one command.
 
-    python -m ceril_jax.table [envs=cartpole,pendulum,mountaincar] [models=ceril,naturecnn,naturecnn_e,snn,state]
+    python -m ceril_jax.table [envs=cartpole,pendulum,mountaincar]
+                              [models=ceril,naturecnn,naturecnn_e,snn,state,ceril:paper]
                               [seeds=tuning] [budget=1.0] [out=results] [train=true] [vmap_seeds=true]
 
 Each run trains `python -m ceril_jax.train env=E model=M seed=S` at the preset (the same
 env-step budget for every model of an env; `budget=` scales it, for a quick look) into
-`out/runs/<env>/<model>/seed<S>/`. `seeds` takes integers and the named sets `tuning`
+`out/runs/<env>/<model>/seed<S>/`. A row `MODEL:PRESET` trains at that preset instead
+of the best recipe: `ceril:paper`, the paper's CERiL (`preset=paper`), a row beside
+`ceril` on the pure-JAX envs by default, into `out/runs/<env>/ceril_paper/`. `seeds` takes integers and the named sets `tuning`
 (0-2, the seeds the presets were chosen on) and `held-out` (100-104, which no decision
 about a preset may look at); `seeds=tuning,held-out` gives a row per set.
 
@@ -27,7 +30,7 @@ evaluations; `ceril_jax.stats`), `out/<env>.png` and the performance profile
 from __future__ import annotations
 
 import csv
-import functools
+import hashlib
 import io
 import json
 import subprocess
@@ -39,7 +42,6 @@ import numpy as np
 
 from ceril_jax import cli, plots, stats
 from ceril_jax import config as C
-from ceril_jax.provenance import code_version
 from ceril_jax.registry import MODELS, is_bridged
 
 # The paper's Table 1 (best average reward), per env and model.
@@ -49,8 +51,28 @@ PAPER_TABLE = {
     "pong": {"naturecnn": 17.9, "naturecnn_e": 15.04, "snn": -17.2, "ceril": 1.0},
     "mountaincar": {"naturecnn": -200.0, "naturecnn_e": -200.0, "snn": -200.0, "ceril": -97.6},
 }
+# A row is a model at its best recipe (`preset=best`), or `MODEL:PRESET` for another
+# preset: `ceril:paper` is the paper's CERiL (model=ceril preset=paper: the heads on the
+# encoder's detached features and the authors' PPO table; docs/RESULTS.md lists what
+# else differs from the authors' setup).
+PAPER_CERIL = "ceril:paper"
+ROWS = C.MODELS + (PAPER_CERIL,)
+
+
+def row_model(row: str) -> str:
+    """The model a row trains (`ceril:paper` -> `ceril`)."""
+    return row.split(":", 1)[0]
+
+
+def default_rows(env: str) -> tuple[str, ...]:
+    """Every model, and the paper's CERiL beside it on the pure-JAX envs (Pong's column is
+    the paper's models at their recipes)."""
+    return C.MODELS if is_bridged(env) else ROWS
+
+
 LABELS = {
     "ceril": "CERiL (EDeNN, events)",
+    PAPER_CERIL: "CERiL, the paper's model and PPO table",
     "naturecnn": "NatureCNN (RGB)",
     "naturecnn_e": "NatureCNN-e (event frames)",
     "snn": "SNN (events)",
@@ -78,8 +100,8 @@ def check_tuning_seeds(key: str, seeds) -> None:
 class Options:
     envs: tuple[str, ...] = ("cartpole", "pendulum", "mountaincar")
     """envs, comma-separated (`pong` and `gym:<id>` are opt-in)"""
-    models: tuple[str, ...] = C.MODELS
-    """models, comma-separated"""
+    models: tuple[str, ...] = ()
+    """rows, comma-separated: models at their best recipe, and `ceril:paper` (the paper's CERiL: model=ceril preset=paper); empty: every model, and `ceril:paper` on the pure-JAX envs"""
     seeds: tuple[str, ...] = ("tuning",)
     """seeds, comma-separated: integers and the named sets `tuning` (0-2) and `held-out` (100-104)"""
     budget: float = 1.0
@@ -94,8 +116,8 @@ class Options:
     def __post_init__(self):
         for env in self.envs:
             C._check_env(env)
-        for model in self.models:
-            C._check(model in C.MODELS, "models", model, str(list(C.MODELS)))
+        for row in self.models:
+            C._check(row in ROWS, "models", row, str(list(ROWS)))
         seeds = self.seed_list
         C._check(bool(seeds) and len(set(seeds)) == len(seeds), "seeds", self.seeds, "each seed once")
         C._check(self.budget > 0, "budget", self.budget, "> 0 (a fraction of each preset's env steps)")
@@ -115,7 +137,7 @@ class Options:
 @dataclass(frozen=True)
 class Cell:
     env: str
-    model: str
+    model: str  # the row: a model, or `MODEL:PRESET` (`ROWS`)
     seed: int
     folder: Path
     argv: tuple[str, ...]  # the trainer's command line for a fresh run
@@ -127,15 +149,24 @@ class Cell:
         return next((name for name, seeds in SEED_SETS.items() if self.seed in seeds), "other")
 
 
-def grid(envs, models, seeds, budget: float, out: Path) -> list[Cell]:
+def grid(envs, rows, seeds, budget: float, out: Path) -> list[Cell]:
+    """The cells of `rows` (`ROWS`' names; empty: each env's `default_rows`) on `envs`."""
     cells = []
     for env in envs:
         steps = max(1, int(round(C.preset(env, "ceril").get("total_steps", C.TrainConfig.total_steps) * budget)))
-        for model in models:
+        for row in rows or default_rows(env):
+            preset = [f"preset={row.split(':', 1)[1]}"] if ":" in row else []
             for seed in seeds:
-                folder = out / "runs" / env.replace(":", "_") / model / f"seed{seed}"
-                argv = (f"env={env}", f"model={model}", f"seed={seed}", f"total_steps={steps}", f"out={folder}")
-                cells.append(Cell(env, model, seed, folder, argv, steps))
+                folder = out / "runs" / env.replace(":", "_") / row.replace(":", "_") / f"seed{seed}"
+                argv = (
+                    f"env={env}",
+                    f"model={row_model(row)}",
+                    *preset,
+                    f"seed={seed}",
+                    f"total_steps={steps}",
+                    f"out={folder}",
+                )
+                cells.append(Cell(env, row, seed, folder, argv, steps))
     return cells
 
 
@@ -270,10 +301,12 @@ def in_flight(cell: Cell) -> float | None:
     return float(rows[-1]["env_steps"]) if rows else 0.0
 
 
-def collect(cells: list[Cell], stale: dict) -> list[dict]:
+def collect(cells: list[Cell], stale: dict, current: set[Path] = frozenset()) -> list[dict]:
     """One row per (env, model, seed set): the finished seeds' results at the current
-    preset, with the aggregates of `ceril_jax.stats`. A seed set other than the first
-    one asked for gets a row only where some of its seeds have a run folder."""
+    preset, with the aggregates of `ceril_jax.stats`, and how many of them this code
+    would not compute (`current`: the folders it would, `current_runs`). A seed set
+    other than the first one asked for gets a row only where some of its seeds have a
+    run folder."""
     rows = []
     sets = list(dict.fromkeys(c.seed_set for c in cells))
     for env in dict.fromkeys(c.env for c in cells):
@@ -282,7 +315,11 @@ def collect(cells: list[Cell], stale: dict) -> list[dict]:
                 mine = [c for c in cells if (c.env, c.model, c.seed_set) == (env, model, seed_set)]
                 if not mine or (seed_set != sets[0] and not any(c.folder.exists() for c in mine)):
                     continue
-                results = [r for c in mine if c not in stale and (r := _run_result(c)) is not None]
+                results = [
+                    r | {"current": c.folder in current}
+                    for c in mine
+                    if c not in stale and (r := _run_result(c)) is not None
+                ]
                 rows.append(_row(env, model, seed_set, mine, results))
     return rows
 
@@ -316,8 +353,8 @@ def _row(env: str, model: str, seed_set: str, cells: list[Cell], results: list[d
         best_of=min((r["scheduled_evaluations"] for r in results), default=None),
         # seeds trained in one program each report the program's wall time
         program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
-        paper=PAPER_TABLE.get(env, {}).get(model),
-        older_code=sum(not current_code(r) for r in results),
+        paper=PAPER_TABLE.get(env, {}).get(row_model(model)),
+        older_code=sum(not r["current"] for r in results),
         # finished runs that stopped short of the table's budget (a `budget=` below 1)
         short=sum(r["env_steps"] < r["budget"] for r in results),
         in_flight=", ".join(f"{v / 1e3:,.0f}k" for c in cells if (v := in_flight(c)) is not None),
@@ -337,36 +374,56 @@ def seed_ranges(seeds) -> str:
     return ",".join(f"{a}-{b}" if b > a + 1 else f"{a},{b}" if b > a else f"{a}" for a, b in parts)
 
 
-# What a run's numbers depend on: the package less the modules that only report them.
-TRAINING_CODE = (
-    "ceril_jax",
-    ":(exclude)ceril_jax/table.py",
-    ":(exclude)ceril_jax/plots.py",
-    ":(exclude)ceril_jax/stats.py",
-)
+# The package's modules that only report runs: a change to them changes no run's numbers.
+REPORTING = ("table.py", "plots.py", "stats.py", "fingerprint.py")
+# out/FINGERPRINTS: which runs this training code computes, per digest of the code.
+FINGERPRINTS = "fingerprints.json"
 
 
-def current_code(summary: dict) -> bool:
-    """Whether every commit eval.json names trained the run unmodified and holds the same
-    training code (`TRAINING_CODE`) as this checkout's files: a later commit that changed
-    only the docs, the tests or the table's own code, or that only added modules, leaves
-    a run current (a module a run used that changed shows as modified)."""
-    code = summary.get("code") or [{}]
-    if code_version()["commit"] is None:
-        return False
-    return all(c.get("dirty") is False and c.get("commit") and _same_training_code(c["commit"]) for c in code)
+def training_code_digest() -> str:
+    """A digest of the package's training code: every module's path and bytes, less the
+    reporting ones (`REPORTING`). An installed copy has one too (no git needed)."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        name = path.relative_to(root).as_posix()
+        if name not in REPORTING:
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
 
 
-@functools.cache
-def _same_training_code(commit: str) -> bool:
-    """Whether `commit`'s training code equals the checkout's files (git says so)."""
-    from ceril_jax.provenance import ROOT
+def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
+    """The run folders whose numbers this checkout's code computes: each run's first
+    update trained again and compared with its record (`fingerprint.same_numbers`), one
+    run per group of a row's runs that started on the same code (they share its config
+    but the seed: the same program). The verdicts are kept in out/fingerprints.json
+    under the training code's digest, so that a rebuild trains nothing until the code
+    changes. A run with no record of its first update is not current."""
+    from ceril_jax import fingerprint
 
-    diff = subprocess.run(
-        ["git", "-C", str(ROOT), "diff", "--quiet", "--diff-filter=a", commit, "--", *TRAINING_CODE],
-        capture_output=True,
-    )
-    return diff.returncode == 0
+    path, digest = out / FINGERPRINTS, training_code_digest()
+    kept = json.loads(path.read_text()).get(digest, {}) if path.exists() else {}
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in cells:
+        if cell in stale or (saved := _saved_config(cell.folder)) is None:
+            continue
+        if fingerprint.recorded_row(cell.folder) is None:
+            continue
+        started = json.dumps((saved.get("provenance") or [None])[0], sort_keys=True)
+        groups.setdefault((cell.env, cell.model, started), []).append(cell)
+    verdicts, current = {}, set()
+    for members in groups.values():
+        probe = min(members, key=lambda c: c.seed)
+        name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(fingerprint.recorded_row(probe.folder), sort_keys=True)}"
+        verdicts[name] = kept[name] if name in kept else fingerprint.same_numbers(probe.folder)
+        if verdicts[name]:
+            current.update(c.folder for c in members)
+    if verdicts != kept:
+        from ceril_jax.run_folder import atomic_write
+
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, json.dumps({digest: verdicts}, indent=1, sort_keys=True) + "\n")
+    return current
 
 
 def markdown(rows: list[dict]) -> str:
@@ -414,9 +471,10 @@ def markdown(rows: list[dict]) -> str:
     if any(r["older_code"] for r in rows):
         lines += [
             "",
-            "n by older code: n of the row's runs were trained by training code other than this checkout's "
-            "(ceril_jax/ less the table's own modules), by modified files, or before runs recorded their code "
-            "(eval.json's `code`).",
+            "n by older code: this checkout's code does not train n of the row's runs to their numbers: "
+            "the first update of one run per group that started on the same code, trained again, differs "
+            "from its record, or the run has no record of it (ceril_jax/fingerprint.py; "
+            "out/fingerprints.json keeps the verdicts).",
         ]
     return "\n".join(lines) + "\n"
 
@@ -511,7 +569,7 @@ def plot(env: str, cells: list[Cell], stale: dict, path: Path) -> None:
                 "x": np.mean([x[:n] for x, _ in runs], axis=0) if runs else None,
                 "y": np.stack([y[:n] for _, y in runs]) if runs else None,
                 "label": f"{LABELS[model]}{named} ({len(runs)})" if runs else LABELS[model],
-                "reference": PAPER_TABLE.get(env, {}).get(model) if seed_set == sets[0] else None,
+                "reference": PAPER_TABLE.get(env, {}).get(row_model(model)) if seed_set == sets[0] else None,
             })  # fmt: skip
     plots.curves_figure(path, env, curves, env=env)
 
@@ -578,7 +636,7 @@ def build(opts: Options) -> int:
         # Seeds vmapped in one program pay for small programs (the MLP on the state: 1.18x
         # here) and cost for convolutions, whose per-seed kernels XLA's CPU backend runs
         # as grouped convolutions (docs/BENCHMARKS.md).
-        together = MODELS[model].encoder is None and not is_bridged(env)
+        together = MODELS[row_model(model)].encoder is None and not is_bridged(env)
         groups = []
         if opts.vmap_seeds and together and len(fresh) > 1:
             groups.append((fresh, train_together(fresh)))
@@ -589,7 +647,7 @@ def build(opts: Options) -> int:
 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = collect(cells, stale)
+    rows = collect(cells, stale, current_runs(cells, stale, out))
     text = markdown(rows)
     for env in (e for e in dict.fromkeys(c.env for c in cells) if e in MILESTONES):
         text += "\n" + milestone_markdown(env, milestone_rows(cells, stale, env))

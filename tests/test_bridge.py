@@ -17,7 +17,7 @@ from ceril_jax.run_folder import decode_host_state, encode_host_state
 from ceril_jax.sim.gym_bridge import PONG_LABELS, HostEnvError, host_seed
 from ceril_jax.train import main
 
-from tiny import assert_it_learnt
+from tiny import assert_it_trained
 
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # BT.601, as PIL's "L"
 
@@ -337,14 +337,39 @@ TINY = [
 
 
 def test_trainer_runs_on_a_bridged_env(tmp_path):
-    out = tmp_path / "acro"
-    assert main(TINY + ["env=gym:Acrobot-v1", "model=ceril", "total_steps=24", f"out={out}"]) == 0
+    out = tmp_path / "cartpole"
+    assert main(TINY + ["env=gym:CartPole-v1", "model=ceril", "total_steps=24", f"out={out}"]) == 0
     summary = json.loads((out / "eval.json").read_text())
     assert summary["episodes"] == 2 and summary["env_steps"] >= 24
-    # Acrobot pays -1 a step until the goal: two episodes return the negated lengths of
-    # their non-final steps, integers no worse than its 500-step limit.
-    assert -500 <= summary["mean_return"] < 0 and 2 * summary["mean_return"] == round(2 * summary["mean_return"])
-    assert_it_learnt(out)
+    # The final evaluation replayed in gymnasium itself: the same seeds, each decision's
+    # action held for its 2 frames, rewards summed until the episode ends.
+    from ceril_jax.evaluate import load_run
+    from ceril_jax.ppo.trainer import make_policy, run_episodes
+    from ceril_jax.run_folder import evaluation_key
+
+    setup, runner = load_run(out, "latest")
+    key = jax.random.fold_in(evaluation_key(0), summary["updates"])
+    policy = make_policy(setup, runner.policy_params, deterministic=True)
+    record = lambda before, after, out, action, alive: {"action": action}  # noqa: E731
+    returns, rows = run_episodes(setup, policy, key, 2, setup.max_decisions, record=record)
+    seeds = [int(host_seed(k)) for k in jax.random.split(jax.random.split(key)[0], 2)]
+    replayed = []
+    for i, seed in enumerate(seeds):
+        env, total = gym.make("CartPole-v1"), 0.0
+        env.reset(seed=seed)
+        for action in np.asarray(rows["action"])[:, i]:
+            ended = False
+            for _ in range(2):
+                _, reward, terminated, truncated, _ = env.step(int(action))
+                total += reward
+                if ended := terminated or truncated:
+                    break
+            if ended:
+                break
+        replayed.append(total)
+    np.testing.assert_allclose(np.asarray(returns), replayed)
+    assert summary["mean_return"] == pytest.approx(np.mean(replayed))
+    assert_it_trained(out)
 
 
 def test_trainer_saves_its_checkpoint_when_the_host_env_fails(tmp_path, capsys):

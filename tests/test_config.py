@@ -173,12 +173,15 @@ def test_list_options_take_comma_separated_values():
 @pytest.mark.parametrize(
     "args, named",
     [
-        (["env=pong", "sim.disturbance.rate=1", "sim.disturbance.magnitude=1"], "sim.disturbance.rate=1.0"),
+        (["env=pong", "sim.disturbance.rate=1", "sim.disturbance.magnitude=1"], "sim.disturbance=Disturbance("),
+        (["env=cartpole", "sim.physics_index=[2]"], "sim.physics_index=(2,) is invalid for env 'cartpole'"),
+        (["env=cartpole", "sim.crop=[0.5,0.4,0,1]"], "sim.crop=(0.5, 0.4, 0.0, 1.0) is invalid"),
+        (["sim.disturbance.rate=nan", "sim.disturbance.magnitude=1"], "sim.disturbance.rate=nan"),
         (["env=pendulum", "sim.disturbance.rate=1", "sim.disturbance.target=cart"], "sim.disturbance.target='cart'"),
         (["sim.disturbance.rate=-2", "sim.disturbance.magnitude=1"], "sim.disturbance.rate=-2.0"),
     ],
 )
-def test_bad_disturbances_are_named(args, named):
+def test_bad_env_options_are_named_as_the_config_keys(args, named):
     from ceril_jax.ppo.trainer import env_options  # the checks that need the env (its targets)
 
     with pytest.raises(ValueError) as error:

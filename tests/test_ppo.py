@@ -7,6 +7,7 @@ import pytest
 
 from ceril_jax import config as C
 from ceril_jax.ppo.gae import continuous_gae, decision_substeps, interval_reward
+from ceril_jax.ppo.trainer import count_substeps
 
 from tiny import TINY
 
@@ -58,8 +59,8 @@ def test_continuous_gae_matches_numpy_on_irregular_intervals():
 
 
 def test_env_step_counter_is_exact_after_ten_million_irregular_intervals():
-    """The trainer's counter adds each decision's sub-steps as integers (int32 on device,
-    as the update does) and divides by N only to report: after 10^7 intervals of 1..5 of
+    """The trainer's counter (`count_substeps`, as the update calls it) adds each
+    decision's sub-steps as integers and divides by N only to report: after 10^7 intervals of 1..5 of
     N = 5 sub-steps (early terminations among them) it equals NumPy's integer count, and
     the env steps equal the exact fraction. The float32 sum of the intervals (the counter
     before) is off by more than an env step."""
@@ -68,8 +69,8 @@ def test_env_step_counter_is_exact_after_ten_million_irregular_intervals():
     held = rng.integers(1, n + 1, (updates, decisions))
     valid = np.arange(n) < held[..., None]  # [updates, decisions, N]: the first k sub-steps
 
-    def update(counter, valid):
-        return counter + jnp.sum(decision_substeps(valid)), None
+    def update(counter, valid):  # one rollout of the trainer's counter
+        return count_substeps(counter, decision_substeps(valid)[None]), None
 
     counter = jax.jit(lambda v: jax.lax.scan(update, jnp.int32(0), v)[0])(valid)
     exact = int(held.sum())

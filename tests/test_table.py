@@ -7,6 +7,8 @@ import pytest
 from ceril_jax import cli, plots, table
 from ceril_jax import config as C
 
+from tiny import TINY
+
 # The CERiL authors' PPO settings (their stable-baselines3 configuration), written out:
 # n_envs, n_steps, lr, gamma, gae_lambda, n_epochs, clip, ent_coef, batch size.
 AUTHORS = {
@@ -94,33 +96,74 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert not (tmp_path / "runs" / "cartpole" / "naturecnn").exists()
 
 
+def test_the_papers_ceril_is_a_row_beside_the_recipe(tmp_path):
+    """`ceril:paper`, a default row on the pure-JAX envs (not Pong's column), trains the
+    paper's model: the heads on the encoder's detached features, no integral channel,
+    no stacked estimates, the authors' PPO table (AUTHORS, above), into its own folder."""
+    cells = table.grid(["cartpole", "pong"], (), [100], 1.0, tmp_path)
+    assert [c.model for c in cells if c.env == "cartpole"] == [*C.MODELS, "ceril:paper"]
+    assert [c.model for c in cells if c.env == "pong"] == list(C.MODELS)
+    (paper,) = [c for c in cells if c.model == "ceril:paper"]
+    assert paper.folder == tmp_path / "runs" / "cartpole" / "ceril_paper" / "seed100"
+    cfg = C.parse(list(paper.argv))
+    assert (cfg.model, cfg.seed, cfg.out) == ("ceril", 100, str(paper.folder))
+    assert (cfg.net.head_input, cfg.net.head_stack, cfg.net.integrate, cfg.net.hidden) == ("features", 1, 0.0, (64, 64))
+    assert cfg.net.detach_encoder is not False and C.REGISTRY["ceril"].detached  # the projection loss alone
+    p = cfg.ppo
+    got = (p.num_envs, p.num_steps, p.lr, p.gamma, p.gae_lambda, p.epochs, p.clip, p.ent_coef, p.minibatch_size)
+    assert got == AUTHORS["cartpole"] and not p.anneal_lr and p.encoder_lr is None
+    recipe = C.parse(list(next(c for c in cells if (c.env, c.model) == ("cartpole", "ceril")).argv))
+    assert recipe.net.head_input == "projection"  # the row beside it is the recipe's
+    row = table._row("cartpole", "ceril:paper", "held-out", [paper], [])
+    assert row["paper"] == 438.8 and "| cartpole | ceril:paper | held-out 100, 0 finished |" in table.markdown([row])
+
+
 def test_table_names_a_bad_option(capsys, tmp_path):
     assert table.main(["models=resnet", f"out={tmp_path}"]) == 2
     assert "models" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
-def test_rows_say_how_many_runs_older_code_trained(tmp_path, monkeypatch):
-    """A run whose eval.json names this checkout's commit, unmodified, is current; one by
-    another commit, by modified files, or with no code recorded is counted in its row."""
-    monkeypatch.setattr(table, "code_version", lambda: {"version": "0.1.0", "commit": "abc", "dirty": False})
-    monkeypatch.setattr(table, "_same_training_code", lambda commit: commit == "abc")
-    codes = [
-        [{"version": "0.1.0", "commit": "abc", "dirty": False}],
-        [{"version": "0.1.0", "commit": "abc", "dirty": False}, {"version": "0.1.0", "commit": "old", "dirty": False}],
-        [{"version": "0.1.0", "commit": "abc", "dirty": True}],
-        None,  # written before runs recorded their code
-    ]
-    cells = table.grid(["cartpole"], ["state"], range(10, 10 + len(codes)), 1.0, tmp_path)
-    for cell, code in zip(cells, codes):
-        cell.folder.mkdir(parents=True)
-        summary = {"status": "finished", "mean_return": 1.0, "best_mean_return": 1.0, "env_steps": 720_000, "wall_s": 1}
-        cell.folder.joinpath("eval.json").write_text(json.dumps(summary | ({"code": code} if code else {})))
-    (row,) = table.collect(cells, {})
-    assert row["older_code"] == 3 and row["seeds"] == 4
-    assert "| other 10-13, 4 finished; 3 by older code |" in table.markdown([row | {"of": 5}])
-    assert "| other 10-13; 3 by older code |" in table.markdown([row])
-    assert "older code" not in table.markdown([row | {"older_code": 0}])
+@pytest.mark.slow
+def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path, monkeypatch):
+    """A run is current when this code trains its first update to the numbers it
+    recorded; one run per group that started on the same code is trained again, the
+    verdict kept per training-code digest; a run without the record is older code; a
+    changed constant in the PPO loss changes the first update's numbers."""
+    import dataclasses
+    import shutil
+
+    from ceril_jax import fingerprint
+    from ceril_jax.ppo import losses
+    from ceril_jax.train import main as train
+
+    cells = table.grid(["cartpole"], ["state"], [10, 11, 12], 1.0, tmp_path)
+    first, twin, unrecorded = (c.folder for c in cells)
+    assert train([*TINY, "model=state", "seed=10", f"out={first}"]) == 0
+    recorded = json.loads((first / "eval.json").read_text())["first_update"]
+    assert recorded["update"] == 1 and "wall_s" not in recorded
+    shutil.copytree(first, twin)  # the same code started it: its group's check is the first's
+    shutil.copytree(first, unrecorded)
+    summary = json.loads((unrecorded / "eval.json").read_text())
+    (unrecorded / "eval.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "first_update"}))
+    (unrecorded / "metrics.csv").unlink()
+
+    assert table.current_runs(cells, {}, tmp_path) == {first, twin}
+    kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())
+    assert list(kept) == [table.training_code_digest()] and list(kept[table.training_code_digest()].values()) == [True]
+    (row,) = table.collect(cells, {}, {first, twin})
+    assert row["older_code"] == 1 and "| other 10-12; 3 short of the budget; 1 by older code |" in table.markdown([row])
+
+    def refuse(folder):
+        raise AssertionError("trained again although the verdict is kept")
+
+    with monkeypatch.context() as patch:  # a rebuild on the same code trains nothing
+        patch.setattr(fingerprint, "same_numbers", refuse)
+        assert table.current_runs(cells, {}, tmp_path) == {first, twin}
+
+    terms = losses.ppo_terms  # one constant of the loss changed: the numbers change
+    monkeypatch.setattr(losses, "ppo_terms", lambda *a: terms(*a[:5], dataclasses.replace(a[5], vf_coef=0.51)))
+    assert not fingerprint.same_numbers(first)
 
 
 def test_pong_milestones_answer_the_papers_statements(tmp_path):

@@ -18,7 +18,7 @@ import ceril_jax
 from ceril_jax import config as C
 from ceril_jax.train import main
 
-from tiny import TINY, _final_params, _numbers, assert_it_learnt
+from tiny import TINY, _final_params, _numbers, assert_it_trained
 
 slow = pytest.mark.slow  # the tests that train (the bad-input ones compile nothing)
 
@@ -94,7 +94,7 @@ def test_smoke_run_writes_every_output(model, tmp_path):
         assert key in header
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert len(rows) >= 2 and float(rows[-1].split(",")[1]) >= 64  # 64 env steps, 32 decisions an update
-    assert_it_learnt(out)
+    assert_it_trained(out)
     if model in ("ceril", "naturecnn"):  # reload, evaluate and film (event and RGB inputs)
         from ceril_jax.evaluate import main as evaluate
 
@@ -194,8 +194,12 @@ def test_irregular_decision_intervals(tmp_path):
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     steps = [float(r["env_steps"]) - (float(rows[i - 1]["env_steps"]) if i else 0) for i, r in enumerate(rows)]
     decisions = [float(r["decisions"]) for r in rows]
-    # Shorter intervals than the fixed N = 2 sub-steps: fewer env steps than decisions.
-    assert sum(steps) < sum(decisions)
+    # env_steps counts sub-steps in units of N = 2 (total_steps=64 of them: 3 updates of
+    # 32 decisions). Intervals uniform on {1, 2} sub-steps average 1.5, 0.75 of N; over
+    # 96 decisions the ratio's std is 0.5 / 2 / sqrt(96) = 0.026, so the window is about
+    # 6 std each side (intervals all of 1 sub-step give 0.5, fixed ones 1.0).
+    assert sum(decisions) == 96
+    assert 0.6 < sum(steps) / sum(decisions) < 0.9
 
 
 @slow

@@ -50,9 +50,12 @@ def _final_params(out: Path, step: int | None = None):
     return step, saved["params"]
 
 
-def assert_it_learnt(out: Path) -> None:
-    """Every loss of every update finite, and between the two checkpoints kept the heads
-    and (where there is one) the encoder changed."""
+def assert_it_trained(out: Path) -> None:
+    """The run's updates reached every part: every loss of every update finite, and
+    between the two checkpoints kept the heads and (where there is one) the encoder
+    changed. Not a test of learning (a few updates of a tiny net): that a preset learns
+    is test_ppo.py's `test_ppo_learns_cartpole_from_the_state`, its return against a
+    threshold."""
     numbers = _numbers(out / "metrics.csv")
     for key in ("loss", "policy_loss", "value_loss", "entropy", "projection_loss", "approx_kl"):
         assert np.all(np.isfinite(numbers[key])), key

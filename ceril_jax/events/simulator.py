@@ -102,6 +102,20 @@ def crossings(state: SimState, frame_prev, frame_cur, t0: Timestamp, t1: Timesta
     return _log_crossings(state, L0, L1, t0, t1, config)
 
 
+def _shot_noise(key, shape, rate: float, dt) -> Crossings:
+    """Shot noise over an interval `dt`: at most one event per pixel (a Poisson process of
+    `rate` per second, fired with probability 1 - exp(-rate dt)), a random polarity, at
+    a uniform time in the interval."""
+    k_fire, k_pol, k_time = jax.random.split(key, 3)
+    fire = jax.random.uniform(k_fire, shape) < 1.0 - jnp.exp(-rate * dt)
+    return Crossings(
+        count=fire.astype(jnp.float32)[None],
+        pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, shape), 1.0, -1.0)[None],
+        a=jax.random.uniform(k_time, shape)[None],
+        b=jnp.zeros((1,) + shape),
+    )
+
+
 def _log_crossings(state: SimState, L0, L1, t0: Timestamp, t1: Timestamp, config: EventConfig):
     # Everything is relative to L0: the reference is kept as its offset from L0. (log1p
     # of the intensity ratio would avoid the cancellation in L1 - L0, but it runs 4x
@@ -148,15 +162,7 @@ def _log_crossings(state: SimState, L0, L1, t0: Timestamp, t1: Timestamp, config
     offset = state.offset + pol * n_cross * c - span  # the new reference minus L1
     crossed = Crossings(count=count[None], pol=pol[None], a=a[None], b=b[None])
     if config.shot_noise_rate > 0:
-        k_fire, k_pol, k_time = jax.random.split(k_shot, 3)
-        p_fire = 1.0 - jnp.exp(-config.shot_noise_rate * dt)
-        fire = jax.random.uniform(k_fire, L0.shape) < p_fire
-        shot = Crossings(
-            count=fire.astype(jnp.float32)[None],
-            pol=jnp.where(jax.random.bernoulli(k_pol, 0.5, L0.shape), 1.0, -1.0)[None],
-            a=jax.random.uniform(k_time, L0.shape)[None],
-            b=jnp.zeros((1,) + L0.shape),
-        )
+        shot = _shot_noise(k_shot, L0.shape, config.shot_noise_rate, dt)
         crossed = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), crossed, shot)
 
     last = state.last

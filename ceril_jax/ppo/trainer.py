@@ -18,8 +18,8 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from ceril_jax import cli, nets, sim
 from ceril_jax import events as ev
+from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
 from ceril_jax.ppo import losses
 from ceril_jax.ppo import normalize as running
@@ -63,12 +63,10 @@ def env_options(cfg: TrainConfig) -> dict:
     options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
     d = s.disturbance
     if d.rate or d.magnitude or d.target:
-        targets = list(sim.REGISTRY[cfg.env].DISTURBANCE_TARGETS)
-        cli.check(d.target in ("", *targets), "sim.disturbance.target", d.target, f"{targets} for env={cfg.env}")
         options["disturbance"] = sim.Disturbance(d.rate, d.magnitude, d.target)
     if s.physics_index:
         options["physics_index"] = s.physics_index
-    sim.validate_options(cfg.env, options)
+    sim.validate_options(cfg.env, options, prefix="sim.")  # errors named as the config's keys
     return options
 
 
@@ -633,6 +631,13 @@ def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, 
     return join_params(heads, body), opt_state, metrics
 
 
+def count_substeps(counter: jax.Array, decision_substeps: jax.Array) -> jax.Array:
+    """The run's sub-step counter (`Runner.substeps`, int32) after a rollout whose
+    decisions held for `decision_substeps` ([T, E] int32, `Transition.substeps`): added as
+    integers, exactly; env steps are only reported, as the counter / N."""
+    return counter + jnp.sum(decision_substeps, dtype=jnp.int32)
+
+
 def _rollout_metrics(setup: Setup, traj: Transition, learnt) -> dict[str, jax.Array]:
     """An update's counters and episode statistics, and whether `learnt`
     (`Runner.learnt`) is finite."""
@@ -661,7 +666,7 @@ def update(setup: Setup, runner: Runner, _=None) -> tuple[Runner, dict[str, jax.
     params, opt_state, metrics = _learn(setup, runner, traj, advantages, returns, (k_heads, k_body))
     runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
     metrics.update(_rollout_metrics(setup, traj, runner.learnt))
-    return runner.replace(substeps=runner.substeps + metrics["substeps"]), metrics
+    return runner.replace(substeps=count_substeps(runner.substeps, traj.substeps)), metrics
 
 
 def update_until(setup: Setup, until, runner: Runner, _=None):

@@ -1,0 +1,76 @@
+"""Whether this checkout's code computes what a run computed: its first update, again.
+
+A run's first metrics row (update 1: its losses, episode statistics and counters) is a
+function of its config, its seed and the training code alone. `first_row` trains that
+update again here, at the run's saved config, in the program it ran in (one run, or the
+seeds of `seeds=` vmapped together), and `same_numbers` compares the two rows exactly. A
+change to the numbers (a constant in a loss, an initialiser, the order of a sum) shows;
+one that leaves them alone (docs, logging, the table's code) does not. What it cannot
+see: code that only later updates reach (a warm-up's end, evaluations), and a run
+resumed on other code than it started on (its eval.json lists each commit).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ceril_jax import config as C
+from ceril_jax.run_folder import CLOCK
+
+
+def recorded_row(folder: Path) -> dict[str, float] | None:
+    """The run's first metrics row, its clock left out: eval.json's `first_update` (a
+    finished run), else metrics.csv's first row (one in flight); None without either."""
+    folder = Path(folder)
+    summary = folder / "eval.json"
+    if summary.exists() and "first_update" in (recorded := json.loads(summary.read_text())):
+        return {k: float(v) for k, v in recorded["first_update"].items()}
+    path = folder / "metrics.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        row = next(csv.DictReader(f), None)
+    return None if row is None else {k: float(v) for k, v in row.items() if k not in CLOCK}
+
+
+def first_row(folder: Path) -> dict[str, float]:
+    """The first metrics row of the run in `folder`, trained again on this code: its
+    saved config, its seed (and the other seeds of its program, `program_seeds` in its
+    eval.json), one update of the run's own compiled chunk."""
+    import jax
+
+    from ceril_jax.ppo.trainer import make_train
+    from ceril_jax.run_folder import METRIC_KEYS
+    from ceril_jax.train import init_seeds
+
+    folder = Path(folder)
+    cfg = C.load_saved(folder / "config.yaml")
+    summary = folder / "eval.json"
+    seeds = (json.loads(summary.read_text()).get("program_seeds") if summary.exists() else None) or [cfg.seed]
+    trainer = make_train(dataclasses.replace(cfg, resume="", seeds=()))
+    # `until` = 1 sub-step: the chunk's first update runs, the rest are skipped (the
+    # run's own program: the same scan length, the same compiled sums).
+    if len(seeds) > 1:
+        runner = init_seeds(trainer, [jax.random.PRNGKey(s) for s in seeds])
+        _, metrics = jax.jit(jax.vmap(trainer.train_chunk))(runner, np.ones(len(seeds), np.int32))
+        metrics = jax.tree.map(lambda x: x[seeds.index(cfg.seed)], metrics)
+    else:
+        _, metrics = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(cfg.seed)), np.int32(1))
+    metrics = jax.device_get(metrics)
+    row = {k: float(metrics[k][0]) for k in metrics if k in METRIC_KEYS}
+    return row | {"update": 1.0, "env_steps": int(metrics["substeps"][0]) / cfg.sim.substeps}
+
+
+def same_numbers(folder: Path) -> bool:
+    """Whether this code trains the run's first update to its recorded numbers, exactly."""
+    recorded = recorded_row(folder)
+    if recorded is None:
+        return False
+    again = first_row(folder)
+    same = lambda a, b: a == b or (np.isnan(a) and np.isnan(b))  # noqa: E731
+    return recorded.keys() == again.keys() and all(same(recorded[k], again[k]) for k in recorded)
