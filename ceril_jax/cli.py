@@ -202,5 +202,10 @@ def check(cond: bool, key: str, value, allowed: str) -> None:
 
 def check_int(key: str, value, minimum: int) -> int:
     """An integer option >= `minimum` (a bool is not one), as an int."""
-    check(isinstance(value, int) and not isinstance(value, bool) and value >= minimum, key, value, f"integers >= {minimum}")
+    check(
+        isinstance(value, int) and not isinstance(value, bool) and value >= minimum,
+        key,
+        value,
+        f"integers >= {minimum}",
+    )
     return int(value)

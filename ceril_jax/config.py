@@ -316,6 +316,10 @@ class TrainConfig:
     """at each evaluation, film this many decisions of one evaluation episode and log four of its frames to TensorBoard (`eval_video`; not host-bridged envs); 0: none"""
     devices: int = 0
     """local devices the env batch is split over (0: all); `ppo.num_envs` must divide by the devices of all processes"""
+    cache: bool = True
+    """keep the compiled programs on disk (JAX's persistent compilation cache): a second run of the same program loads them instead of compiling"""
+    cache_dir: str = ""
+    """the compilation cache's folder (empty: JAX's `JAX_COMPILATION_CACHE_DIR` if set, else `$XDG_CACHE_HOME/ceril_jax/jax` or `~/.cache/ceril_jax/jax`); only a folder no one else can write to (a cached program runs as code)"""
     sim: SimConfig = field(default_factory=SimConfig)
     events: EventsConfig = field(default_factory=EventsConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
@@ -351,11 +355,19 @@ class TrainConfig:
 PRESET_NAMES = ("best", "paper")
 
 # Keys that leave what a run computes unchanged (one list; tests/test_config.py): how long
-# it runs, how often it logs and evaluates, where it runs, and the block-sparse layer's
-# budget (the same sums either way). A resumed run may change the first two groups
+# it runs, how often it logs and evaluates, where it runs and where its compiled programs
+# come from (the same executable either way), and the block-sparse layer's budget (the
+# same sums either way). A resumed run may change the first two groups
 # (train.py), and Table 1 does not compare any of the three (table.py).
 RUN_LENGTH_AND_LOGGING = ("total_steps", "eval_points", "eval_episodes", "updates_per_chunk", "tb_video_decisions")
-PLACEMENT = ("devices", "distributed.coordinator", "distributed.num_processes", "distributed.process_id")
+PLACEMENT = (
+    "devices",
+    "cache",
+    "cache_dir",
+    "distributed.coordinator",
+    "distributed.num_processes",
+    "distributed.process_id",
+)
 SAME_SUMS = ("net.sparse_blocks",)
 # `eval_deterministic` changes the evaluations' numbers, not the learning: a resumed run
 # may change it, and the table compares it.

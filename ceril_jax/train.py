@@ -25,10 +25,23 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ceril_jax import cli, sim, viz
+from ceril_jax import cli, compile_cache, sim, viz
 from ceril_jax import config as C
 from ceril_jax.ppo.devices import check, mesh_devices
 from ceril_jax.run_folder import DiskFullError, RunFolderError, RunRecord, check_fresh, numbered_folder
+
+
+def seconds_since_start() -> float:
+    """Wall seconds since this process started: the command's start, the interpreter
+    and the imports included (Linux's /proc; elsewhere since this module was imported)."""
+    try:
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        return float(Path("/proc/uptime").read_text().split()[0]) - ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return time.perf_counter() - _IMPORTED
+
+
+_IMPORTED = time.perf_counter()
 
 
 def _coordinated(cfg: C.TrainConfig) -> bool:
@@ -203,10 +216,23 @@ class _Program:
 
     def compile(self) -> None:
         """Compiled here, outside the run's error handling: a tracing or shape error is
-        a programming error and keeps its traceback."""
-        runner = self.runner
+        a programming error and keeps its traceback. Says how long it took, whether the
+        programs came from the compilation cache, and when the first update starts
+        (`start_s` in eval.json: seconds from the command's start)."""
+        runner, counts = self.runner, compile_cache.COUNTS
+        t0, hits, misses = time.perf_counter(), counts.hits, counts.misses
         self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
         self.evaluate = self.evaluate.lower(runner.policy_params, self.eval_keys()).compile()
+        looked_up = counts.hits - hits + counts.misses - misses
+        cached = (
+            f"{counts.hits - hits} of {looked_up} from the cache" if looked_up else "none cacheable: host callbacks"
+        )
+        self.devices["start_s"] = round(seconds_since_start(), 2)
+        print(
+            f"compiled in {time.perf_counter() - t0:.1f} s ({cached if self.cfg.cache else 'cache=false'}); "
+            f"first update at {self.devices['start_s']:.1f} s from the command's start",
+            file=sys.stderr,
+        )
 
     def train(self, progress: bool, stop: dict) -> None:
         """Chunks until every run is done or stopped (a signal in `stop["signal"]`)."""
@@ -398,8 +424,13 @@ def main(argv: list[str]) -> int:
             cfgs = [load_config(argv)]
             start_processes(cfgs[0])
             check_devices(cfgs[0])
+        if cfgs[0].cache:  # before anything compiles: JAX reads the setting once
+            compile_cache.enable(cfgs[0].cache_dir)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the cache's folder cannot be made
+        print(f"error: cache_dir={cfgs[0].cache_dir!r} is invalid: {e}", file=sys.stderr)
         return 2
     print(f"run folder{'s' if len(cfgs) > 1 else ''}: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
     try:

@@ -39,6 +39,8 @@ OTHER_VALUES = {
     "eval_deterministic": (False, []),
     "tb_video_decisions": (9, []),
     "devices": (1, []),
+    "cache": (False, []),
+    "cache_dir": ("/tmp/elsewhere", []),
     "sim.substeps": (4, []),
     "sim.height": (48, []),
     "sim.width": (56, []),

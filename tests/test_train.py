@@ -343,3 +343,36 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
     # The run stops at its budget, not at the end of its last chunk (10 updates, 2,560
     # decisions): 2,048 env steps and less than one more update of 8 envs x 32 decisions.
     assert 2048 <= printed[0]["env_steps"] < 2048 + 256
+
+
+@slow
+def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
+    """The CLI keeps its compiled programs in `cache_dir`: a second run of the same
+    program compiles none of them and computes the same numbers; `cache=false` uses no
+    cache. Each run records when its first update started (`start_s`)."""
+    import re
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT_CACHE_MIN")}
+    cache = tmp_path / "cache"
+
+    def run(name, *extra):
+        out = tmp_path / name
+        argv = [*TINY, "model=state", "total_steps=32", f"cache_dir={cache}", f"out={out}", *extra]
+        done = subprocess.run(
+            [sys.executable, "-m", "ceril_jax.train", *argv], capture_output=True, text=True, env=env, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+        screen = re.search(r"compiled in [\d.]+ s \(([^)]*)\); first update at ([\d.]+) s", done.stderr)
+        assert screen, done.stderr
+        summary = json.loads((out / "eval.json").read_text())
+        assert summary["start_s"] == pytest.approx(float(screen.group(2)), abs=0.05) and summary["start_s"] > 0
+        return _numbers(out / "metrics.csv"), screen.group(1)
+
+    first, cold = run("cold")
+    assert cold == "0 of 2 from the cache" and any(cache.iterdir())
+    second, warm = run("warm")
+    assert warm == "2 of 2 from the cache"
+    for key in first.keys() - {"wall_s", "steps_per_s"}:
+        np.testing.assert_array_equal(second[key], first[key], err_msg=key)
+    _, off = run("off", "cache=false")
+    assert off == "cache=false"

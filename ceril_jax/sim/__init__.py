@@ -36,7 +36,9 @@ def validate_options(name: str, options: dict[str, Any], prefix: str = "") -> di
         raise ValueError(
             f"unknown env name {name!r}: allowed values are {sorted(REGISTRY) + sorted(gym_bridge.PRESETS)} or 'gym:<gymnasium id>'"
         )
-    allowed, other, kind = (BRIDGE_OPTIONS, OPTIONS, "pure-JAX") if bridged else (OPTIONS, BRIDGE_OPTIONS, "host-bridged")
+    allowed, other, kind = (
+        (BRIDGE_OPTIONS, OPTIONS, "pure-JAX") if bridged else (OPTIONS, BRIDGE_OPTIONS, "host-bridged")
+    )
     for option in sorted(set(options) - set(allowed)):
         if option in other:
             raise ValueError(
