@@ -248,6 +248,9 @@ class _Program:
             dynamic_ncols=True,
         )
         t0 = time.perf_counter()
+        # the command's seconds before the run's clock (metrics' wall_s) starts: imports,
+        # envs and model set up; wall_s + setup_s is the time from the command's start
+        self.devices["setup_s"] = round(seconds_since_start(), 2)
         for record in records:
             record.start(t0)
         self.compile()

@@ -349,7 +349,8 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
 def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
     """The CLI keeps its compiled programs in `cache_dir`: a second run of the same
     program compiles none of them and computes the same numbers; `cache=false` uses no
-    cache. Each run records when its first update started (`start_s`)."""
+    cache. Each run records when its clock and its first update started (`setup_s`,
+    `start_s`)."""
     import re
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT_CACHE_MIN")}
@@ -365,7 +366,8 @@ def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
         screen = re.search(r"compiled in [\d.]+ s \(([^)]*)\); first update at ([\d.]+) s", done.stderr)
         assert screen, done.stderr
         summary = json.loads((out / "eval.json").read_text())
-        assert summary["start_s"] == pytest.approx(float(screen.group(2)), abs=0.05) and summary["start_s"] > 0
+        assert summary["start_s"] == pytest.approx(float(screen.group(2)), abs=0.05)
+        assert 0 < summary["setup_s"] < summary["start_s"]
         return _numbers(out / "metrics.csv"), screen.group(1)
 
     first, cold = run("cold")
