@@ -6,7 +6,10 @@
 Trains `model=ceril` and `model=state` on CartPole at the preset for each seed, through
 the table's run folders (`python -m ceril_jax.table`: a finished run at the current
 preset is reused, not retrained), and prints for each run the wall time and env steps
-of the first evaluation at or above 475, beside its final and best evaluation. When
+of the first evaluation at or above 475 (on the run's clock, and from the command's
+start: its imports, setup and compilation included), beside its final and best
+evaluation, when its first update started and how many of its compiled programs came
+from the compilation cache (a second run of a program loads them: `cache=true`). When
 stable-baselines3 is installed (`pip install ".[bench]"`), SB3's PPO with NatureCNN on
 gymnasium-rendered event frames (`train_throughput.GymEventFrames`) trains for the same
 wall time as the median ceril run took to solve, and its best evaluation by then is
@@ -90,7 +93,8 @@ def benchmark(args: Options) -> None:
         if args.train and state in ("new", "resume", "extend"):
             table.train(cell, state)
     print(
-        f"{'model':<7} {'seed':>4} {'first >= 475: wall':>19} {'env steps':>10} {'final':>7} {'best':>7} {'run wall':>9}"
+        f"{'model':<7} {'seed':>4} {'first >= 475: wall':>19} {'from start':>11} {'env steps':>10} {'final':>7} "
+        f"{'best':>7} {'run wall':>9} {'first update':>13} {'cached':>7}"
     )
     solve_times = {}
     for cell in cells:
@@ -104,10 +108,19 @@ def benchmark(args: Options) -> None:
         hit = first_solved(evals)
         if hit is not None:
             solve_times.setdefault(cell.model, []).append(hit["wall_s"])
-        when = f"{hit['wall_s']:>17.0f} s {hit['env_steps'] / 1e3:>9.0f}k" if hit else f"{'never':>19} {'-':>10}"
+        # From the command's start: the run's clock (wall_s) starts `setup_s` after it
+        # (runs that predate its record: "-"); `start_s`, its first update.
+        setup, first_update = summary.get("setup_s"), summary.get("start_s")
+        since = f"{hit['wall_s'] + setup:>9.0f} s" if hit and setup is not None else f"{'-':>11}"
+        when = (
+            f"{hit['wall_s']:>17.0f} s {since} {hit['env_steps'] / 1e3:>9.0f}k"
+            if hit
+            else f"{'never':>19} {since} {'-':>10}"
+        )
+        cached = "{}/{}".format(*summary["cached_programs"]) if "cached_programs" in summary else "-"
         print(
             f"{cell.model:<7} {cell.seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
-            f"{summary['wall_s']:>7.0f} s"
+            f"{summary['wall_s']:>7.0f} s {f'{first_update:.1f} s' if first_update is not None else '-':>13} {cached:>7}"
         )
     if not args.sb3:
         print("stable-baselines3: skipped (sb3=false)")

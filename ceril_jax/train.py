@@ -228,6 +228,7 @@ class _Program:
             f"{counts.hits - hits} of {looked_up} from the cache" if looked_up else "none cacheable: host callbacks"
         )
         self.devices["start_s"] = round(seconds_since_start(), 2)
+        self.devices["cached_programs"] = [counts.hits - hits, looked_up]  # [from the cache, looked up]
         print(
             f"compiled in {time.perf_counter() - t0:.1f} s ({cached if self.cfg.cache else 'cache=false'}); "
             f"first update at {self.devices['start_s']:.1f} s from the command's start",

@@ -368,6 +368,8 @@ def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
         summary = json.loads((out / "eval.json").read_text())
         assert summary["start_s"] == pytest.approx(float(screen.group(2)), abs=0.05)
         assert 0 < summary["setup_s"] < summary["start_s"]
+        hits, looked_up = summary["cached_programs"]
+        assert screen.group(1) == ("cache=false" if "cache=false" in extra else f"{hits} of {looked_up} from the cache")
         return _numbers(out / "metrics.csv"), screen.group(1)
 
     first, cold = run("cold")
