@@ -42,6 +42,7 @@ BENCHMARK_KEY = {
 # Each experiment script and a key it must list.
 EXPERIMENT_KEY = {
     "encoder_offline": "minibatch",
+    "ladder": "envs",
     "mountaincar_optimum": "grid",
     "noisy_state": "scale",
     "projection_error": "checkpoint",

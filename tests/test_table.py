@@ -118,6 +118,28 @@ def test_the_papers_ceril_is_a_row_beside_the_recipe(tmp_path):
     assert row["paper"] == 438.8 and "| cartpole | ceril:paper | held-out 100, 0 finished |" in table.markdown([row])
 
 
+@pytest.mark.parametrize("env", ["cartpole", "pendulum", "mountaincar"])
+def test_the_ladder_climbs_from_the_papers_model_to_the_recipe(env, monkeypatch):
+    """experiments/ladder.py: the first rung is `ceril:paper`'s config, each rung adds
+    words to the one before it, and the last one is the recipe (`preset=best`) itself."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
+    import ladder
+
+    def config(words):
+        cfg = C.to_dict(C.parse([f"env={env}", "model=ceril", *words]))
+        return {k: v for k, v in cfg.items() if k != "preset"}
+
+    rungs = ladder.rungs(env)
+    assert rungs[0] == ("the paper's model", ())
+    assert config(["preset=paper"]) == config(["preset=paper", *rungs[0][1]])
+    for (_, before), (_, after) in zip(rungs, rungs[1:]):
+        assert after[: len(before)] == before and len(after) > len(before)
+    assert config(["preset=paper", *rungs[-1][1]]) == config(["preset=best"])
+    assert rungs[-1][0] == ladder.REST and len(rungs) >= 6
+
+
 def test_table_names_a_bad_option(capsys, tmp_path):
     assert table.main(["models=resnet", f"out={tmp_path}"]) == 2
     assert "models" in capsys.readouterr().err
