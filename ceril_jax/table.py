@@ -395,8 +395,9 @@ def training_code_digest() -> str:
 def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     """The run folders whose numbers this checkout's code computes: each run's first
     update trained again and compared with its record (`fingerprint.same_numbers`), one
-    run per group of a row's runs that started on the same code (they share its config
-    but the seed: the same program). The verdicts are kept in out/fingerprints.json
+    run per group of a row's runs that started on the same commit, unmodified (they
+    share its config but the seed: the same program; a run started on modified files is
+    its own group). The verdicts are kept in out/fingerprints.json
     under the training code's digest, so that a rebuild trains nothing until the code
     changes. A run with no record of its first update is not current."""
     from ceril_jax import fingerprint
@@ -409,8 +410,10 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
             continue
         if fingerprint.recorded_row(cell.folder) is None:
             continue
-        started = json.dumps((saved.get("provenance") or [None])[0], sort_keys=True)
-        groups.setdefault((cell.env, cell.model, started), []).append(cell)
+        started = (saved.get("provenance") or [{}])[0]
+        # a run started on modified files shares its code with no other run for certain
+        same_code = json.dumps(started, sort_keys=True) if started.get("dirty") is False else str(cell.folder)
+        groups.setdefault((cell.env, cell.model, same_code), []).append(cell)
     verdicts, current = {}, set()
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
@@ -418,11 +421,11 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
         verdicts[name] = kept[name] if name in kept else fingerprint.same_numbers(probe.folder)
         if verdicts[name]:
             current.update(c.folder for c in members)
-    if verdicts != kept:
+    if verdicts.keys() - kept.keys():  # the other envs' and rows' verdicts kept too
         from ceril_jax.run_folder import atomic_write
 
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, json.dumps({digest: verdicts}, indent=1, sort_keys=True) + "\n")
+        atomic_write(path, json.dumps({digest: kept | verdicts}, indent=1, sort_keys=True) + "\n")
     return current
 
 

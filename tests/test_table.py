@@ -164,7 +164,12 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
     assert train([*TINY, "model=state", "seed=10", f"out={first}"]) == 0
     recorded = json.loads((first / "eval.json").read_text())["first_update"]
     assert recorded["update"] == 1 and "wall_s" not in recorded
-    shutil.copytree(first, twin)  # the same code started it: its group's check is the first's
+    from omegaconf import OmegaConf
+
+    saved = OmegaConf.load(first / "config.yaml")  # as a clean checkout records it (this one may be modified)
+    saved.provenance = [{"version": "0.1.0", "commit": "c0ffee", "dirty": False}]
+    OmegaConf.save(saved, first / "config.yaml")
+    shutil.copytree(first, twin)  # the same commit started it: its group's check is the first's
     shutil.copytree(first, unrecorded)
     summary = json.loads((unrecorded / "eval.json").read_text())
     (unrecorded / "eval.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "first_update"}))
