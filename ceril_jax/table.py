@@ -418,6 +418,8 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
         name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(fingerprint.recorded_row(probe.folder), sort_keys=True)}"
+        if name not in kept:
+            print(f"[table] {probe.folder}: its first update trained again on this code", flush=True)
         verdicts[name] = kept[name] if name in kept else fingerprint.same_numbers(probe.folder)
         if verdicts[name]:
             current.update(c.folder for c in members)
