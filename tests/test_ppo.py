@@ -60,9 +60,9 @@ def test_continuous_gae_matches_numpy_on_irregular_intervals():
 
 def test_env_step_counter_is_exact_after_ten_million_irregular_intervals():
     """The trainer's counter (`count_substeps`, as the update calls it) adds each
-    decision's sub-steps as integers and divides by N only to report: after 10^7 intervals of 1..5 of
-    N = 5 sub-steps (early terminations among them) it equals NumPy's integer count, and
-    the env steps equal the exact fraction. The float32 sum of the intervals (the counter
+    decision's sub-steps as integers and divides by N only to report: after 10^7
+    intervals of 1..5 of N = 5 sub-steps (early terminations among them) it equals
+    NumPy's integer count, and the env steps equal the exact fraction. The float32 sum of the intervals (the counter
     before) is off by more than an env step."""
     n, updates, decisions = 5, 10_000, 1_000
     rng = np.random.default_rng(0)
