@@ -337,7 +337,7 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-2000:]
     lines = [line for line in out.stderr.splitlines() if line.strip()]
-    assert lines and all(line.startswith(("run folder: ", "training on cpu")) for line in lines), lines
+    assert lines and all(line.startswith(("run folder: ", "training on cpu", "compiled in ")) for line in lines), lines
     printed = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]  # the summary alone
     assert len(printed) == 1 and printed[0]["status"] == "finished"
     # The run stops at its budget, not at the end of its last chunk (10 updates, 2,560

@@ -5,7 +5,7 @@ seed: 0
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/naturecnn/seed0
-resume: ''
+resume: results/runs/pong/naturecnn/seed0
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -100,3 +100,6 @@ provenance:
 - version: 0.1.0
   commit: 44b106555041d4c5327232a77087bdb3453cf558
   dirty: true
+- version: 0.1.0
+  commit: c7235684926bc19bb75592a2fc0de02bbffde28e
+  dirty: false
