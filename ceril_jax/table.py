@@ -511,7 +511,7 @@ def milestone_rows(cells: list[Cell], stale: dict, env: str) -> list[dict]:
 
 def milestone_markdown(env: str, rows: list[dict]) -> str:
     """The milestone table and what it says of the paper's two statements."""
-    f = lambda m: "-" if m is None else f"{m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] ({m[3]} runs)"  # noqa: E731
+    f = lambda m: "-" if m is None else f"{m[0]:.1f} [{m[1]:.1f}, {m[2]:.1f}] ({m[3]} run{'s' * (m[3] != 1)})"  # noqa: E731
     first, second = MILESTONES[env]
     lines = [
         f"{env} at {first / 1e6:g}M and {second / 1e6:g}M decisions (greedy return, mean over runs [95% CI]):",
@@ -529,9 +529,12 @@ def milestone_markdown(env: str, rows: list[dict]) -> str:
     else:
         best = max(others, key=lambda m: others[m][0])
         ahead = ceril[0] > others[best][0]
+        missing = [m for m, r in by.items() if m not in ("ceril", "state", *others)]
+        unrun = f" ({', '.join(missing)}: no run there yet)" if missing else ""
         lines.append(
-            f"Is CERiL ahead of every other approach at {first / 1e6:g}M? {'Yes' if ahead else 'No'}: "
-            f"{ceril[0]:.1f} against {others[best][0]:.1f} for {best}, the best of the others."
+            f"Is CERiL ahead of every other approach at {first / 1e6:g}M? {'Yes' if ahead else 'No'}"
+            f"{' of those with runs' if missing else ''}: {ceril[0]:.1f} against {others[best][0]:.1f} for "
+            f"{best}, the best of the others{unrun}."
         )
     nature, ceril = by.get("naturecnn", {}).get(second), by.get("ceril", {}).get(second)
     if nature is None or ceril is None:
