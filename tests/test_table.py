@@ -222,7 +222,9 @@ def test_pong_milestones_answer_the_papers_statements(tmp_path):
     assert "ahead of every other approach at 0.6M? Yes: -13.0 against -15.0 for naturecnn" in text
     assert "passed CERiL by 1M? Yes: -2.0 against -7.0" in text
     unrun = table.milestone_markdown("pong", [*rows.values(), {"model": "snn", 600_000: None, 1_000_000: None}])
-    assert "0.6M? Yes of those with runs: -13.0 against -15.0 for naturecnn, the best of the others (snn: no run" in unrun
+    assert (
+        "0.6M? Yes of those with runs: -13.0 against -15.0 for naturecnn, the best of the others (snn: no run" in unrun
+    )
     (row, nature) = table.collect(cells, {})
     assert row["in_flight"] == "1,050k" and row["seeds"] == 1 and nature["in_flight"] == "1,010k"
     assert "in flight at 1,050k" in table.markdown([row])
