@@ -230,6 +230,9 @@ def test_seeds_in_one_program_equal_their_runs_alone(tmp_path):
         assert json.loads((mine / "eval.json").read_text())["program_seeds"] == [0, 1]
         finals.append(params_b)
     assert not np.allclose(jax.tree.leaves(finals[0])[0], jax.tree.leaves(finals[1])[0])  # two seeds, two runs
+    from ceril_jax import fingerprint  # the first update again, in the vmapped program it ran in
+
+    assert fingerprint.same_numbers(group / "seed1")
 
 
 @pytest.mark.parametrize(
