@@ -711,6 +711,19 @@ def to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def compared_settings(values: dict, prefix: str = "") -> dict:
+    """A config's values (`to_dict`) as flat `section.key` items, less the keys that leave
+    what a run computes unchanged (`NOT_COMPARED`): what two runs must share to be the
+    same run."""
+    flat = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            flat.update(compared_settings(v, f"{prefix}{k}."))
+        elif f"{prefix}{k}" not in NOT_COMPARED:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
 def from_dict(values: dict) -> TrainConfig:
     """A saved config; keys added since it was written take their defaults (and
     `model_cfg`, the name `net` had in config files written before, is read as `net`;

@@ -46,7 +46,7 @@ def first_row(folder: Path) -> dict[str, float]:
 
     from ceril_jax.ppo.trainer import make_train
     from ceril_jax.run_folder import METRIC_KEYS
-    from ceril_jax.train import init_seeds
+    from ceril_jax.train import program
 
     folder = Path(folder)
     cfg = C.load_saved(folder / "config.yaml")
@@ -55,12 +55,10 @@ def first_row(folder: Path) -> dict[str, float]:
     trainer = make_train(dataclasses.replace(cfg, resume="", seeds=()))
     # `until` = 1 sub-step: the chunk's first update runs, the rest are skipped (the
     # run's own program: the same scan length, the same compiled sums).
+    train_chunk, _, runner = program(trainer, seeds)
+    _, metrics = train_chunk(runner, np.ones(len(seeds), np.int32) if len(seeds) > 1 else np.int32(1))
     if len(seeds) > 1:
-        runner = init_seeds(trainer, [jax.random.PRNGKey(s) for s in seeds])
-        _, metrics = jax.jit(jax.vmap(trainer.train_chunk))(runner, np.ones(len(seeds), np.int32))
         metrics = jax.tree.map(lambda x: x[seeds.index(cfg.seed)], metrics)
-    else:
-        _, metrics = jax.jit(trainer.train_chunk)(trainer.init(jax.random.PRNGKey(cfg.seed)), np.int32(1))
     metrics = jax.device_get(metrics)
     row = {k: float(metrics[k][0]) for k in metrics if k in METRIC_KEYS}
     return row | {"update": 1.0, "env_steps": int(metrics["substeps"][0]) / cfg.sim.substeps}

@@ -183,17 +183,8 @@ def differences(cell: Cell, want: dict) -> list[str]:
     saved = _saved_config(cell.folder)
     if saved is None:
         return []
-    have = C.to_dict(C.from_dict(saved))
-
-    def flat(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from flat(v, f"{prefix}{k}.")
-            elif f"{prefix}{k}" not in C.NOT_COMPARED:  # keys that leave the sums unchanged
-                yield f"{prefix}{k}", v
-
-    have = dict(flat(have))
-    return sorted(k for k, v in flat(want) if have.get(k) != v)
+    have = C.compared_settings(C.to_dict(C.from_dict(saved)))
+    return sorted(k for k, v in C.compared_settings(want).items() if have.get(k) != v)
 
 
 def stale_cells(cells: list[Cell]) -> dict:
@@ -405,10 +396,12 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     path, digest = out / FINGERPRINTS, training_code_digest()
     kept = json.loads(path.read_text()).get(digest, {}) if path.exists() else {}
     groups: dict[tuple, list[Cell]] = {}
+    recorded = {}
     for cell in cells:
         if cell in stale or (saved := _saved_config(cell.folder)) is None:
             continue
-        if fingerprint.recorded_row(cell.folder) is None:
+        recorded[cell] = fingerprint.recorded_row(cell.folder)
+        if recorded[cell] is None:
             continue
         started = (saved.get("provenance") or [{}])[0]
         # a run started on modified files shares its code with no other run for certain
@@ -417,7 +410,7 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     verdicts, current = {}, set()
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
-        name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(fingerprint.recorded_row(probe.folder), sort_keys=True)}"
+        name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(recorded[probe], sort_keys=True)}"
         if name not in kept:
             print(f"[table] {probe.folder}: its first update trained again on this code", flush=True)
         verdicts[name] = kept[name] if name in kept else fingerprint.same_numbers(probe.folder)

@@ -122,6 +122,16 @@ def init_seeds(trainer, keys):
     return jax.tree.map(lambda *leaves: jax.numpy.stack(leaves), *(trainer.init(k) for k in keys))
 
 
+def program(trainer, seeds: list[int]):
+    """(train_chunk, evaluate, the fresh runner) of the program that trains `seeds`: one
+    run, or the seeds vmapped together (`seeds=`), jitted as a run is."""
+    keys = [jax.random.PRNGKey(s) for s in seeds]
+    if len(seeds) > 1:
+        train_chunk, evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
+        return train_chunk, evaluate, init_seeds(trainer, keys)
+    return jax.jit(trainer.train_chunk), trainer.evaluate, trainer.init(keys[0])
+
+
 def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_transform=None) -> list[dict]:
     """Train runs that differ only in `seed` and `out` in one program, `jax.vmap`ped over
     the seeds (as PureJaxRL trains seeds), each into its own folder as `run` writes one;
@@ -170,20 +180,18 @@ class _Program:
         self.records = [RunRecord(c, primary, host) for c in cfgs]
         for record in self.records:
             record.open()
-        keys = [jax.random.PRNGKey(c.seed) for c in cfgs]
+        self.train_chunk, self.evaluate, fresh = program(trainer, [c.seed for c in cfgs])
         if self.vmapped:
-            self.train_chunk, self.evaluate = (jax.jit(jax.vmap(f)) for f in (trainer.train_chunk, trainer.evaluate))
-            self.runner = init_seeds(trainer, keys)
+            self.runner = fresh
         else:
-            self.train_chunk, self.evaluate = jax.jit(trainer.train_chunk), trainer.evaluate
 
             def fresh_episodes(restored):
                 """`restored` with new episodes: env states, carries and episode statistics
                 of a reset with the key folded with the update count."""
-                new = trainer.init(jax.random.fold_in(keys[0], int(restored.update)))
+                new = trainer.init(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), int(restored.update)))
                 return restored.replace(env_state=new.env_state, carry=new.carry, reset=new.reset, stats=new.stats)
 
-            self.runner = self.records[0].restore(trainer.init(keys[0]), fresh_episodes)
+            self.runner = self.records[0].restore(fresh, fresh_episodes)
         self.devices = {
             "backend": jax.default_backend(),
             "devices": [str(d) for d in mesh_devices(cfg.devices)],

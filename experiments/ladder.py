@@ -46,14 +46,8 @@ SOLVED = {"cartpole": 475.0, "pendulum": None, "mountaincar": -110.0}
 
 
 def _flat(cfg: C.TrainConfig) -> dict:
-    def walk(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from walk(v, f"{prefix}{k}.")
-            elif f"{prefix}{k}" not in (*C.NOT_COMPARED, "preset"):
-                yield f"{prefix}{k}", v
-
-    return dict(walk(C.to_dict(cfg)))
+    """The settings a rung can change (the preset's name is not one: its values are)."""
+    return {k: v for k, v in C.compared_settings(C.to_dict(cfg)).items() if k != "preset"}
 
 
 def rungs(env: str) -> list[tuple[str, tuple[str, ...]]]:

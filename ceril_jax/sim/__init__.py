@@ -39,12 +39,12 @@ def validate_options(name: str, options: dict[str, Any], prefix: str = "") -> di
     allowed, other, kind = (
         (BRIDGE_OPTIONS, OPTIONS, "pure-JAX") if bridged else (OPTIONS, BRIDGE_OPTIONS, "host-bridged")
     )
-    for option in sorted(set(options) - set(allowed)):
+    unknown = sorted(set(options) - set(allowed))
+    for option in unknown:
         if option in other:
             raise ValueError(
                 f"{prefix}{option}={options[option]!r} is invalid for env {name!r}: it is an option of {kind} envs only"
             )
-    unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for env {name!r}: allowed options are {list(allowed)}")
     out = dict(options)
