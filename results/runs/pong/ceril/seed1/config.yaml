@@ -5,7 +5,7 @@ seed: 1
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/ceril/seed1
-resume: ''
+resume: results/runs/pong/ceril/seed1
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -106,3 +106,6 @@ provenance:
 - version: 0.1.0
   commit: e04b4cb8edc65b06c859c8684aa5113633598d9d
   dirty: true
+- version: 0.1.0
+  commit: 233c84051f954e629d26d32d4ef08e23f1e8a1ce
+  dirty: false
