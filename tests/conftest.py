@@ -4,11 +4,12 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # gymnasium's pygame renders headless (references in the tests)
 
-# Most of the suite's time is XLA compiling small programs, and most of that is LLVM
-# optimising them. The tests check numbers, not speed: compile without LLVM's
-# optimisations (IEEE semantics are kept either way; no fast-math). Subprocesses inherit it.
-_NO_LLVM_OPT = "--xla_backend_optimization_level=0"
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_NO_LLVM_OPT}".strip()
+# Most of the suite's time is XLA compiling small programs. The tests check numbers, not
+# speed: compile without LLVM's optimisations, and with XLA's older elemental emitters
+# rather than its MLIR fusion emitters, which take two to three times longer to compile
+# a trainer here (IEEE semantics either way; no fast-math). Subprocesses inherit them.
+_QUICK_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK_COMPILE}".strip()
 
 # One persistent compilation cache for this pytest run, shared by both xdist workers and
 # every subprocess they start (the CLI tests compile the same trainer several times: a

@@ -17,7 +17,7 @@ from ceril_jax.run_folder import decode_host_state, encode_host_state
 from ceril_jax.sim.gym_bridge import PONG_LABELS, HostEnvError, host_seed
 from ceril_jax.train import main
 
-from tiny import assert_it_trained
+from tiny import assert_it_trained, killed_after_each, metrics_rows
 
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # BT.601, as PIL's "L"
 
@@ -386,79 +386,21 @@ def test_events_control_is_refused_for_host_envs(capsys, tmp_path):
     assert "control.mode" in capsys.readouterr().err
 
 
-def _metrics(out):
-    """metrics.csv without its clock columns."""
-    import csv
-
-    with open(out / "metrics.csv") as f:
-        return [{k: v for k, v in row.items() if k not in ("wall_s", "steps_per_s")} for row in csv.DictReader(f)]
-
-
-def _evals(out):
-    return [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((out / "evals.json").read_text())]
-
-
 BRIDGED_STATE = TINY + ["env=gym:CartPole-v1", "model=state", "ppo.num_steps=16", "ppo.minibatch_size=16"]
 
 
-# About 31 env steps an update, evaluations at a third of the 192 env steps each (the
-# first at update 3). The observation statistics resume with the parameters.
-FAULT_ARGS = BRIDGED_STATE + ["ppo.normalize_obs=true", "eval_points=3", "total_steps=192"]
-# The processes of one run, each ended right after the n-th write of a name (counted in
-# that process) and the next resuming it: every write point in turn, the first kills in
-# the chunk of the first evaluation (after its checkpoint, then after each of its writes).
-FAULTS = (
-    "checkpoint:first",  # before the evaluation's writes: the resume makes it
-    "best:1",  # best/ written by that resume, evals.json not
-    "evals.json:1",
-    "curve.png:2",  # the curve of the next evaluation (the first is drawn on restoring)
-    "metrics.csv:1",
-    "host_state:1",  # the next checkpoint's host state written, the checkpoint not
-    "checkpoint:1",
-    "eval.json:1",  # the run complete
-)
-
-
 @pytest.mark.slow
-def test_a_run_killed_after_each_write_resumes_to_the_uninterrupted_run(tmp_path):
-    """A run's process ended right after each kind of write in turn (the fault injection
-    `CERIL_EXIT_AFTER`), each time resumed with `resume=`: metrics, evaluations, the best
-    checkpoint, the final parameters and the summary are the uninterrupted run's
-    (CartPole's host state saved beside each checkpoint is put back)."""
-    import os
-    import subprocess
-    import sys
-
-    from ceril_jax.run_folder import EXIT_AFTER, EXIT_CODE
-
-    from tiny import _checkpoint
-
-    straight, killed = tmp_path / "straight", tmp_path / "killed"
-    assert main(FAULT_ARGS + [f"out={straight}"]) == 0
-    first = _evals(straight)[0]["update"]
-    command = [sys.executable, "-m", "ceril_jax.train", *FAULT_ARGS, f"out={killed}"]
-    for fault in FAULTS:
-        fault = fault.replace("first", str(first))
-        env = dict(os.environ, JAX_PLATFORMS="cpu", **{EXIT_AFTER: fault})
-        proc = subprocess.run(command, env=env, capture_output=True, text=True)
-        assert proc.returncode == EXIT_CODE, (fault, proc.stderr[-2000:])
-        assert fault.startswith("eval.json") != (not (killed / "eval.json").exists()), fault
-        command = [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"]
-    assert main([f"resume={killed}"]) == 0
-    rows = _metrics(killed)
-    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and len(rows) >= 6
-    assert rows == _metrics(straight)
-    assert _evals(killed) == _evals(straight) and len(_evals(killed)) == 3
-    a, b = (json.loads((d / "eval.json").read_text()) for d in (straight, killed))
-    same = ("status", "mean_return", "std_return", "env_steps", "best_mean_return", "best_env_steps", "updates")
-    assert {k: a[k] for k in same} == {k: b[k] for k in same}
-    assert sorted(p.name for p in (killed / "best").iterdir()) == sorted(p.name for p in (straight / "best").iterdir())
-    (step_a, want), (step_b, got) = _checkpoint(straight), _checkpoint(killed)
-    assert step_a == step_b == len(rows)
-    for x, y in zip(jax.tree.leaves(want["params"]), jax.tree.leaves(got["params"]), strict=True):
-        np.testing.assert_array_equal(x, y)  # bitwise on CPU
+def test_a_bridged_run_killed_between_its_host_state_and_checkpoint_resumes(tmp_path):
+    """The next checkpoint's host state written, the checkpoint not: the resume restores
+    the checkpoint before and puts back the host state saved beside it (CartPole's
+    episodes go on where they were, so the metrics are the uninterrupted run's), and
+    keeps the host states of the last two checkpoints. The other write points:
+    tests/test_run_folder.py (a pure-JAX run, whose programs the compilation cache holds)."""
+    args = BRIDGED_STATE + ["ppo.normalize_obs=true", "eval_points=3", "total_steps=192"]
+    _, killed = killed_after_each(tmp_path, args, ("checkpoint:1", "host_state:1"))
+    rows = len(metrics_rows(killed))
     kept = sorted(p.name for p in (killed / "host_state").iterdir())
-    assert kept == [f"{u}.process0.json" for u in (len(rows) - 1, len(rows))]
+    assert kept == [f"{u}.process0.json" for u in (rows - 1, rows)]
 
 
 def test_a_crafted_host_state_runs_no_code_on_resume(tmp_path, capsys):
@@ -495,6 +437,6 @@ def test_host_env_that_cannot_save_its_state_resumes_with_new_episodes(tmp_path,
     assert main([f"resume={out}", "total_steps=160"]) == 0
     said = [line for line in capsys.readouterr().err.splitlines() if "new episodes" in line]
     assert len(said) == 1 and "CerilTest/Toy-v0" in said[0] and "cannot save" in said[0]
-    rows = _metrics(out)
+    rows = metrics_rows(out)
     assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1)) and float(rows[-1]["env_steps"]) >= 160
     assert json.loads((out / "eval.json").read_text())["status"] == "finished"

@@ -16,7 +16,7 @@ from ceril_jax import run_folder
 from ceril_jax.evaluate import main as evaluate
 from ceril_jax.train import main
 
-from tiny import TINY, _checkpoint, _final_params
+from tiny import TINY, _checkpoint, _final_params, evaluations, killed_after_each, metrics_rows
 
 pytestmark = pytest.mark.slow  # every test here trains through the CLI
 
@@ -42,6 +42,30 @@ def finished_run(tmp_path_factory) -> Path:
 
 def copy_of(run: Path, tmp_path: Path, name: str = "copy") -> Path:
     return Path(shutil.copytree(run, tmp_path / name))
+
+
+# The processes of one run (TINY's program: six or seven updates, three evaluations),
+# each ended right after the n-th write of a name in that process, the next resuming it:
+# every write point in turn, the first kills in the chunk of the first evaluation (after
+# its checkpoint, then after each of its writes). The host state's window:
+# tests/test_bridge.py.
+FAULTS = (
+    "checkpoint:first",  # before the evaluation's writes: the resume makes them
+    "best:1",  # best/ written by that resume, evals.json not
+    "evals.json:1",
+    "curve.png:2",  # the curve of the next evaluation (the first is drawn on restoring)
+    "metrics.csv:1",
+    "checkpoint:1",
+    "eval.json:1",  # the run complete
+)
+
+
+def test_a_run_killed_after_each_write_resumes_to_the_uninterrupted_run(tmp_path):
+    """Ended right after each kind of write in turn and resumed each time, a run is the
+    uninterrupted run: its metrics, evaluations, best checkpoint, summary and final
+    parameters."""
+    _, killed = killed_after_each(tmp_path, TINY + ["eval_points=3", "total_steps=192"], FAULTS)
+    assert len(metrics_rows(killed)) >= 6 and len(evaluations(killed)) == 3
 
 
 def test_second_run_into_a_folder_is_refused_and_touches_nothing(finished_run, tmp_path, capsys):

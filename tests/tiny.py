@@ -3,6 +3,7 @@ arguments: 36 x 36 frames, 2 sub-steps, 4 envs x 8 decisions, a 4-8-8 encoder, o
 epoch, an evaluation of 2 episodes after every update. Tests add their own keys after
 it (a later key wins); and what the tests read back from a run folder."""
 
+import json
 from pathlib import Path
 
 import jax
@@ -67,3 +68,57 @@ def assert_it_trained(out: Path) -> None:
             for a, b in zip(jax.tree.leaves(before["params"][part]), jax.tree.leaves(after["params"][part]))
         ]
         assert any(changed), f"{part} did not change"
+
+
+def metrics_rows(out: Path) -> list[dict]:
+    """metrics.csv's rows without its clock columns."""
+    import csv
+
+    with open(out / "metrics.csv") as f:
+        return [{k: v for k, v in row.items() if k not in ("wall_s", "steps_per_s")} for row in csv.DictReader(f)]
+
+
+def evaluations(out: Path) -> list[dict]:
+    """evals.json without its clock."""
+    return [{k: v for k, v in e.items() if k != "wall_s"} for e in json.loads((out / "evals.json").read_text())]
+
+
+def killed_after_each(tmp_path: Path, args: list[str], faults) -> tuple[Path, Path]:
+    """A run of `args` straight, and the same run with its process ended right after each
+    of `faults` in turn (the fault injection `CERIL_EXIT_AFTER=<write>:<n>`, the n-th write
+    of that name in that process; `first` reads as the update of the straight run's first
+    evaluation), each time resumed with `resume=` in a new process, then to its end in
+    this one. Checks that the two folders hold the same metrics, evaluations, best
+    checkpoint, summary and final parameters (bitwise on CPU); returns both."""
+    import os
+    import subprocess
+    import sys
+
+    from ceril_jax.run_folder import EXIT_AFTER, EXIT_CODE
+    from ceril_jax.train import main
+
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    assert main(args + [f"out={straight}"]) == 0
+    first = evaluations(straight)[0]["update"]
+    command = [sys.executable, "-m", "ceril_jax.train", *args, f"out={killed}"]
+    for fault in faults:
+        fault = fault.replace("first", str(first))
+        env = dict(os.environ, JAX_PLATFORMS="cpu", **{EXIT_AFTER: fault})
+        proc = subprocess.run(command, env=env, capture_output=True, text=True)
+        assert proc.returncode == EXIT_CODE, (fault, proc.stderr[-2000:])
+        assert fault.startswith("eval.json") == (killed / "eval.json").exists(), fault
+        command = [sys.executable, "-m", "ceril_jax.train", f"resume={killed}"]
+    assert main([f"resume={killed}"]) == 0
+    rows = metrics_rows(killed)
+    assert [int(r["update"]) for r in rows] == list(range(1, len(rows) + 1))
+    assert rows == metrics_rows(straight)
+    assert evaluations(killed) == evaluations(straight)
+    a, b = (json.loads((d / "eval.json").read_text()) for d in (straight, killed))
+    same = ("status", "mean_return", "std_return", "env_steps", "best_mean_return", "best_env_steps", "updates")
+    assert {k: a[k] for k in same} == {k: b[k] for k in same}
+    assert sorted(p.name for p in (killed / "best").iterdir()) == sorted(p.name for p in (straight / "best").iterdir())
+    (step_a, want), (step_b, got) = _checkpoint(straight), _checkpoint(killed)
+    assert step_a == step_b == len(rows)
+    for x, y in zip(jax.tree.leaves(want["params"]), jax.tree.leaves(got["params"]), strict=True):
+        np.testing.assert_array_equal(x, y)
+    return straight, killed

@@ -673,9 +673,12 @@ def update_until(setup: Setup, until, runner: Runner, _=None):
     """An update while fewer than `until` sub-steps are done, else nothing (its metrics
     zero, `performed` 0): a chunk stops at the budget or at the next evaluation point,
     not at its end."""
-    shapes = jax.eval_shape(lambda r: update(setup, r)[1], runner)
+    # One function object for the shapes and the branch: the cond reuses its trace (an
+    # update is most of a chunk's tracing time) and XLA inlines the call.
+    performed = jax.jit(partial(update, setup))
+    shapes = jax.eval_shape(performed, runner)[1]
     skipped = lambda r: (r, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))  # noqa: E731
-    return jax.lax.cond(runner.substeps < until, lambda r: update(setup, r), skipped, runner)
+    return jax.lax.cond(runner.substeps < until, performed, skipped, runner)
 
 
 def chunk_until(setup: Setup, runner: Runner, until):
