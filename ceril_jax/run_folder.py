@@ -15,7 +15,7 @@ evals.json, the checkpoints and host state, eval.json, TensorBoard's log).
 - A run killed between any two of its writes resumes: a checkpoint of a step that is
   already on disk (written by the killed process) is replaced, not refused. The fault
   injection `CERIL_EXIT_AFTER=<write>[:<n>]` ends the process (`os._exit`) right after
-  the n-th write of that name (`WRITES`; tests/test_train.py kills a run at each).
+  the n-th write of that name (`WRITES`; tests/test_run_folder.py kills a run at each).
 - Host state is data: JSON with arrays and bytes as base64 (`encode_host_state`); a run
   folder never holds a pickle, so resuming someone else's folder runs none of its code.
 """
