@@ -1,7 +1,7 @@
 """Time to a solved agent: wall time and env steps until CartPole's greedy evaluation first reaches 475.
 
     python benchmarks/time_to_solve.py [seeds=0,1,2] [out=results] [train=true|false] [sb3=true|false]
-                                       [sb3_seeds=0]
+                                       [sb3_seeds=0] [starts=false]
 
 Trains `model=ceril` and `model=state` on CartPole at the preset for each seed, through
 the table's run folders (`python -m ceril_jax.table`: a finished run at the current
@@ -14,13 +14,23 @@ stable-baselines3 is installed (`pip install ".[bench]"`), SB3's PPO with Nature
 gymnasium-rendered event frames (`train_throughput.GymEventFrames`) trains for the same
 wall time as the median ceril run took to solve, and its best evaluation by then is
 printed beside it.
+
+With `starts=true`, each seed's `ceril` run is also trained twice more, as a user's first
+and second command would be: into an empty compilation cache of its own (cold), then
+again into a new folder with the programs the first left there (warm), both as
+`python -m ceril_jax.train env=cartpole seed=S` (the README's main command, its default
+preset), under `out/time_to_solve_starts/<cold|warm>/seed<S>/`; their times count from
+each command's start. A finished pair is reused; an unfinished one is trained again.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,6 +85,8 @@ class Options:
     """the seeds SB3 trains, each for the budget (null: `seeds`)"""
     train: bool = True
     """train the missing runs (false: report the finished runs only)"""
+    starts: bool = False
+    """also train each seed's `ceril` run from a cold and then a warm compilation cache (`out/time_to_solve_starts/`)"""
 
     def __post_init__(self):
         table.check_tuning_seeds("seeds", self.seeds)
@@ -82,6 +94,57 @@ class Options:
 
 def main(argv: list[str]) -> int:
     return cli.run(benchmark, Options, __doc__, argv)
+
+
+STARTS = ("cold", "warm")
+
+
+def cold_and_warm(out: Path, seed: int, train: bool) -> dict[str, Path]:
+    """The folders of one seed's cold- and warm-cache runs of the README's main command,
+    trained (both, the cold one first, into a cache of their own) unless both finished."""
+    folders = {start: out / "time_to_solve_starts" / start / f"seed{seed}" for start in STARTS}
+    if not train or all((f / "eval.json").exists() for f in folders.values()):
+        return folders
+    cache = Path(tempfile.mkdtemp(prefix="ceril_jax_cache_"))
+    try:
+        for start, folder in folders.items():
+            shutil.rmtree(folder, ignore_errors=True)  # a pair is only cold then warm together
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            argv = ["env=cartpole", f"seed={seed}", f"cache_dir={cache}", f"out={folder}"]
+            print(f"[time_to_solve] {start}: python -m ceril_jax.train {' '.join(argv)}", flush=True)
+            with open(folder.parent / f"seed{seed}.log", "w") as log:
+                command = [sys.executable, "-m", "ceril_jax.train", *argv]
+                subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, check=True)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    return folders
+
+
+def report_row(label: str, seed: int, folder: Path, solve_times: dict, from_start: dict) -> str:
+    """One printed row: the run's first evaluation at or above 475 (its clock and from the
+    command's start, each also appended to `label`'s list), env steps to it, final, best,
+    run wall, first update, cached."""
+    evals = json.loads((folder / "evals.json").read_text())
+    summary = json.loads((folder / "eval.json").read_text())
+    hit = first_solved(evals)
+    if hit is not None:
+        solve_times.setdefault(label, []).append(hit["wall_s"])
+    # From the command's start: the run's clock (wall_s) starts `setup_s` after it
+    # (runs that predate its record: "-"); `start_s`, its first update.
+    setup, first_update = summary.get("setup_s"), summary.get("start_s")
+    if hit is not None and setup is not None:
+        from_start.setdefault(label, []).append(hit["wall_s"] + setup)
+    since = f"{hit['wall_s'] + setup:>9.0f} s" if hit and setup is not None else f"{'-':>11}"
+    when = (
+        f"{hit['wall_s']:>17.0f} s {since} {hit['env_steps'] / 1e3:>9.0f}k"
+        if hit
+        else f"{'never':>19} {since} {'-':>10}"
+    )
+    cached = "{}/{}".format(*summary["cached_programs"]) if "cached_programs" in summary else "-"
+    return (
+        f"{label:<12} {seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
+        f"{summary['wall_s']:>7.0f} s {f'{first_update:.1f} s' if first_update is not None else '-':>13} {cached:>7}"
+    )
 
 
 def benchmark(args: Options) -> None:
@@ -92,36 +155,29 @@ def benchmark(args: Options) -> None:
         state = table.status(cell, stale)
         if args.train and state in ("new", "resume", "extend"):
             table.train(cell, state)
+    starts = {seed: cold_and_warm(Path(args.out), seed, args.train) for seed in args.seeds} if args.starts else {}
     print(
-        f"{'model':<7} {'seed':>4} {'first >= 475: wall':>19} {'from start':>11} {'env steps':>10} {'final':>7} "
+        f"{'model':<12} {'seed':>4} {'first >= 475: wall':>19} {'from start':>11} {'env steps':>10} {'final':>7} "
         f"{'best':>7} {'run wall':>9} {'first update':>13} {'cached':>7}"
     )
-    solve_times = {}
+    solve_times: dict[str, list[float]] = {}  # the run's clock to 475, per row label
+    from_start: dict[str, list[float]] = {}  # from the command's start
     for cell in cells:
         if cell in stale or not (cell.folder / "eval.json").exists():
-            print(
-                f"{cell.model:<7} {cell.seed:>4}   {'(settings differ from the preset: skipped)' if cell in stale else '(not finished)'}"
-            )
+            why = "(settings differ from the preset: skipped)" if cell in stale else "(not finished)"
+            print(f"{cell.model:<12} {cell.seed:>4}   {why}")
             continue
-        evals = json.loads((cell.folder / "evals.json").read_text())
-        summary = json.loads((cell.folder / "eval.json").read_text())
-        hit = first_solved(evals)
-        if hit is not None:
-            solve_times.setdefault(cell.model, []).append(hit["wall_s"])
-        # From the command's start: the run's clock (wall_s) starts `setup_s` after it
-        # (runs that predate its record: "-"); `start_s`, its first update.
-        setup, first_update = summary.get("setup_s"), summary.get("start_s")
-        since = f"{hit['wall_s'] + setup:>9.0f} s" if hit and setup is not None else f"{'-':>11}"
-        when = (
-            f"{hit['wall_s']:>17.0f} s {since} {hit['env_steps'] / 1e3:>9.0f}k"
-            if hit
-            else f"{'never':>19} {since} {'-':>10}"
-        )
-        cached = "{}/{}".format(*summary["cached_programs"]) if "cached_programs" in summary else "-"
-        print(
-            f"{cell.model:<7} {cell.seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
-            f"{summary['wall_s']:>7.0f} s {f'{first_update:.1f} s' if first_update is not None else '-':>13} {cached:>7}"
-        )
+        print(report_row(cell.model, cell.seed, cell.folder, solve_times, from_start))
+    for seed, folders in starts.items():
+        for start, folder in folders.items():
+            if (folder / "eval.json").exists():
+                print(report_row(f"ceril {start}", seed, folder, solve_times, from_start))
+    for start in STARTS:
+        if f"ceril {start}" in from_start:
+            times = from_start[f"ceril {start}"]
+            print(
+                f"ceril {start}: median from the command's start to 475 {np.median(times):.0f} s over {len(times)} seeds"
+            )
     if not args.sb3:
         print("stable-baselines3: skipped (sb3=false)")
         return
