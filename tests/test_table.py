@@ -54,7 +54,7 @@ def test_format_steps():
 
 @pytest.mark.slow
 def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
-    grid = ["envs=cartpole", "seeds=0,1", "budget=0.004", f"out={tmp_path}"]  # 2,880 env steps a run
+    grid = ["envs=cartpole", "seeds=0,1", "budget=0.002", f"out={tmp_path}"]  # 1,440 env steps a run
     assert table.main(grid + ["models=state"]) == 0
     printed = capsys.readouterr().out
     assert printed.count(": new: python -m ceril_jax.train") == 1 and "seeds=0,1 " in printed  # one program
@@ -86,7 +86,7 @@ def test_table_trains_writes_and_skips_finished_runs(tmp_path, capsys):
     assert "| tuning 0,1, 1 finished" in (tmp_path / "table.md").read_text()
     # A larger budget: the state preset anneals its rate over the budget, so the finished
     # run is not extended (its schedule ended at the smaller one) and stays in the table.
-    assert table.main(["envs=cartpole", "seeds=0", "budget=0.008", f"out={tmp_path}", "models=state"]) == 0
+    assert table.main(["envs=cartpole", "seeds=0", "budget=0.004", f"out={tmp_path}", "models=state"]) == 0
     printed = capsys.readouterr().out
     assert "python -m ceril_jax.train" not in printed and "annealed over it" in printed
     assert "| cartpole | state | " in printed and "not run" not in printed
