@@ -120,31 +120,26 @@ def cold_and_warm(out: Path, seed: int, train: bool) -> dict[str, Path]:
     return folders
 
 
-def report_row(label: str, seed: int, folder: Path, solve_times: dict, from_start: dict) -> str:
-    """One printed row: the run's first evaluation at or above 475 (its clock and from the
-    command's start, each also appended to `label`'s list), env steps to it, final, best,
-    run wall, first update, cached."""
+def report_row(label: str, seed: int, folder: Path) -> tuple[str, float | None, float | None]:
+    """One printed row (the run's first evaluation at or above 475 on its clock and from
+    the command's start, env steps to it, final, best, run wall, first update, cached),
+    and the two times to 475 (None: never, or a run that predates `setup_s`)."""
     evals = json.loads((folder / "evals.json").read_text())
     summary = json.loads((folder / "eval.json").read_text())
     hit = first_solved(evals)
-    if hit is not None:
-        solve_times.setdefault(label, []).append(hit["wall_s"])
-    # From the command's start: the run's clock (wall_s) starts `setup_s` after it
-    # (runs that predate its record: "-"); `start_s`, its first update.
+    # From the command's start: the run's clock (wall_s) starts `setup_s` after it;
+    # `start_s`, its first update.
     setup, first_update = summary.get("setup_s"), summary.get("start_s")
-    if hit is not None and setup is not None:
-        from_start.setdefault(label, []).append(hit["wall_s"] + setup)
-    since = f"{hit['wall_s'] + setup:>9.0f} s" if hit and setup is not None else f"{'-':>11}"
-    when = (
-        f"{hit['wall_s']:>17.0f} s {since} {hit['env_steps'] / 1e3:>9.0f}k"
-        if hit
-        else f"{'never':>19} {since} {'-':>10}"
-    )
+    clock = hit["wall_s"] if hit else None
+    from_start = clock + setup if hit and setup is not None else None
+    since = f"{from_start:>9.0f} s" if from_start is not None else f"{'-':>11}"
+    when = f"{clock:>17.0f} s {since} {hit['env_steps'] / 1e3:>9.0f}k" if hit else f"{'never':>19} {since} {'-':>10}"
     cached = "{}/{}".format(*summary["cached_programs"]) if "cached_programs" in summary else "-"
-    return (
+    line = (
         f"{label:<12} {seed:>4} {when} {summary['mean_return']:>7.1f} {summary['best_mean_return']:>7.1f} "
         f"{summary['wall_s']:>7.0f} s {f'{first_update:.1f} s' if first_update is not None else '-':>13} {cached:>7}"
     )
+    return line, clock, from_start
 
 
 def benchmark(args: Options) -> None:
@@ -162,16 +157,22 @@ def benchmark(args: Options) -> None:
     )
     solve_times: dict[str, list[float]] = {}  # the run's clock to 475, per row label
     from_start: dict[str, list[float]] = {}  # from the command's start
+    rows = []
     for cell in cells:
         if cell in stale or not (cell.folder / "eval.json").exists():
             why = "(settings differ from the preset: skipped)" if cell in stale else "(not finished)"
             print(f"{cell.model:<12} {cell.seed:>4}   {why}")
+        else:
+            rows.append((cell.model, cell.seed, cell.folder))
+    rows += [(f"ceril {start}", seed, f) for seed, fs in starts.items() for start, f in fs.items()]
+    for label, seed, folder in rows:
+        if not (folder / "eval.json").exists():
             continue
-        print(report_row(cell.model, cell.seed, cell.folder, solve_times, from_start))
-    for seed, folders in starts.items():
-        for start, folder in folders.items():
-            if (folder / "eval.json").exists():
-                print(report_row(f"ceril {start}", seed, folder, solve_times, from_start))
+        line, clock, since = report_row(label, seed, folder)
+        print(line)
+        for times, t in ((solve_times, clock), (from_start, since)):
+            if t is not None:
+                times.setdefault(label, []).append(t)
     for start in STARTS:
         if f"ceril {start}" in from_start:
             times = from_start[f"ceril {start}"]

@@ -1,7 +1,8 @@
 """The small CartPole run that the trainer and CLI tests build on, as `key=value`
 arguments: 36 x 36 frames, 2 sub-steps, 4 envs x 8 decisions, a 4-8-8 encoder, one PPO
 epoch, an evaluation of 2 episodes after every update. Tests add their own keys after
-it (a later key wins); and what the tests read back from a run folder."""
+it (a later key wins); what the tests read back from a run folder, and the kill-and-resume
+chain the run-folder tests run (`killed_after_each`)."""
 
 import json
 from pathlib import Path
