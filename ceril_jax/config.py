@@ -182,6 +182,8 @@ class PPOConfig:
     """detached encoder: decisions per projection minibatch (0: `minibatch_size`)"""
     warmup_updates: int = 0
     """detached encoder: first updates in which only the encoder learns (heads frozen at init)"""
+    heads_gate: float = 0.0
+    """detached encoder, `net.head_input=projection`: the heads learn from a rollout only while the encoder's projection error on it (each component's mean absolute error in units of its spread over the rollout, averaged) is below this; 0: always"""
     proj_sequence: int = 1
     """`ceril`, detached: the projection loss on sequences of this many consecutive decisions, its gradient through the EDeC recurrence (1: one decision from the stored carry, as the authors trained)"""
     minibatch_size: int = 256
@@ -221,6 +223,7 @@ class PPOConfig:
         for name in ("num_envs", "num_steps", "epochs", "proj_epochs", "minibatch_size"):
             _check(getattr(self, name) >= 1, f"ppo.{name}", getattr(self, name), "integers >= 1")
         _check(self.warmup_updates >= 0, "ppo.warmup_updates", self.warmup_updates, "integers >= 0")
+        _check(self.heads_gate >= 0, "ppo.heads_gate", self.heads_gate, "numbers >= 0 (0: no gate)")
         _check(
             self.proj_sequence >= 1
             and self.num_steps % self.proj_sequence == 0
@@ -691,6 +694,12 @@ def _check_detached(cfg: TrainConfig) -> None:
         "ppo.warmup_updates",
         p.warmup_updates,
         "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true)",
+    )
+    _check(
+        p.heads_gate == 0 or (detached and info.encoder is not None and m.head_input == "projection"),
+        "ppo.heads_gate",
+        p.heads_gate,
+        "0 unless the encoder is detached (model=ceril, or net.detach_encoder=true) and net.head_input=projection",
     )
     for name, default in (("proj_fraction", 1.0), ("proj_minibatch_size", 0)):
         _check(

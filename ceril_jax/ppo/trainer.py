@@ -605,6 +605,15 @@ def targets(setup: Setup, runner: Runner, traj: Transition):
     )
 
 
+def rollout_projection_error(traj: Transition, target_stats) -> jax.Array:
+    """The encoder's error on a rollout, from the estimates the heads read
+    (`net.head_input=projection`: the current one is the last of the stacked): each
+    component's mean absolute error against mu in units of its spread over the rollout,
+    averaged, in the projection loss's units (`ppo.proj_normalize`)."""
+    current = traj.head_input[..., -traj.physics.shape[-1] :]
+    return losses.projection_error(current, traj.physics, target_stats, proj_normalize=True)
+
+
 def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, keys):
     """The PPO epochs on one rollout (`keys`: the heads' and the body's): (params,
     optimiser states, metrics)."""
@@ -620,10 +629,14 @@ def _learn(setup: Setup, runner: Runner, traj: Transition, advantages, returns, 
     minibatches = batch // p.minibatch_size
     if setup.agent.separate_encoder_update:
         warm = runner.update < p.warmup_updates
+        if p.heads_gate > 0:  # the heads wait for an encoder whose estimate of mu they can use
+            warm = warm | (rollout_projection_error(traj, target_stats) >= p.heads_gate)
         heads, body, opt_state, metrics = losses.detached_update(
             setup.agent, p, setup.substeps, setup.optimisers, minibatches, heads, body, opt_state, flat, traj,
             target_stats, warm, (k_heads, k_body),
         )  # fmt: skip
+        if p.heads_gate > 0:
+            metrics["heads_frozen"] = warm.astype(jnp.float32)
     else:
         heads, body, opt_state, metrics = losses.joint_update(
             setup.agent, p, setup.optimisers, minibatches, heads, body, opt_state, flat, target_stats, k_heads,
