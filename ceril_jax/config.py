@@ -319,6 +319,8 @@ class TrainConfig:
     """at each evaluation, film this many decisions of one evaluation episode and log four of its frames to TensorBoard (`eval_video`; not host-bridged envs); 0: none"""
     devices: int = 0
     """local devices the env batch is split over (0: all); `ppo.num_envs` must divide by the devices of all processes"""
+    init_encoder: str = ""
+    """a file of encoder parameters (`experiments/pretrain_encoder.py` writes one; a name without a folder: a file shipped in `ceril_jax/assets/`) that a new run starts its encoder and projection head from instead of a random init; the heads start at init. Empty: none"""
     cache: bool = True
     """keep the compiled programs on disk (JAX's persistent compilation cache): a second run of the same program loads them instead of compiling"""
     cache_dir: str = ""

@@ -27,6 +27,7 @@ import numpy as np
 
 from ceril_jax import cli, compile_cache, sim, viz
 from ceril_jax import config as C
+from ceril_jax.encoder_file import EncoderFileError
 from ceril_jax.ppo.devices import check, mesh_devices
 from ceril_jax.run_folder import DiskFullError, RunFolderError, RunRecord, check_fresh, numbered_folder
 
@@ -122,6 +123,27 @@ def init_seeds(trainer, keys):
     return jax.tree.map(lambda *leaves: jax.numpy.stack(leaves), *(trainer.init(k) for k in keys))
 
 
+def pretrained_body(trainer, cfg: C.TrainConfig):
+    """The body parameters in `cfg.init_encoder`, checked against the model's shapes
+    (traced, not compiled)."""
+    from ceril_jax import encoder_file
+    from ceril_jax.ppo.trainer import split_params
+
+    shapes = jax.eval_shape(lambda k: trainer.setup.model.init(k, 1), jax.random.PRNGKey(0))
+    return encoder_file.load_matching(cfg.init_encoder, cfg.env, cfg.model, split_params(shapes)[1])
+
+
+def with_body(runner, body, seeds: int = 0):
+    """`runner` with its body parameters replaced by `body` (on each of `seeds` stacked
+    runs where `seeds`); the optimiser states need no change (Adam's moments and count
+    start at zero whatever the parameters)."""
+    from ceril_jax.ppo.trainer import join_params, split_params
+
+    heads, old = split_params(runner.params)
+    new = jax.tree.map(lambda o, b: jax.device_put(np.broadcast_to(b, o.shape) if seeds else b, o.sharding), old, body)
+    return runner.replace(params=join_params(heads, new))
+
+
 def program(trainer, seeds: list[int]):
     """(train_chunk, evaluate, the fresh runner) of the program that trains `seeds`: one
     run, or the seeds vmapped together (`seeds=`), jitted as a run is."""
@@ -175,12 +197,15 @@ class _Program:
         self.cfg = cfg = cfgs[0]
         self.vmapped = len(cfgs) > 1
         trainer = self.trainer = make_train(cfg, observation_transform)
+        encoder = pretrained_body(trainer, cfg) if cfg.init_encoder else None  # checked before anything is written
         host = trainer.env.base if trainer.env.host_backed else None  # its state saved beside checkpoints
         primary = jax.process_index() == 0
         self.records = [RunRecord(c, primary, host) for c in cfgs]
         for record in self.records:
             record.open()
         self.train_chunk, self.evaluate, fresh = program(trainer, [c.seed for c in cfgs])
+        if encoder is not None:
+            fresh = with_body(fresh, encoder, seeds=len(cfgs) if self.vmapped else 0)
         if self.vmapped:
             self.runner = fresh
         else:
@@ -447,7 +472,10 @@ def main(argv: list[str]) -> int:
     print(f"run folder{'s' if len(cfgs) > 1 else ''}: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
     try:
         summaries = run_seeds(cfgs, progress=progress)
-    except RunFolderError as e:  # a run folder that cannot be used as asked; anything else keeps its traceback
+    except (
+        RunFolderError,
+        EncoderFileError,
+    ) as e:  # a folder or file that cannot be used as asked; anything else keeps its traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0 if all(s["status"].startswith(("finished", "interrupted")) for s in summaries) else 1

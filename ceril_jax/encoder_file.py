@@ -1,0 +1,86 @@
+"""An encoder's parameters as a file, for a run to start from (`init_encoder=`).
+
+The file holds a model's body (the encoder and its projection head: every parameter but
+the actor-critic heads) in flax's msgpack, with the env and model it was trained for.
+`experiments/pretrain_encoder.py` writes one from a projection-only run; a fresh run
+with `init_encoder=FILE` takes its body from it (its heads, optimiser states and envs
+start as without it), and a resumed run takes everything from its checkpoint.
+Files shipped with the package live in `ceril_jax/assets/` and are named without a
+folder (`init_encoder=cartpole_ceril.encoder`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import serialization
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+
+
+class EncoderFileError(ValueError):
+    """`init_encoder=` names no file, or one that does not fit the run (a bad option:
+    the CLI prints it and exits 2, before anything is written or compiled)."""
+
+
+def resolve(name: str) -> Path:
+    """The file `init_encoder=name` reads: `name` itself where it exists, else the
+    package's asset of that name; `EncoderFileError` naming the option where neither does."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    shipped = ASSETS / name
+    if path.name == name and shipped.is_file():
+        return shipped
+    shipped_names = sorted(p.name for p in ASSETS.glob("*.encoder")) if ASSETS.is_dir() else []
+    raise EncoderFileError(
+        f"init_encoder={name!r} is invalid: no file {path.absolute()}"
+        + (f" and no such asset in {ASSETS} (shipped: {shipped_names})" if path.name == name else "")
+    )
+
+
+def save(path: Path, body, env: str, model: str) -> None:
+    """Write `body` (the body parameters, see `ppo.losses.split_params`) for `env` and `model`."""
+    tree = {"env": env, "model": model, "body": jax.tree.map(np.asarray, body)}
+    Path(path).write_bytes(serialization.msgpack_serialize(tree))
+
+
+def load_matching(name: str, env: str, model: str, template):
+    """The body parameters in `init_encoder=name`, checked against the run's: the same
+    env and model, and every array of `template` (the run's body, arrays or shapes) there
+    with its shape and dtype. `EncoderFileError` naming the option and the first difference."""
+    path = resolve(name)
+    try:
+        tree = serialization.msgpack_restore(path.read_bytes())
+    except Exception as e:  # msgpack raises several types on a file that is not one
+        raise EncoderFileError(
+            f"init_encoder={name!r} is invalid: {path} is no encoder file ({type(e).__name__})"
+        ) from None
+    if not isinstance(tree, dict) or not {"env", "model", "body"} <= set(tree):
+        raise EncoderFileError(f"init_encoder={name!r} is invalid: {path} is no encoder file (no env, model and body)")
+    if (tree["env"], tree["model"]) != (env, model):
+        raise EncoderFileError(
+            f"init_encoder={name!r} is invalid: it was trained for env={tree['env']} model={tree['model']}, "
+            f"not env={env} model={model}"
+        )
+    want = jax.tree_util.tree_flatten_with_path(template)[0]
+    for keys, leaf in want:
+        where, node = "/".join(str(getattr(k, "key", k)) for k in keys), tree["body"]
+        for k in keys:
+            node = node.get(getattr(k, "key", k)) if isinstance(node, dict) else None
+        if node is None or np.shape(node) != tuple(leaf.shape) or np.asarray(node).dtype != leaf.dtype:
+            found = "missing" if node is None else f"{np.asarray(node).dtype}{list(np.shape(node))}"
+            raise EncoderFileError(
+                f"init_encoder={name!r} is invalid: its {where} is {found}, the run's is "
+                f"{leaf.dtype}{list(leaf.shape)} (an encoder of other settings: sizes, frames, bins)"
+            )
+    return _pick(tree["body"], template)
+
+
+def _pick(stored, template):
+    """`stored`'s arrays at `template`'s places (a file's extra entries are not read)."""
+    if isinstance(template, dict):
+        return {k: _pick(stored[k], v) for k, v in template.items()}
+    return np.asarray(stored, dtype=template.dtype)
