@@ -5,7 +5,7 @@ seed: 1
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/naturecnn/seed1
-resume: ''
+resume: results/runs/pong/naturecnn/seed1
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -101,4 +101,7 @@ distributed:
 provenance:
 - version: 0.1.0
   commit: f573005d92e337fc692ba5f5790ca22a1633be4f
+  dirty: false
+- version: 0.1.0
+  commit: 3168200ddada2324cb2c013aa77ec885b1573ec1
   dirty: false
