@@ -5,8 +5,8 @@ the actor-critic heads) in flax's msgpack, with the env and model it was trained
 `experiments/pretrain_encoder.py` writes one from a projection-only run; a fresh run
 with `init_encoder=FILE` takes its body from it (its heads, optimiser states and envs
 start as without it), and a resumed run takes everything from its checkpoint.
-Files shipped with the package live in `ceril_jax/assets/` and are named without a
-folder (`init_encoder=cartpole_ceril.encoder`).
+A file shipped with the package (in `ceril_jax/assets/`) is named without a folder
+(`init_encoder=NAME.encoder`); none ships yet.
 """
 
 from __future__ import annotations

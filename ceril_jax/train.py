@@ -25,9 +25,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ceril_jax import cli, compile_cache, sim, viz
+from ceril_jax import cli, compile_cache, encoder_file, sim, viz
 from ceril_jax import config as C
-from ceril_jax.encoder_file import EncoderFileError
 from ceril_jax.ppo.devices import check, mesh_devices
 from ceril_jax.run_folder import DiskFullError, RunFolderError, RunRecord, check_fresh, numbered_folder
 
@@ -126,7 +125,6 @@ def init_seeds(trainer, keys):
 def pretrained_body(trainer, cfg: C.TrainConfig):
     """The body parameters in `cfg.init_encoder`, checked against the model's shapes
     (traced, not compiled)."""
-    from ceril_jax import encoder_file
     from ceril_jax.ppo.trainer import split_params
 
     shapes = jax.eval_shape(lambda k: trainer.setup.model.init(k, 1), jax.random.PRNGKey(0))
@@ -472,10 +470,8 @@ def main(argv: list[str]) -> int:
     print(f"run folder{'s' if len(cfgs) > 1 else ''}: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
     try:
         summaries = run_seeds(cfgs, progress=progress)
-    except (
-        RunFolderError,
-        EncoderFileError,
-    ) as e:  # a folder or file that cannot be used as asked; anything else keeps its traceback
+    # A folder or encoder file that cannot be used as asked; anything else keeps its traceback.
+    except (RunFolderError, encoder_file.EncoderFileError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0 if all(s["status"].startswith(("finished", "interrupted")) for s in summaries) else 1

@@ -1,16 +1,16 @@
 """An encoder trained before any run, for a run to start from (`init_encoder=`).
 
     python experiments/pretrain_encoder.py [env=cartpole] [seeds=10,11] [steps=400000]
-                                           [out=ceril_jax/assets/cartpole_ceril.encoder]
-                                           [runs=results/pretrain] [key=value ...]
+                                           [out=FILE] [runs=runs/pretrain] [key=value ...]
 
 Trains `model=ceril` at the env's preset (with the trainer's `key=value` words on top)
 with its heads frozen at init for the whole run (`ppo.warmup_updates` past the last
 update): the policy stays the initial, near-uniform one, and only the encoder and
 projection head learn, from the projection loss (no reward). One run per seed, one after
 the other, each starting from the encoder the one before it ended with, into
-`runs/<env>_<model>/seed<S>/`; the last run's encoder is written to `out`
-(`ceril_jax.encoder_file`). The seeds must be outside the tuning (0-2) and held-out
+`runs/<env>_ceril/seed<S>/`; the last run's encoder is written to `out`
+(`ceril_jax.encoder_file`; by default `<env>_ceril.encoder` in the package's assets,
+where `init_encoder=<env>_ceril.encoder` finds it). The seeds must be outside the tuning (0-2) and held-out
 (100-104) sets: a run that starts from this encoder has seen none of their episodes. The
 env steps spent here are not counted in the runs that start from the file: a recipe that
 uses one says so (`docs/RESULTS.md`).
@@ -38,9 +38,9 @@ class Options:
     """the pretraining runs' seeds, outside the tuning and held-out sets"""
     steps: int = 400_000
     """env steps of each run"""
-    out: str = str(encoder_file.ASSETS / "cartpole_ceril.encoder")
-    """the encoder file written"""
-    runs: str = "results/pretrain"
+    out: str = ""
+    """the encoder file written (empty: `<env>_ceril.encoder` in `ceril_jax/assets/`)"""
+    runs: str = "runs/pretrain"
     """where the pretraining runs' folders go (a finished one is kept and reused)"""
     overrides: tuple[str, ...] = field(default_factory=tuple)
     """trainer `key=value` words on top of the preset (every word that is none of the above)"""
@@ -67,7 +67,10 @@ def pretrain(opts: Options) -> int:
         ]  # fmt: skip
         if body is not None:
             argv.append(f"init_encoder={folders[-1] / 'encoder'}")
-        cfg = C.parse(argv)  # bad words fail here, before anything is trained
+        try:
+            cfg = C.parse(argv)  # bad words fail here, before anything is trained
+        except ValueError as e:
+            raise cli.UsageError(str(e)) from None
         if not (folder / "eval.json").exists():
             T.run(cfg)
         _, runner = load_run(folder, "latest")
@@ -75,9 +78,10 @@ def pretrain(opts: Options) -> int:
         encoder_file.save(folder / "encoder", body, opts.env, "ceril")
         folders.append(folder)
         print(f"[pretrain] {folder}: projection-only, {opts.steps:,} env steps", file=sys.stderr)
-    Path(opts.out).parent.mkdir(parents=True, exist_ok=True)
-    encoder_file.save(Path(opts.out), body, opts.env, "ceril")
-    print(f"[pretrain] wrote {opts.out} ({Path(opts.out).stat().st_size / 1e3:.0f} kB) from {folders[-1]}")
+    out = Path(opts.out or encoder_file.ASSETS / f"{opts.env}_ceril.encoder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    encoder_file.save(out, body, opts.env, "ceril")
+    print(f"[pretrain] wrote {out} ({out.stat().st_size / 1e3:.0f} kB) from {folders[-1]}")
     return 0
 
 
