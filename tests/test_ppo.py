@@ -592,8 +592,7 @@ def test_every_preset_builds():
             assert runner.reset.shape == (cfg.ppo.num_envs,), (env, model)
 
 
-@pytest.mark.parametrize("margin", [0.98, 1.02])
-def test_heads_gate_reads_the_rollouts_projection_error(margin):
+def test_heads_gate_reads_the_rollouts_projection_error():
     """ppo.heads_gate: the heads learn from a rollout only when the encoder's error on it,
     computed here in NumPy from the estimates the heads read and mu, is below the gate:
     a gate just under the first rollout's error keeps the heads (and their Adam state) at
@@ -601,17 +600,19 @@ def test_heads_gate_reads_the_rollouts_projection_error(margin):
     from ceril_jax.ppo.trainer import make_train, split_params
 
     base = {"net.detach_encoder": True, "net.head_input": "projection", "net.head_stack": 2}
-    probe = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **base, **{"ppo.heads_gate": 1.0}))
+    probe = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **base))
     runner = probe.init(jax.random.PRNGKey(0))
     _, traj = jax.jit(probe.rollout)(runner)
     physics = np.asarray(traj.physics, np.float64).reshape(-1, 4)
     estimate = np.asarray(traj.head_input, np.float64).reshape(-1, 8)[:, 4:]  # the current of two stacked
     error = np.mean(np.abs(estimate - physics) / (physics.std(axis=0) + 1e-3))
-
-    gated = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **base, **{"ppo.heads_gate": margin * error}))
-    after, metrics = gated.train_chunk(runner)
-    (h0, b0), (h1, b1) = split_params(runner.params), split_params(after.params)
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
-    assert not same(b0, b1)
-    assert same(h0, h1) == (margin < 1) and same(runner.opt_state[0], after.opt_state[0]) == (margin < 1)
-    assert float(np.asarray(metrics["heads_frozen"]).ravel()[0]) == float(margin < 1)
+
+    for margin in (0.98, 1.02):
+        gate = {"ppo.heads_gate": margin * error}
+        after, metrics = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **base, **gate)).train_chunk(runner)
+        (h0, b0), (h1, b1) = split_params(runner.params), split_params(after.params)
+        frozen = margin < 1
+        assert not same(b0, b1), margin
+        assert same(h0, h1) == frozen and same(runner.opt_state[0], after.opt_state[0]) == frozen, margin
+        assert float(np.asarray(metrics["heads_frozen"]).ravel()[0]) == float(frozen), margin
