@@ -49,6 +49,9 @@ slow = pytest.mark.slow  # the tests that train (the bad-input ones compile noth
         ("eval_deterministic=maybe", "eval_deterministic"),
         ("preset=tuned", "preset"),
         ("model=ceril ppo.normalize_obs=true", "ppo.normalize_obs"),  # the encoder reads events, not mu
+        ("ppo.heads_gate=-0.1", "ppo.heads_gate"),
+        ("net.head_input=features net.head_stack=1 ppo.heads_gate=0.3", "ppo.heads_gate"),  # heads on no estimate
+        ("model=naturecnn_e ppo.heads_gate=0.3", "ppo.heads_gate"),  # trained end to end: the heads always learn
     ],
 )
 def test_bad_cli_input_names_the_key(arg, needle, capsys, tmp_path):
