@@ -45,6 +45,7 @@ EXPERIMENT_KEY = {
     "ladder": "envs",
     "mountaincar_optimum": "grid",
     "noisy_state": "scale",
+    "pretrain_encoder": "steps",
     "projection_error": "checkpoint",
 }
 ROOT = Path(__file__).resolve().parent.parent
