@@ -164,10 +164,13 @@ def benchmark(args: Options) -> None:
             print(f"{cell.model:<12} {cell.seed:>4}   {why}")
         else:
             rows.append((cell.model, cell.seed, cell.folder))
-    rows += [(f"ceril {start}", seed, f) for seed, fs in starts.items() for start, f in fs.items()]
+    rows += [
+        (f"ceril {start}", seed, f)
+        for seed, fs in starts.items()
+        for start, f in fs.items()
+        if (f / "eval.json").exists()
+    ]
     for label, seed, folder in rows:
-        if not (folder / "eval.json").exists():
-            continue
         line, clock, since = report_row(label, seed, folder)
         print(line)
         for times, t in ((solve_times, clock), (from_start, since)):

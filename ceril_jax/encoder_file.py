@@ -15,7 +15,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from flax import serialization
+from flax import serialization, traverse_util
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 
@@ -65,22 +65,15 @@ def load_matching(name: str, env: str, model: str, template):
             f"init_encoder={name!r} is invalid: it was trained for env={tree['env']} model={tree['model']}, "
             f"not env={env} model={model}"
         )
-    want = jax.tree_util.tree_flatten_with_path(template)[0]
-    for keys, leaf in want:
-        where, node = "/".join(str(getattr(k, "key", k)) for k in keys), tree["body"]
-        for k in keys:
-            node = node.get(getattr(k, "key", k)) if isinstance(node, dict) else None
-        if node is None or np.shape(node) != tuple(leaf.shape) or np.asarray(node).dtype != leaf.dtype:
-            found = "missing" if node is None else f"{np.asarray(node).dtype}{list(np.shape(node))}"
+    stored = traverse_util.flatten_dict(tree["body"]) if isinstance(tree["body"], dict) else {}
+    picked = {}
+    for keys, leaf in sorted(traverse_util.flatten_dict(template).items()):
+        found = np.asarray(stored[keys]) if keys in stored else None
+        if found is None or found.shape != tuple(leaf.shape) or found.dtype != leaf.dtype:
             raise EncoderFileError(
-                f"init_encoder={name!r} is invalid: its {where} is {found}, the run's is "
+                f"init_encoder={name!r} is invalid: its {'/'.join(keys)} is "
+                f"{'missing' if found is None else f'{found.dtype}{list(found.shape)}'}, the run's is "
                 f"{leaf.dtype}{list(leaf.shape)} (an encoder of other settings: sizes, frames, bins)"
             )
-    return _pick(tree["body"], template)
-
-
-def _pick(stored, template):
-    """`stored`'s arrays at `template`'s places (a file's extra entries are not read)."""
-    if isinstance(template, dict):
-        return {k: _pick(stored[k], v) for k, v in template.items()}
-    return np.asarray(stored, dtype=template.dtype)
+        picked[keys] = found  # a file's extra entries are not read
+    return traverse_util.unflatten_dict(picked)

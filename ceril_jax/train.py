@@ -123,22 +123,22 @@ def init_seeds(trainer, keys):
 
 
 def pretrained_body(trainer, cfg: C.TrainConfig):
-    """The body parameters in `cfg.init_encoder`, checked against the model's shapes
+    """The body parameters in `cfg.init_encoder`, checked against the run's shapes
     (traced, not compiled)."""
-    from ceril_jax.ppo.trainer import split_params
+    from ceril_jax.ppo.trainer import runner_template, split_params
 
-    shapes = jax.eval_shape(lambda k: trainer.setup.model.init(k, 1), jax.random.PRNGKey(0))
-    return encoder_file.load_matching(cfg.init_encoder, cfg.env, cfg.model, split_params(shapes)[1])
+    shapes = split_params(runner_template(trainer.setup).params)[1]
+    return encoder_file.load_matching(cfg.init_encoder, cfg.env, cfg.model, shapes)
 
 
-def with_body(runner, body, seeds: int = 0):
-    """`runner` with its body parameters replaced by `body` (on each of `seeds` stacked
-    runs where `seeds`); the optimiser states need no change (Adam's moments and count
-    start at zero whatever the parameters)."""
+def with_body(runner, body):
+    """`runner` with its body parameters replaced by `body`, on each seed where the
+    runner stacks several (`seeds=`); the optimiser states need no change (Adam's
+    moments and count start at zero whatever the parameters)."""
     from ceril_jax.ppo.trainer import join_params, split_params
 
     heads, old = split_params(runner.params)
-    new = jax.tree.map(lambda o, b: jax.device_put(np.broadcast_to(b, o.shape) if seeds else b, o.sharding), old, body)
+    new = jax.tree.map(lambda o, b: jax.device_put(np.broadcast_to(b, o.shape), o.sharding), old, body)
     return runner.replace(params=join_params(heads, new))
 
 
@@ -203,7 +203,7 @@ class _Program:
             record.open()
         self.train_chunk, self.evaluate, fresh = program(trainer, [c.seed for c in cfgs])
         if encoder is not None:
-            fresh = with_body(fresh, encoder, seeds=len(cfgs) if self.vmapped else 0)
+            fresh = with_body(fresh, encoder)
         if self.vmapped:
             self.runner = fresh
         else:

@@ -44,7 +44,7 @@ def test_a_fresh_runner_takes_the_files_body_and_keeps_its_heads(tmp_path):
     # Stacked seeds (`seeds=`): every seed's body is the file's.
     stacked = jax.tree.map(lambda x: jax.numpy.stack([x, x]), runner)
     for want, got in zip(
-        jax.tree.leaves(written), jax.tree.leaves(split_params(with_body(stacked, got_body, seeds=2).params)[1])
+        jax.tree.leaves(written), jax.tree.leaves(split_params(with_body(stacked, got_body).params)[1])
     ):
         np.testing.assert_array_equal(got, np.stack([want, want]))
 

@@ -255,6 +255,11 @@ def test_evaluation_acts_greedily_unless_told_to_sample(deterministic):
         assert 0.2 < differs < 0.8
 
 
+def _same_arrays(a, b) -> bool:
+    """Two pytrees hold equal arrays, leaf for leaf."""
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
 def test_warmup_trains_only_the_encoder_first():
     """With ppo.warmup_updates=1 the first update leaves the heads (and their Adam state)
     at init while the encoder learns; the second update trains the heads too."""
@@ -266,10 +271,7 @@ def test_warmup_trains_only_the_encoder_first():
     first, _ = trainer.train_chunk(runner)
     second, _ = trainer.train_chunk(first)
     (h0, b0), (h1, b1), (h2, _) = (split_params(r.params) for r in (runner, first, second))
-
-    def same(a, b):
-        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-
+    same = _same_arrays
     assert same(h0, h1) and same(runner.opt_state[0], first.opt_state[0])
     assert not same(b0, b1)
     assert not same(h1, h2)
@@ -606,8 +608,7 @@ def test_heads_gate_reads_the_rollouts_projection_error():
     physics = np.asarray(traj.physics, np.float64).reshape(-1, 4)
     estimate = np.asarray(traj.head_input, np.float64).reshape(-1, 8)[:, 4:]  # the current of two stacked
     error = np.mean(np.abs(estimate - physics) / (physics.std(axis=0) + 1e-3))
-    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
-
+    same = _same_arrays
     for margin in (0.98, 1.02):
         gate = {"ppo.heads_gate": margin * error}
         after, metrics = make_train(tiny(model="naturecnn_e", updates_per_chunk=1, **base, **gate)).train_chunk(runner)
