@@ -7,7 +7,10 @@ decisions each) with that policy, and compares the projection head's estimate wi
 physics state mu at each observation: mean absolute error per component, the
 component's spread, their ratio, the correlation of estimate and truth, and the
 autocorrelation of the error one decision apart within an episode (independent noise:
-near 0; a persistent error: near 1); then the scale and sparsity of the features.
+near 0; a persistent error: near 1), and how much of the error a lag explains: the least-
+squares fit error_t = a (mu_t - mu_{t-1}) within an episode (an estimate that trails the
+state by L decisions: a = -L), its `a` and the share of the error's variance it explains
+(R^2); then the scale and sparsity of the features.
 """
 
 from __future__ import annotations
@@ -59,7 +62,7 @@ def benchmark(args: Options) -> None:
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])
 
-    errors, targets, estimates, features, successive = [], [], [], [], []
+    errors, targets, estimates, features, successive, lags = [], [], [], [], [], []
     for _ in range(args.rollouts):
         runner, traj = rollout(runner)
         out = agent.apply(
@@ -75,16 +78,24 @@ def benchmark(args: Options) -> None:
         signed = (estimate - mu).reshape(traj.physics.shape)
         same_episode = np.asarray(traj.done)[:-1] == 0
         successive.append((signed[:-1][same_episode], signed[1:][same_episode]))
+        step = np.diff(np.asarray(traj.physics), axis=0)  # mu_t - mu_{t-1}, t = 1.. ([T-1, E, d])
+        lags.append((step[same_episode], signed[1:][same_episode]))
     error, mu, f = np.concatenate(errors), np.concatenate(targets), np.concatenate(features)
     estimate = np.concatenate(estimates)
     now, then = (np.concatenate(x) for x in zip(*successive))
+    step, later = (np.concatenate(x) for x in zip(*lags))
     print(f"# {args.run} ({args.checkpoint}, update {int(runner.update)}), {len(mu)} decisions")
-    print("| component | mean abs error | std of mu | error / std | corr(estimate, mu) | error autocorr (1 decision) |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| component | mean abs error | std of mu | error / std | corr(estimate, mu) | error autocorr (1 decision)"
+        " | lag fit a | error variance the lag explains |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for i, (e, s) in enumerate(zip(error.mean(0), mu.std(0))):
         corr = np.corrcoef(estimate[:, i], mu[:, i])[0, 1]
         auto = np.corrcoef(now[:, i], then[:, i])[0, 1]
-        print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} |")
+        a = np.dot(step[:, i], later[:, i]) / max(np.dot(step[:, i], step[:, i]), 1e-12)
+        explained = 1 - np.var(later[:, i] - a * step[:, i]) / max(np.var(later[:, i]), 1e-12)
+        print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} | {a:.2f} | {explained:.2f} |")
     print(
         f"features: mean {f.mean():.3f}, median per-unit std {np.median(f.std(0)):.3f}, exact zeros {np.mean(f == 0):.2f}"
     )
