@@ -118,6 +118,30 @@ def test_the_papers_ceril_is_a_row_beside_the_recipe(tmp_path):
     assert row["paper"] == 438.8 and "| cartpole | ceril:paper | held-out 100, 0 finished |" in table.markdown([row])
 
 
+def test_the_committed_paper_ceril_runs_are_the_paper_preset():
+    """Every committed `ceril:paper` run (results/runs/<env>/ceril_paper/) was trained at
+    the paper's model as `preset=paper` reads today: its saved config holds the authors'
+    PPO table (AUTHORS, above) and the heads on the encoder's detached features, and no
+    compared setting differs from `model=ceril preset=paper` at its seed."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    saved = sorted((Path(__file__).parents[1] / "results/runs").glob("*/ceril_paper/seed*/config.yaml"))
+    assert saved, "the table's ceril:paper row has no committed run"
+    for path in saved:
+        values = OmegaConf.to_container(OmegaConf.load(path))
+        cfg = C.from_dict(values)
+        p = cfg.ppo
+        got = (p.num_envs, p.num_steps, p.lr, p.gamma, p.gae_lambda, p.epochs, p.clip, p.ent_coef, p.minibatch_size)
+        assert (cfg.model, cfg.preset, got) == ("ceril", "paper", AUTHORS[cfg.env]), path
+        assert (cfg.net.head_input, cfg.net.head_stack, cfg.net.integrate, p.anneal_lr, p.encoder_lr) == (
+            "features", 1, 0.0, False, None), path
+        preset = C.parse([f"env={cfg.env}", "model=ceril", "preset=paper", f"seed={cfg.seed}", f"out={cfg.out}"])
+        want, have = (C.compared_settings(C.to_dict(c)) for c in (preset, cfg))
+        assert {k: have[k] for k in want if have.get(k) != want[k]} == {}, path
+
+
 @pytest.mark.parametrize("env", ["cartpole", "pendulum", "mountaincar"])
 def test_the_ladder_climbs_from_the_papers_model_to_the_recipe(env, monkeypatch):
     """experiments/ladder.py: the first rung is `ceril:paper`'s config, each rung adds
