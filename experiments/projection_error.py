@@ -8,9 +8,9 @@ physics state mu at each observation: mean absolute error per component, the
 component's spread, their ratio, the correlation of estimate and truth, and the
 autocorrelation of the error one decision apart within an episode (independent noise:
 near 0; a persistent error: near 1), and how much of the error a lag explains: the least-
-squares fit error_t = a (mu_t - mu_{t-1}) within an episode (an estimate that trails the
-state by L decisions: a = -L), its `a` and the share of the error's variance it explains
-(R^2); then the scale and sparsity of the features.
+squares line error_t = a (mu_t - mu_{t-1}) + b within an episode (an estimate that trails
+the state by L decisions: a = -L), its slope `a` and the share of the error's variance it
+explains (R^2, the squared correlation); then the scale and sparsity of the features.
 """
 
 from __future__ import annotations
@@ -93,9 +93,11 @@ def benchmark(args: Options) -> None:
     for i, (e, s) in enumerate(zip(error.mean(0), mu.std(0))):
         corr = np.corrcoef(estimate[:, i], mu[:, i])[0, 1]
         auto = np.corrcoef(now[:, i], then[:, i])[0, 1]
-        a = np.dot(step[:, i], later[:, i]) / max(np.dot(step[:, i], step[:, i]), 1e-12)
-        explained = 1 - np.var(later[:, i] - a * step[:, i]) / max(np.var(later[:, i]), 1e-12)
-        print(f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} | {a:.2f} | {explained:.2f} |")
+        lag_corr = np.corrcoef(step[:, i], later[:, i])[0, 1]
+        a, explained = lag_corr * later[:, i].std() / max(step[:, i].std(), 1e-12), lag_corr**2
+        print(
+            f"| {i} | {e:.4f} | {s:.4f} | {e / max(s, 1e-8):.3f} | {corr:.3f} | {auto:.3f} | {a:.2f} | {explained:.2f} |"
+        )
     print(
         f"features: mean {f.mean():.3f}, median per-unit std {np.median(f.std(0)):.3f}, exact zeros {np.mean(f == 0):.2f}"
     )
