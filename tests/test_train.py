@@ -372,7 +372,8 @@ def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
         screen = re.search(r"compiled in [\d.]+ s \(([^)]*)\); first update at ([\d.]+) s", done.stderr)
         assert screen, done.stderr
         summary = json.loads((out / "eval.json").read_text())
-        assert summary["start_s"] == pytest.approx(float(screen.group(2)), abs=0.05)
+        # The screen prints the recorded time to one decimal.
+        assert f"{summary['start_s']:.1f}" == screen.group(2)
         assert 0 < summary["setup_s"] < summary["start_s"]
         hits, looked_up = summary["cached_programs"]
         assert screen.group(1) == ("cache=false" if "cache=false" in extra else f"{hits} of {looked_up} from the cache")
