@@ -142,6 +142,14 @@ def _abstract(tree):
     return jax.tree.map(spec, tree)
 
 
+def _not_the_wait_for_the_previous_save(record) -> bool:
+    """False for orbax's warning that waiting for the previous save took over a second:
+    `Checkpoints.save` waits for each save to finish on purpose, and orbax counts that
+    wait against the next save, so on a loaded machine the warning would reach the
+    screen at every checkpoint."""
+    return not record.getMessage().startswith("Waiting for previous save to complete")
+
+
 class Checkpoints:
     """orbax checkpoint managers: the latest two under checkpoints/, the best under best/.
     `older_layout(template) -> (older template, convert)` (`ppo.trainer.from_older_layout`)
@@ -149,8 +157,13 @@ class Checkpoints:
     an earlier version."""
 
     def __init__(self, out: Path, create: bool = True, older_layout=None):
+        import logging
+
         import orbax.checkpoint as ocp
 
+        absl_logger = logging.getLogger("absl")  # orbax logs through absl's logger
+        if _not_the_wait_for_the_previous_save not in absl_logger.filters:
+            absl_logger.addFilter(_not_the_wait_for_the_previous_save)
         self._ocp = ocp
         self.out = out
         self.older_layout = older_layout

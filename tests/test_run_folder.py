@@ -257,3 +257,22 @@ def test_full_disk_stops_the_run_and_keeps_the_last_checkpoint(finished_run, tmp
         json.loads((out / "eval.json").read_text())["updates"]
         == json.loads((finished_run / "eval.json").read_text())["updates"]
     )
+
+
+def test_a_slow_save_puts_no_orbax_warning_on_the_screen(tmp_path, monkeypatch, caplog):
+    """Each save waits for its write; orbax counts that wait against the next save and
+    warns when it exceeds a second (on a loaded machine, at every checkpoint). The
+    threshold set below zero stands for a slow disk."""
+    import logging
+
+    from orbax.checkpoint import checkpoint_manager
+
+    monkeypatch.setattr(checkpoint_manager, "_WAIT_FOR_PREV_SAVE_WARNING_THRESHOLD_SECS", -1.0)
+    checkpoints = run_folder.Checkpoints(tmp_path / "run")
+    tree = {"w": np.arange(3.0)}
+    with caplog.at_level(logging.WARNING):
+        for step in (1, 2, 3):
+            checkpoints.save(checkpoints.latest, step, tree)
+    assert checkpoints.latest.all_steps() == [2, 3]
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING], caplog.text
+    np.testing.assert_array_equal(checkpoints.restore(checkpoints.latest, tree)["w"], tree["w"])
