@@ -3,9 +3,9 @@
 
     python experiments/ladder.py [envs=cartpole,pendulum] [seeds=0] [out=results/ladder] [train=true]
 
-Each rung applies one change of the recipe on top of every earlier one: the heads read
-the projection head's estimate; two estimates stacked; the event-integral channel; the
-encoder's own learning rate; normalised projection targets; the epochs; annealed
+Each rung applies one change of the recipe on top of every earlier one: normalised
+projection targets; the heads read the projection head's estimate; two estimates
+stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
 learning rates; N = 3 sub-steps; then the env's PPO settings instead of the authors'
 (whatever still differs, so that the last rung is the recipe itself; a test checks it).
 A rung that changes nothing on an env is left out there. Each run trains at the env's
@@ -30,12 +30,14 @@ from ceril_jax import config as C
 from ceril_jax.cli import show_value
 
 # (name, the config keys the rung takes from the recipe), in the order they are applied.
+# Normalised targets come first: the likeliest cause of the paper's model's gap
+# (docs/RESULTS.md), so its rung is that change alone against the paper's model.
 CHANGES = (
+    ("normalised targets", ("ppo.proj_normalize", "ppo.normalize_targets")),
     ("heads on the projection", ("net.head_input",)),
     ("stacked estimates", ("net.head_stack",)),
     ("integral channel", ("net.integrate",)),
     ("encoder learning rate", ("ppo.encoder_lr",)),
-    ("normalised targets", ("ppo.proj_normalize", "ppo.normalize_targets")),
     ("epochs", ("ppo.epochs", "ppo.proj_epochs")),
     ("annealing", ("ppo.anneal_lr",)),
     ("N = 3", ("sim.substeps",)),
