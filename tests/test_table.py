@@ -135,8 +135,8 @@ def test_the_committed_paper_ceril_runs_are_the_paper_preset():
         p = cfg.ppo
         got = (p.num_envs, p.num_steps, p.lr, p.gamma, p.gae_lambda, p.epochs, p.clip, p.ent_coef, p.minibatch_size)
         assert (cfg.model, cfg.preset, got) == ("ceril", "paper", AUTHORS[cfg.env]), path
-        assert (cfg.net.head_input, cfg.net.head_stack, cfg.net.integrate, p.anneal_lr, p.encoder_lr) == (
-            "features", 1, 0.0, False, None), path
+        design = (cfg.net.head_input, cfg.net.head_stack, cfg.net.integrate, p.anneal_lr, p.encoder_lr)
+        assert design == ("features", 1, 0.0, False, None), path
         preset = C.parse([f"env={cfg.env}", "model=ceril", "preset=paper", f"seed={cfg.seed}", f"out={cfg.out}"])
         want, have = (C.compared_settings(C.to_dict(c)) for c in (preset, cfg))
         assert {k: have[k] for k in want if have.get(k) != want[k]} == {}, path
