@@ -111,12 +111,14 @@ def summary_row(env: str, name: str, runs: list[table.Cell]) -> str:
         else []
     )
     f = lambda v: f"{v:,.1f}"  # noqa: E731
-    if finals:
+    if not finals:
+        final = best = "not run"
+    elif len(finals) == 1:  # one seed: no interval
+        final, best = f(finals[0]), f(bests[0])
+    else:
         mean, low, high = stats.mean_ci(finals)
         final = f"{f(mean)} [{f(low)}, {f(high)}] ({', '.join(f(v) for v in finals)})"
         best = f(float(np.mean(bests)))
-    else:
-        final = best = "not run"
     solved = (
         "-"
         if threshold is None or not finals
@@ -135,7 +137,7 @@ def ladder(opts: Options) -> int:
                 code, log = table.train(cell, state)
                 failed += [log] if code else []
     lines = [
-        "| env | rung (every change above it applied) | seeds | final return: mean [95% CI] (per seed) | best evaluation | env steps to solved |",
+        "| env | rung (every change above it applied) | seeds | final return: mean [95% CI] (per seed) | best evaluation (mean over seeds) | env steps to solved |",
         "|---|---|---|---|---|---|",
     ]
     for env in opts.envs:
