@@ -524,10 +524,13 @@ def milestone_markdown(env: str, rows: list[dict]) -> str:
         ahead = ceril[0] > others[best][0]
         missing = [m for m, r in by.items() if m not in ("ceril", "state", *others)]
         unrun = f" ({', '.join(missing)}: no run there yet)" if missing else ""
+        ram = by.get("state", {}).get(first)
+        # The RAM MLP reads the emulator's memory: not one of the paper's approaches.
+        beside = f"; the MLP on the RAM (state), not one of the paper's approaches: {ram[0]:.1f}" if ram else ""
         lines.append(
             f"Is CERiL ahead of every other approach at {first / 1e6:g}M? {'Yes' if ahead else 'No'}"
             f"{' of those with runs' if missing else ''}: {ceril[0]:.1f} against {others[best][0]:.1f} for "
-            f"{best}, the best of the others{unrun}."
+            f"{best}, the best of the others{unrun}{beside}."
         )
     nature, ceril = by.get("naturecnn", {}).get(second), by.get("ceril", {}).get(second)
     if nature is None or ceril is None:

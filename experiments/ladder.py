@@ -30,7 +30,7 @@ from ceril_jax import config as C
 from ceril_jax.cli import show_value
 
 # (name, the config keys the rung takes from the recipe), in the order they are applied.
-# Normalised targets come first: the likeliest cause of the paper's model's gap
+# Normalised targets come first: the first suspect for the paper's model's gap
 # (docs/RESULTS.md), so its rung is that change alone against the paper's model.
 CHANGES = (
     ("normalised targets", ("ppo.proj_normalize", "ppo.normalize_targets")),

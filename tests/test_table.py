@@ -249,6 +249,10 @@ def test_pong_milestones_answer_the_papers_statements(tmp_path):
     assert (
         "0.6M? Yes of those with runs: -13.0 against -15.0 for naturecnn, the best of the others (snn: no run" in unrun
     )
+    ram = {"model": "state", 600_000: (-11.0, -12.0, -10.0, 1), 1_000_000: None}  # ahead, but reads the RAM
+    beside = table.milestone_markdown("pong", [*rows.values(), ram])
+    assert "Yes: -13.0 against -15.0 for naturecnn, the best of the others; the MLP on the RAM (state)" in beside
+    assert beside.split("approaches: ")[1].startswith("-11.0.")
     (row, nature) = table.collect(cells, {})
     assert row["in_flight"] == "1,050k" and row["seeds"] == 1 and nature["in_flight"] == "1,010k"
     assert "in flight at 1,050k" in table.markdown([row])
