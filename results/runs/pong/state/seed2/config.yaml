@@ -5,7 +5,7 @@ seed: 2
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/state/seed2
-resume: ''
+resume: results/runs/pong/state/seed2
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -103,4 +103,7 @@ distributed:
 provenance:
 - version: 0.1.0
   commit: c19176c308230c6972557c8a049ca79ad421ff5f
+  dirty: false
+- version: 0.1.0
+  commit: f98e6ba3c4f6ab31926795cf536d24414f534153
   dirty: false
