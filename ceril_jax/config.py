@@ -322,7 +322,7 @@ class TrainConfig:
     init_encoder: str = ""
     """a file of encoder parameters (`experiments/pretrain_encoder.py` writes one; a name without a folder: a file shipped in `ceril_jax/assets/`) that a new run starts its encoder and projection head from instead of a random init; the heads start at init. Empty: none"""
     cache: bool = True
-    """keep the compiled programs on disk (JAX's persistent compilation cache): a second run of the same program loads them instead of compiling"""
+    """keep the compiled programs on disk (JAX's persistent compilation cache), and the traced ones (`cache_dir/traced/`): a second run of the same program loads them instead of tracing and compiling"""
     cache_dir: str = ""
     """the compilation cache's folder (empty: JAX's `JAX_COMPILATION_CACHE_DIR` if set, else `$XDG_CACHE_HOME/ceril_jax/jax` or `~/.cache/ceril_jax/jax`); only a folder no one else can write to (a cached program runs as code)"""
     sim: SimConfig = field(default_factory=SimConfig)

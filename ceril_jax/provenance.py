@@ -4,6 +4,7 @@ and whether tracked files differ from it (recorded in config.yaml and eval.json)
 from __future__ import annotations
 
 import functools
+import hashlib
 import subprocess
 from pathlib import Path
 
@@ -27,3 +28,19 @@ def code_version() -> dict:
     commit = _git("rev-parse", "HEAD") if (ROOT / ".git").exists() else None
     status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
     return {"version": __version__, "commit": commit, "dirty": None if status is None else bool(status)}
+
+
+# The package's modules that only report runs: a change to them changes no run's numbers.
+REPORTING = ("table.py", "plots.py", "stats.py", "fingerprint.py")
+
+
+def training_code_digest() -> str:
+    """A digest of the package's training code: every module's path and bytes, less the
+    reporting ones (`REPORTING`). An installed copy has one too (no git needed)."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        name = path.relative_to(root).as_posix()
+        if name not in REPORTING:
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]

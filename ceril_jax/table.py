@@ -30,7 +30,6 @@ evaluations; `ceril_jax.stats`), `out/<env>.png` and the performance profile
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import subprocess
@@ -40,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ceril_jax import cli, plots, stats
+from ceril_jax import cli, plots, provenance, stats
 from ceril_jax import config as C
 from ceril_jax.registry import MODELS, is_bridged
 
@@ -365,22 +364,8 @@ def seed_ranges(seeds) -> str:
     return ",".join(f"{a}-{b}" if b > a + 1 else f"{a},{b}" if b > a else f"{a}" for a, b in parts)
 
 
-# The package's modules that only report runs: a change to them changes no run's numbers.
-REPORTING = ("table.py", "plots.py", "stats.py", "fingerprint.py")
 # out/FINGERPRINTS: which runs this training code computes, per digest of the code.
 FINGERPRINTS = "fingerprints.json"
-
-
-def training_code_digest() -> str:
-    """A digest of the package's training code: every module's path and bytes, less the
-    reporting ones (`REPORTING`). An installed copy has one too (no git needed)."""
-    root = Path(__file__).resolve().parent
-    digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        name = path.relative_to(root).as_posix()
-        if name not in REPORTING:
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return digest.hexdigest()[:16]
 
 
 def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
@@ -393,7 +378,7 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     changes. A run with no record of its first update is not current."""
     from ceril_jax import fingerprint
 
-    path, digest = out / FINGERPRINTS, training_code_digest()
+    path, digest = out / FINGERPRINTS, provenance.training_code_digest()
     kept = json.loads(path.read_text()).get(digest, {}) if path.exists() else {}
     groups: dict[tuple, list[Cell]] = {}
     recorded = {}

@@ -195,6 +195,7 @@ class _Program:
         self.cfg = cfg = cfgs[0]
         self.vmapped = len(cfgs) > 1
         trainer = self.trainer = make_train(cfg, observation_transform)
+        self.observation_transform = observation_transform
         encoder = pretrained_body(trainer, cfg) if cfg.init_encoder else None  # checked before anything is written
         host = trainer.env.base if trainer.env.host_backed else None  # its state saved beside checkpoints
         primary = jax.process_index() == 0
@@ -250,21 +251,47 @@ class _Program:
         a programming error and keeps its traceback. Says how long it took, whether the
         programs came from the compilation cache, and when the first update starts
         (`start_s` in eval.json: seconds from the command's start)."""
-        runner, counts = self.runner, compile_cache.COUNTS
+        runner, counts, key = self.runner, compile_cache.COUNTS, self.trace_key()
         t0, hits, misses = time.perf_counter(), counts.hits, counts.misses
-        self.train_chunk = self.train_chunk.lower(runner, self.untils()).compile()
-        self.evaluate = self.evaluate.lower(runner.policy_params, self.eval_keys()).compile()
+        self.train_chunk, chunk_read = compile_cache.compile_program(
+            self.train_chunk, (runner, self.untils()), key and f"train_chunk {key}"
+        )
+        self.evaluate, evaluate_read = compile_cache.compile_program(
+            self.evaluate, (runner.policy_params, self.eval_keys()), key and f"evaluate {key}"
+        )
         looked_up = counts.hits - hits + counts.misses - misses
         cached = (
             f"{counts.hits - hits} of {looked_up} from the cache" if looked_up else "none cacheable: host callbacks"
         )
+        if key is not None:
+            cached += f", {chunk_read + evaluate_read} of 2 traced programs from disk"
         self.devices["start_s"] = round(seconds_since_start(), 2)
         self.devices["cached_programs"] = [counts.hits - hits, looked_up]  # [from the cache, looked up]
+        self.devices["traced_programs_read"] = chunk_read + evaluate_read  # of 2, from the cache's traced/
         print(
             f"compiled in {time.perf_counter() - t0:.1f} s ({cached if self.cfg.cache else 'cache=false'}); "
             f"first update at {self.devices['start_s']:.1f} s from the command's start",
             file=sys.stderr,
         )
+
+    def trace_key(self) -> str | None:
+        """What the two programs' traces read besides their arguments (the config, less
+        the folders it names, and the seeds), for `compile_cache.compile_program`; None
+        where a traced program is not kept: `cache=false`, host callbacks (jax.export
+        cannot serialize them), an observation transform given from Python (code of no
+        digest), several processes or devices."""
+        cfg, trainer = self.cfg, self.trainer
+        if (
+            not cfg.cache
+            or trainer.env.host_backed
+            or trainer.eval_env.host_backed
+            or self.observation_transform is not None
+            or jax.process_count() > 1
+            or len(mesh_devices(cfg.devices)) > 1
+        ):
+            return None
+        settings = {k: v for k, v in C.to_dict(cfg).items() if k not in ("out", "resume", "cache_dir")}
+        return json.dumps([settings, [r.cfg.seed for r in self.records]], sort_keys=True, default=str)
 
     def train(self, progress: bool, stop: dict) -> None:
         """Chunks until every run is done or stopped (a signal in `stop["signal"]`)."""

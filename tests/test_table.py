@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from ceril_jax import cli, plots, table
+from ceril_jax import cli, plots, provenance, table
 from ceril_jax import config as C
 
 from tiny import TINY
@@ -201,7 +201,8 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
 
     assert table.current_runs(cells, {}, tmp_path) == {first, twin}
     kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())
-    assert list(kept) == [table.training_code_digest()] and list(kept[table.training_code_digest()].values()) == [True]
+    digest = provenance.training_code_digest()
+    assert list(kept) == [digest] and list(kept[digest].values()) == [True]
     (row,) = table.collect(cells, {}, {first, twin})
     assert row["older_code"] == 1 and "| other 10-12; 3 short of the budget; 1 by older code |" in table.markdown([row])
 

@@ -353,10 +353,11 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
 
 @slow
 def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
-    """The CLI keeps its compiled programs in `cache_dir`: a second run of the same
-    program compiles none of them and computes the same numbers; `cache=false` uses no
-    cache. Each run records when its clock and its first update started (`setup_s`,
-    `start_s`)."""
+    """The CLI keeps its compiled programs in `cache_dir`, and their traced programs: a
+    second run of the same program traces and compiles none of them and computes the
+    same numbers, those of the program traced in Python (`fingerprint`); a damaged traced
+    program is traced again; `cache=false` uses no cache. Each run records when its clock
+    and its first update started (`setup_s`, `start_s`)."""
     import re
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_PERSISTENT_CACHE_MIN")}
@@ -376,14 +377,29 @@ def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
         assert f"{summary['start_s']:.1f}" == screen.group(2)
         assert 0 < summary["setup_s"] < summary["start_s"]
         hits, looked_up = summary["cached_programs"]
-        assert screen.group(1) == ("cache=false" if "cache=false" in extra else f"{hits} of {looked_up} from the cache")
+        traced = (
+            f"{hits} of {looked_up} from the cache, {summary['traced_programs_read']} of 2 traced programs from disk"
+        )
+        assert screen.group(1) == ("cache=false" if "cache=false" in extra else traced)
         return _numbers(out / "metrics.csv"), screen.group(1)
 
+    def same(a, b):
+        for key in a.keys() - {"wall_s", "steps_per_s"}:
+            np.testing.assert_array_equal(b[key], a[key], err_msg=key)
+
     first, cold = run("cold")
-    assert cold == "0 of 2 from the cache" and any(cache.iterdir())
+    assert cold == "0 of 2 from the cache, 0 of 2 traced programs from disk" and any(cache.iterdir())
     second, warm = run("warm")
-    assert warm == "2 of 2 from the cache"
-    for key in first.keys() - {"wall_s", "steps_per_s"}:
-        np.testing.assert_array_equal(second[key], first[key], err_msg=key)
+    assert warm == "2 of 2 from the cache, 2 of 2 traced programs from disk"
+    same(first, second)
+    from ceril_jax import fingerprint  # the first update of the program traced in this process
+
+    assert fingerprint.same_numbers(tmp_path / "warm")
+    traced = sorted((cache / "traced").iterdir())
+    assert len(traced) == 2
+    traced[0].write_bytes(traced[0].read_bytes()[:100])  # a write cut short
+    damaged, screen = run("damaged")
+    assert screen.endswith(", 1 of 2 traced programs from disk")
+    same(first, damaged)
     _, off = run("off", "cache=false")
     assert off == "cache=false"
