@@ -249,7 +249,8 @@ class _Program:
     def compile(self) -> None:
         """Compiled here, outside the run's error handling: a tracing or shape error is
         a programming error and keeps its traceback. Says how long it took, whether the
-        programs came from the compilation cache, and when the first update starts
+        programs came from the compilation cache and their traces from disk
+        (`compile_cache.compile_program`), and when the first update starts
         (`start_s` in eval.json: seconds from the command's start)."""
         runner, counts, key = self.runner, compile_cache.COUNTS, self.trace_key()
         t0, hits, misses = time.perf_counter(), counts.hits, counts.misses
