@@ -152,12 +152,17 @@ def program(trainer, seeds: list[int]):
     return jax.jit(trainer.train_chunk), trainer.evaluate, trainer.init(keys[0])
 
 
-def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_transform=None) -> list[dict]:
+def run_seeds(
+    cfgs: list[C.TrainConfig], progress: bool = True, observation_transform=None, traced_from_disk: bool = False
+) -> list[dict]:
     """Train runs that differ only in `seed` and `out` in one program, `jax.vmap`ped over
     the seeds (as PureJaxRL trains seeds), each into its own folder as `run` writes one;
     their summaries. Each seed stops at its own `total_steps` (its env steps are its
     own). A seed's numbers are those of its run alone up to float reassociation. Several
-    seeds start fresh; one may resume."""
+    seeds start fresh; one may resume. `traced_from_disk` (the CLI's): the programs'
+    traces kept in the compilation cache's folder are read back where they match the
+    config and the package's files (`compile_cache.compile_program`); a Python caller
+    traces its own, since its process may have changed the code the files hold."""
     if len(cfgs) > 1:
         check_group(cfgs)
     for c in cfgs:
@@ -169,7 +174,7 @@ def run_seeds(cfgs: list[C.TrainConfig], progress: bool = True, observation_tran
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(f"ceril_jax: {cfgs[0].out} checked")
-    program = _Program(cfgs, observation_transform)
+    program = _Program(cfgs, observation_transform, traced_from_disk)
     stop = {"signal": None}
 
     def on_signal(signum, _frame):
@@ -188,14 +193,14 @@ class _Program:
     """The one compiled program of `run_seeds`: its trainer, its runs' `_Record`s and
     runner (a leading seed axis when several seeds are vmapped)."""
 
-    def __init__(self, cfgs: list[C.TrainConfig], observation_transform=None):
+    def __init__(self, cfgs: list[C.TrainConfig], observation_transform=None, traced_from_disk: bool = False):
         from ceril_jax.evaluate import make_film
         from ceril_jax.ppo.trainer import make_train
 
         self.cfg = cfg = cfgs[0]
         self.vmapped = len(cfgs) > 1
         trainer = self.trainer = make_train(cfg, observation_transform)
-        self.observation_transform = observation_transform
+        self.observation_transform, self.traced_from_disk = observation_transform, traced_from_disk
         encoder = pretrained_body(trainer, cfg) if cfg.init_encoder else None  # checked before anything is written
         host = trainer.env.base if trainer.env.host_backed else None  # its state saved beside checkpoints
         primary = jax.process_index() == 0
@@ -261,9 +266,12 @@ class _Program:
             self.evaluate, (runner.policy_params, self.eval_keys()), key and f"evaluate {key}"
         )
         looked_up = counts.hits - hits + counts.misses - misses
-        cached = (
-            f"{counts.hits - hits} of {looked_up} from the cache" if looked_up else "none cacheable: host callbacks"
-        )
+        if looked_up:
+            cached = f"{counts.hits - hits} of {looked_up} from the cache"
+        elif self.trainer.env.host_backed:
+            cached = "none cacheable: host callbacks"
+        else:  # from Python, where JAX's persistent cache is not set up
+            cached = "no compilation cache"
         if key is not None:
             cached += f", {chunk_read + evaluate_read} of 2 traced programs from disk"
         self.devices["start_s"] = round(seconds_since_start(), 2)
@@ -278,12 +286,12 @@ class _Program:
     def trace_key(self) -> str | None:
         """What the two programs' traces read besides their arguments (the config, less
         the folders it names, and the seeds), for `compile_cache.compile_program`; None
-        where a traced program is not kept: `cache=false`, host callbacks (jax.export
-        cannot serialize them), an observation transform given from Python (code of no
-        digest), several processes or devices."""
+        where a traced program is not kept: a caller from Python (`run_seeds`), `cache=false`,
+        host callbacks (jax.export cannot serialize them), an observation transform (code of
+        no digest), several processes or devices."""
         cfg, trainer = self.cfg, self.trainer
         if (
-            not cfg.cache
+            not (self.traced_from_disk and cfg.cache)
             or trainer.env.host_backed
             or trainer.eval_env.host_backed
             or self.observation_transform is not None
@@ -497,7 +505,7 @@ def main(argv: list[str]) -> int:
         return 2
     print(f"run folder{'s' if len(cfgs) > 1 else ''}: {', '.join(c.out for c in cfgs)}", file=sys.stderr)
     try:
-        summaries = run_seeds(cfgs, progress=progress)
+        summaries = run_seeds(cfgs, progress=progress, traced_from_disk=True)
     # A folder or encoder file that cannot be used as asked; anything else keeps its traceback.
     except (RunFolderError, encoder_file.EncoderFileError) as e:
         print(f"error: {e}", file=sys.stderr)

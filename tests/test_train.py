@@ -294,7 +294,8 @@ def test_non_finite_values_stop_the_run_and_keep_the_last_finite_checkpoint(
 
     monkeypatch.setattr(T, "_learn", poisoned)
     out = tmp_path / "nan"
-    assert main(TINY + ["model=state", "total_steps=256", "eval_points=1", f"out={out}"]) == 1
+    # cache=false: the CLI's traced programs on disk are those of the package's files, not of this patch
+    assert main(TINY + ["model=state", "total_steps=256", "eval_points=1", "cache=false", f"out={out}"]) == 1
     err = capsys.readouterr().err
     assert "non-finite values at update 3 (" + named in err, err
     assert "the last finite checkpoint (update 2) is kept" in err
@@ -317,8 +318,8 @@ def test_a_programming_error_keeps_its_traceback(where, tmp_path, monkeypatch):
         return trainer._replace(**{where: bug})
 
     monkeypatch.setattr(T, "make_train", broken)
-    with pytest.raises(TypeError, match="dot_general"):
-        main(TINY + ["model=state", f"out={tmp_path / 'bug'}"])
+    with pytest.raises(TypeError, match="dot_general"):  # cache=false: see the test above
+        main(TINY + ["model=state", "cache=false", f"out={tmp_path / 'bug'}"])
 
 
 @slow
@@ -352,7 +353,7 @@ def test_the_first_screen_holds_only_the_projects_lines(tmp_path):
 
 
 @slow
-def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
+def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path, monkeypatch):
     """The CLI keeps its compiled programs in `cache_dir`, and their traced programs: a
     second run of the same program traces and compiles none of them and computes the
     same numbers, those of the program traced in Python (`fingerprint`); a damaged traced
@@ -403,3 +404,9 @@ def test_a_second_run_loads_its_programs_from_the_compilation_cache(tmp_path):
     same(first, damaged)
     _, off = run("off", "cache=false")
     assert off == "cache=false"
+    # From Python the process may have patched the code: it traces its own programs.
+    from ceril_jax import compile_cache, train
+
+    monkeypatch.setattr(compile_cache, "_folder", [cache])  # as the CLI's enable(cache_dir) sets it
+    argv = [*TINY, "model=state", "total_steps=32", f"cache_dir={cache}", f"out={tmp_path / 'python'}"]
+    assert train.run(C.parse(argv), progress=False)["traced_programs_read"] == 0
