@@ -91,20 +91,19 @@ def compile_program(fn, args: tuple, key: str | None):
     import jax
 
     leaves, in_tree = jax.tree.flatten(args)
-    path = _traced_path(key, leaves, in_tree) if key is not None and _folder else None
-    if path is None:
-        return fn.lower(*args).compile(), False
-    read = _read(path)
-    if read is not None:
+    if key is not None and _folder:
+        path = _traced_path(key, leaves, in_tree)
+        read = _read(path)
+        if read is not None:
+            try:
+                return _compiled(*read, leaves, in_tree), True
+            except Exception:  # a program this JAX cannot compile after all: traced again
+                pass
         try:
-            return _compiled(*read, leaves, in_tree), True
-        except Exception:  # a program this JAX cannot compile after all: traced again
+            return _compiled(*_export(fn, leaves, in_tree, path), leaves, in_tree), False
+        except Exception:  # what jax.export cannot serialize: traced as without a folder
             pass
-    try:
-        read = _export(fn, leaves, in_tree, path)
-    except Exception:  # what jax.export cannot serialize: traced as without a folder
-        return fn.lower(*args).compile(), False
-    return _compiled(*read, leaves, in_tree), False
+    return fn.lower(*args).compile(), False
 
 
 def _compiled(exported, out_tree, leaves, in_tree):

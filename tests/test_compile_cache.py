@@ -37,7 +37,9 @@ def test_a_traced_program_is_read_back_only_for_its_key_and_arguments(tmp_path, 
     assert len(list((tmp_path / "traced").iterdir())) == 3  # no key: nothing kept
 
 
-def test_without_a_folder_nothing_is_kept(tmp_path, monkeypatch):
+def test_without_a_folder_nothing_is_kept(monkeypatch):
+    """Before `enable` (no folder) a key keeps nothing: the same call again reads nothing back."""
     monkeypatch.setattr(compile_cache, "_folder", [])
-    run, read = compile_cache.compile_program(jax.jit(lambda v: v + 1.0), (jnp.zeros(2),), "k")
-    assert not read and run(jnp.ones(2)).tolist() == [2.0, 2.0]
+    for _ in range(2):
+        run, read = compile_cache.compile_program(jax.jit(lambda v: v + 1.0), (jnp.zeros(2),), "k")
+        assert not read and run(jnp.ones(2)).tolist() == [2.0, 2.0]
