@@ -21,7 +21,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from ceril_jax import cli
 from ceril_jax.cli import show_value
-from ceril_jax.registry import BRIDGED_ENVS, GYM_PREFIX, HEAD_INPUTS, PURE_ENVS, is_bridged
+from ceril_jax.registry import BRIDGED_ENVS, CRITIC_INPUTS, GYM_PREFIX, HEAD_INPUTS, PURE_ENVS, is_bridged
 from ceril_jax.registry import MODELS as REGISTRY
 
 ENVS = PURE_ENVS + BRIDGED_ENVS  # and "gym:<gymnasium id>" (host bridge)
@@ -126,12 +126,15 @@ class ModelConfig:
     """what actor and critic read: `features` (the encoder's, as in the paper), `projection` (the projection head's estimate of mu), or `both`"""
     head_stack: int = 1
     """with `head_input=projection`: the heads read the last this many decisions' projections, oldest first (velocities by difference)"""
+    critic_input: str = "heads"
+    """what the critic reads: `heads` (what the actor reads) or `state` (the env's true state mu, in the projection targets' units: an asymmetric critic; acting never reads it)"""
 
     def __post_init__(self):
         _check(0.0 <= self.integrate <= 1.0, "net.integrate", self.integrate, "in [0, 1] (0: no integral channel)")
         _check(self.padding in ("valid", "same"), "net.padding", self.padding, "['valid', 'same']")
         _check(self.sparse_blocks >= 0, "net.sparse_blocks", self.sparse_blocks, "integers >= 0 (0: dense)")
         _check(self.head_input in HEAD_INPUTS, "net.head_input", self.head_input, str(list(HEAD_INPUTS)))
+        _check(self.critic_input in CRITIC_INPUTS, "net.critic_input", self.critic_input, str(list(CRITIC_INPUTS)))
         _check(
             self.head_stack == 1 or (self.head_stack > 1 and self.head_input == "projection"),
             "net.head_stack",

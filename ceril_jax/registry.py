@@ -26,6 +26,9 @@ INPUTS = ("volume", "event_frame", "rgb", "state")
 EVENT_INPUTS = ("volume", "event_frame")  # the inputs an event camera makes (ceril_jax/ppo/inputs.py)
 # What the actor and critic may read (see nets.Agent.head_input).
 HEAD_INPUTS = ("features", "projection", "both")
+# What the critic may read: what the actor reads, or the env's true state mu (an
+# asymmetric critic: training reads mu anyway, as the projection's target).
+CRITIC_INPUTS = ("heads", "state")
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,7 @@ OTHER_VALUES = {
     "net.detach_encoder": (False, []),
     "net.head_input": ("both", ["net.head_stack=1"]),
     "net.head_stack": (3, ["net.head_input=projection"]),
+    "net.critic_input": ("state", []),
     "ppo.num_envs": (16, []),
     "ppo.num_steps": (64, []),
     "ppo.lr": (0.0005, []),
@@ -151,7 +152,7 @@ def test_model_registry_options_are_config_fields():
     fields = {f.name for f in dataclasses.fields(C.ModelConfig)}
     used = {option for info in MODELS.values() for option in info.options}
     assert used <= fields
-    agent_fields = {"hidden", "detach_encoder", "head_input", "head_stack"}
+    agent_fields = {"hidden", "detach_encoder", "head_input", "head_stack", "critic_input"}
     assert fields - used == agent_fields
     assert C.MODELS == tuple(MODELS)
 

@@ -353,6 +353,48 @@ def test_heads_train_on_the_cached_projection():
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(heads_before), jax.tree.leaves(heads_after)))
 
 
+def test_an_asymmetric_critic_reads_the_true_state():
+    """net.critic_input=state: the rollout's values and the bootstrap after its last
+    decision are the critic's MLP, in NumPy, of the env's true state mu (the advantages
+    against the NumPy loop fed with them), while the policy reads the projection; the
+    heads' epochs, from the cached inputs, see the rollout's values and log-probs."""
+    from ceril_jax.ppo import losses
+    from ceril_jax.ppo.trainer import make_train, split_params
+
+    overrides = {"net.head_input": "projection", "net.critic_input": "state"}
+    plain = {"ppo.normalize_targets": False, "ppo.normalize_reward": False, "ppo.num_steps": 32}
+    cfg = tiny(model="ceril", **overrides, **plain)
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    after, traj = jax.jit(trainer.rollout)(runner)
+    advantages, returns = jax.jit(trainer.targets)(after, traj)
+    heads = jax.tree.map(np.asarray, split_params(runner.params)[0])
+
+    def critic(mu):
+        x = np.asarray(mu, np.float64)
+        for i in range(len(cfg.net.hidden)):
+            x = np.tanh(x @ heads[f"critic_{i}"]["kernel"] + heads[f"critic_{i}"]["bias"])
+        return (x @ heads["critic_out"]["kernel"] + heads["critic_out"]["bias"])[..., 0]
+
+    tr = jax.tree.map(np.asarray, traj)
+    np.testing.assert_array_equal(tr.critic_state, tr.physics)
+    np.testing.assert_allclose(tr.value, critic(tr.physics), rtol=1e-5, atol=1e-5)
+    assert (tr.terminated > 0).any()  # CartPole's falls: no bootstrap there
+    nxt = np.concatenate([tr.value[1:], critic(after.env_state.info["physics"])[None]])
+    nxt[tr.terminated > 0] = np.nan  # never read
+    p = cfg.ppo
+    want, _ = numpy_continuous_gae(tr.reward, tr.value, nxt, tr.delta, tr.terminated, tr.done, p.gamma, p.gae_lambda)
+    np.testing.assert_allclose(np.asarray(advantages), want, rtol=1e-4, atol=1e-4)
+    # The heads' loss on the rollout: the values it reads are the rollout's (value loss
+    # against its returns in NumPy), and so are the log-probs (approximate KL 0).
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj, advantages, returns))
+    _, metrics = losses.heads_loss(trainer.model.module, p, split_params(runner.params)[0], *flat)
+    err = tr.value - np.asarray(returns)
+    want_loss = np.mean(np.abs(err)) if p.value_loss == "l1" else 0.5 * np.mean(err**2)
+    np.testing.assert_allclose(float(metrics["value_loss"]), want_loss, rtol=1e-4)
+    assert abs(float(metrics["approx_kl"])) < 1e-6
+
+
 def numpy_stats(stream, prior=1e-4):
     """Mean and variance of a stream [n, D] with a prior sample (mean 0, variance 1) of weight `prior`."""
     mean = stream.sum(0) / (len(stream) + prior)

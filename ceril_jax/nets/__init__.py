@@ -21,7 +21,7 @@ from ceril_jax.nets.distributions import Categorical, Gaussian
 from ceril_jax.nets.edec import EDeC, EDeNN, decay_recurrence, reset_carry
 from ceril_jax.nets.heads import ActorCritic, Projection
 from ceril_jax.nets.layers import SPARSE_BLOCKS
-from ceril_jax.registry import HEAD_INPUTS, MODELS, ModelInfo
+from ceril_jax.registry import CRITIC_INPUTS, HEAD_INPUTS, MODELS, ModelInfo
 
 # Derived from the registry (ceril_jax/registry.py), kept for the library's users.
 MODEL_INPUTS = {name: info.input for name, info in MODELS.items()}
@@ -53,6 +53,11 @@ class Agent(nn.Module):
     # by difference, and the encoder's slowly varying error cancels in it. The earlier
     # ones ride in the carry as (encoder carry, [B, head_stack - 1, state_size]).
     head_stack: int = 1
+    # The critic reads what the actor reads ("heads"), or the true state mu ("state"),
+    # given as `critic_state` in the units the trainer chooses: only training needs the
+    # value, so acting still reads the observation alone (without `critic_state` the
+    # value is that of a zero state, and meaningless).
+    critic_input: str = "heads"
 
     @property
     def separate_encoder_update(self) -> bool:
@@ -61,11 +66,12 @@ class Agent(nn.Module):
         return self.detach_encoder and self.encoder is not None
 
     @nn.compact
-    def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0):
+    def __call__(self, obs, carry=(), reset=None, valid=None, starts=None, every: int = 0, critic_state=None):
         """One decision per batch entry; or, with `every` = N (EDeNN only), sequences of
         decisions of N bins each, `starts` marking episode starts: then only the
         projection at the end of each decision [B, K, state_size] is computed, with
-        gradients through the recurrence across the sequence's decisions."""
+        gradients through the recurrence across the sequence's decisions.
+        `critic_state` [B, state_size]: what the critic reads with `critic_input="state"`."""
         # Event counts kept compact (the trainer's rollouts) go in as they are: every
         # encoder's first layer is a `Conv`, which gathers their blocks in that dtype or
         # converts them.
@@ -101,14 +107,26 @@ class Agent(nn.Module):
             head_input = stacked.reshape(stacked.shape[0], -1)
         # The paper trains the encoder by the projection loss alone: policy and value
         # read inputs that carry no gradient back into it.
-        policy, value = self.heads(jax.lax.stop_gradient(head_input) if self.detach_encoder else head_input)
+        heads_read = jax.lax.stop_gradient(head_input) if self.detach_encoder else head_input
+        policy, value = self.heads(heads_read, self._critic_features(critic_state, obs.shape[0]))
         return AgentOutput(
             policy=policy, value=value, projection=projection, features=features, head_input=head_input, carry=carry
         )
 
-    def heads_only(self, head_input):
+    def _critic_features(self, critic_state, batch: int):
+        """What the critic reads besides the heads' input: None (the heads' input), or the
+        true state (zeros where none is given: acting)."""
+        if self.critic_input == "heads":
+            return None
+        return jnp.zeros((batch, self.state_size)) if critic_state is None else critic_state
+
+    def heads_only(self, head_input, critic_state=None):
         """Policy and value from a given head input (the trainer's cached-input PPO epochs)."""
-        return self.heads(head_input)
+        return self.heads(head_input, self._critic_features(critic_state, head_input.shape[0]))
+
+    def state_value(self, critic_state):
+        """The value of the true state alone (`critic_input="state"`): no encoder pass."""
+        return self.heads(None, critic_state)[1]
 
 
 @dataclass(frozen=True)
@@ -141,6 +159,7 @@ def make_model(
     hidden: tuple = (64, 64),
     head_input: str = "features",
     head_stack: int = 1,
+    critic_input: str = "heads",
     **encoder_options,
 ) -> ModelSpec:
     """Build a registered model. `obs_shape` is one env's input for that model (see
@@ -152,6 +171,8 @@ def make_model(
         raise ValueError(f"head_input={head_input!r} is invalid: allowed values are {list(HEAD_INPUTS)}")
     if head_stack < 1 or (head_stack > 1 and head_input != "projection"):
         raise ValueError(f"head_stack={head_stack!r} is invalid: 1, or more with head_input='projection'")
+    if critic_input not in CRITIC_INPUTS:
+        raise ValueError(f"critic_input={critic_input!r} is invalid: allowed values are {list(CRITIC_INPUTS)}")
     unknown = sorted(set(encoder_options) - set(ENCODER_OPTIONS[name]))
     if unknown:
         raise ValueError(
@@ -174,6 +195,7 @@ def make_model(
         detach_encoder=info.detached if detach_encoder is None else detach_encoder,
         head_input=head_input,
         head_stack=head_stack,
+        critic_input=critic_input,
     )
     return ModelSpec(name=name, input=info.input, module=agent, obs_shape=tuple(obs_shape))
 
@@ -187,6 +209,7 @@ __all__ = [
     "MODELS",
     "ModelInfo",
     "HEAD_INPUTS",
+    "CRITIC_INPUTS",
     "EDeC",
     "EDeNN",
     "NatureCNN",

@@ -247,6 +247,7 @@ class Transition(NamedTuple):
     events: jax.Array  # events in the interval
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     head_input: jax.Array  # what the heads read in the rollout (cached for the heads' epochs)
+    critic_state: jax.Array  # [state_size] what an asymmetric critic read (`net.critic_input=state`), else [0]
 
 
 class EvalCarry(NamedTuple):
@@ -313,6 +314,7 @@ def _model_spec(cfg: TrainConfig, env: TrainEnv) -> nets.ModelSpec:
         hidden=m.hidden,
         head_input=m.head_input,
         head_stack=m.head_stack,
+        critic_input=m.critic_input,
         **options,
     )
 
@@ -400,9 +402,9 @@ def observe(setup: Setup, normalizer: Normalizer, obs, env: TrainEnv | None = No
     return obs if stats is None else running.normalize(stats, obs)
 
 
-def act(setup: Setup, params: Params, obs, carry, reset, key, greedy=False, valid=None):
+def act(setup: Setup, params: Params, obs, carry, reset, key, greedy=False, valid=None, critic_state=None):
     """The agent's output on a batch of model inputs, and its sampled (or modal) action."""
-    out = setup.agent.apply(params, obs, carry, reset, valid)
+    out = setup.agent.apply(params, obs, carry, reset, valid, critic_state=critic_state)
     action = out.policy.mode() if greedy else out.policy.sample(key)
     return out, action
 
@@ -520,15 +522,35 @@ def _observed_statistics(setup: Setup, normalizer: Normalizer, state: State) -> 
     return normalizer
 
 
+def critic_state(setup: Setup, normalizer: Normalizer, physics) -> jax.Array | None:
+    """What an asymmetric critic (`net.critic_input=state`) reads of the true state mu:
+    mu in the projection targets' running units where the run keeps them; None where the
+    critic reads what the actor reads."""
+    if setup.agent.critic_input == "heads":
+        return None
+    stats = normalizer.get(running.TARGETS)
+    return physics if stats is None else running.normalize(stats, physics)
+
+
+def value_of(setup: Setup, policy_params: PolicyParams, state: State, carry, reset) -> jax.Array:
+    """V of a batch of env states as the rollout's values are computed: from the
+    observation with `carry`, or (an asymmetric critic) from the true state alone."""
+    params, normalizer = policy_params
+    mu = critic_state(setup, normalizer, state.info["physics"])
+    if mu is not None:
+        return setup.agent.apply(params, mu, method=setup.agent.state_value)
+    obs = observe(setup, normalizer, state.obs)
+    return setup.agent.apply(params, obs, carry, reset, state.info["frame_valid"]).value
+
+
 def _final_value(setup: Setup, policy_params: PolicyParams, after: State, carry, truncated):
     """V of each truncated episode's final observation, with the carry its decision
     produced; evaluated only when some env was truncated, and on its own (the carry is
     not advanced by it: no observation is processed twice)."""
-    n, (params, normalizer) = setup.num_envs, policy_params
-    final_obs = observe(setup, normalizer, after.obs)
+    n = setup.num_envs
     return jax.lax.cond(
         jnp.any(truncated > 0),
-        lambda: setup.agent.apply(params, final_obs, carry, jnp.zeros(n, bool), after.info["frame_valid"]).value,
+        lambda: value_of(setup, policy_params, after, carry, jnp.zeros(n, bool)),
         lambda: jnp.zeros(n),
     )
 
@@ -540,7 +562,8 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
     state, params = runner.env_state, runner.params
     normalizer = _observed_statistics(setup, runner.normalizer, state)
     obs, valid = observe(setup, normalizer, state.obs), state.info["frame_valid"]
-    out, action = act(setup, params, obs, runner.carry, runner.reset, k_act, valid=valid)
+    mu = critic_state(setup, normalizer, state.info["physics"])
+    out, action = act(setup, params, obs, runner.carry, runner.reset, k_act, valid=valid, critic_state=mu)
     merged, after = setup.vstep(
         state, action, jax.random.split(k_reset, n), decision_interval(setup, state, k_interval)
     )
@@ -577,6 +600,7 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
         episode_length=ep_length * done,
         events=info.get("n_events", jnp.zeros(n)).astype(jnp.float32),
         head_input=out.head_input,
+        critic_state=jnp.zeros((n, 0)) if mu is None else mu,
         dropped=info.get("n_dropped", jnp.zeros(n, jnp.int32)).astype(jnp.float32),
     )
     stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
@@ -596,9 +620,8 @@ def targets(setup: Setup, runner: Runner, traj: Transition):
     """Advantages and returns of the rollout `traj` that left `runner`: bootstrapped
     from the value after the rollout's last decision, from each truncated episode's
     final observation, and not at all where an episode terminated."""
-    p, last = setup.config.ppo, runner.env_state
-    last_obs = observe(setup, runner.normalizer, last.obs)
-    last_value = setup.agent.apply(runner.params, last_obs, runner.carry, runner.reset, last.info["frame_valid"]).value
+    p = setup.config.ppo
+    last_value = value_of(setup, runner.policy_params, runner.env_state, runner.carry, runner.reset)
     following = next_values(traj.value, last_value, traj.final_value, traj.done)
     return continuous_gae(
         traj.reward, traj.value, following, traj.delta, traj.terminated, traj.done, p.gamma, p.gae_lambda
