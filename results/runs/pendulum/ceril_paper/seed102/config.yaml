@@ -107,3 +107,6 @@ provenance:
 - version: 0.1.0
   commit: fe2b497fdb0e738a8bd5e988c324c6d31c3d92e1
   dirty: false
+- version: 0.1.0
+  commit: 0489d16fa69dc34d23372625946a3a2895f1d867
+  dirty: true
