@@ -5,7 +5,7 @@ seed: 103
 seeds: []
 total_steps: 400000
 out: results/runs/pendulum/ceril_paper/seed103
-resume: ''
+resume: results/runs/pendulum/ceril_paper/seed103
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20
@@ -104,4 +104,7 @@ distributed:
 provenance:
 - version: 0.1.0
   commit: c3d17ac7c10e2e9b987440c96206d526dde1a476
+  dirty: true
+- version: 0.1.0
+  commit: 76b936e6b39bb4bf8473debdf41a6af140ddbb8b
   dirty: true

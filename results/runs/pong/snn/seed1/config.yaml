@@ -5,7 +5,7 @@ seed: 1
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/snn/seed1
-resume: ''
+resume: results/runs/pong/snn/seed1
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -105,3 +105,6 @@ provenance:
 - version: 0.1.0
   commit: e363ffa8cb20dfb8ee162b9b42fb583671a18e98
   dirty: true
+- version: 0.1.0
+  commit: 76b936e6b39bb4bf8473debdf41a6af140ddbb8b
+  dirty: false
