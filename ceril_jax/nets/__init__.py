@@ -114,8 +114,8 @@ class Agent(nn.Module):
         )
 
     def _critic_features(self, critic_state, batch: int):
-        """What the critic reads besides the heads' input: None (the heads' input), or the
-        true state (zeros where none is given: acting)."""
+        """What the critic reads besides the heads' input: None (the heads' input, whatever
+        `critic_state` holds), or the true state (zeros where none is given: acting)."""
         if self.critic_input == "heads":
             return None
         return jnp.zeros((batch, self.state_size)) if critic_state is None else critic_state

@@ -83,14 +83,9 @@ def projection_error(projection, physics, target_stats, proj_normalize: bool):
     return jnp.mean(err)
 
 
-def _critic_state(agent, mb):
-    """The true state an asymmetric critic read in the rollout (`Transition.critic_state`), or None."""
-    return None if agent.critic_input == "heads" else mb.critic_state
-
-
 def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stats):
     """End to end: the PPO loss and the weighted projection loss, through the encoder."""
-    out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid, critic_state=_critic_state(agent, mb))
+    out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid, critic_state=mb.critic_state)
     loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns, p)
     proj = projection_error(out.projection, mb.physics, target_stats, p.proj_normalize)
     total = loss + p.proj_coef * proj
@@ -99,9 +94,7 @@ def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stat
 
 def heads_loss(agent, p: PPOConfig, heads, mb, advantages, returns):
     """Detached encoder: the PPO loss of the heads on the inputs the rollout computed."""
-    policy, value = agent.apply(
-        {"params": {"heads": heads}}, mb.head_input, _critic_state(agent, mb), method=agent.heads_only
-    )
+    policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, mb.critic_state, method=agent.heads_only)
     loss, metrics = ppo_terms(policy, value, mb, advantages, returns, p)
     return loss, dict(metrics, loss=loss)
 
