@@ -446,10 +446,12 @@ BEST: dict[Any, dict[str, Any]] = {
     # Both learning rates annealed to 0: the final policy holds (without, it swung from
     # 500 to 335 in the last evaluations of one seed in three). Three sub-steps (frames,
     # event bins) per decision instead of five: as good a final policy, in less wall time.
+    # The critic reads the true state (acting still needs only events): first 475 at
+    # 288k / 182k / 288k env steps instead of 450k / 409k / 368k, finals 500.0 on all three.
     ("cartpole", "ceril"): {
         "sim": {"substeps": 3},
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
-        "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0},
+        "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0, "critic_input": "state"},
     },
     ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
     "pendulum": {

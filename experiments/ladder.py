@@ -6,8 +6,9 @@
 Each rung applies one change of the recipe on top of every earlier one: normalised
 projection targets; the heads read the projection head's estimate; two estimates
 stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
-learning rates; N = 3 sub-steps; then the env's PPO settings instead of the authors'
-(whatever still differs, so that the last rung is the recipe itself; a test checks it).
+learning rates; N = 3 sub-steps; the critic on the true state; then the env's PPO
+settings instead of the authors' (whatever still differs, so that the last rung is the
+recipe itself; a test checks it).
 A rung that changes nothing on an env is left out there. Each run trains at the env's
 budget into `out/<env>/<k>-<rung>/seed<S>/` (a finished run is kept, a killed one
 resumed, as the table does), on tuning seeds only. Prints, per rung, the final and best
@@ -41,6 +42,7 @@ CHANGES = (
     ("epochs", ("ppo.epochs", "ppo.proj_epochs")),
     ("annealing", ("ppo.anneal_lr",)),
     ("N = 3", ("sim.substeps",)),
+    ("critic on the state", ("net.critic_input",)),
 )
 REST = "the env's PPO settings"  # the last rung: whatever else the recipe sets
 # gymnasium's reward_threshold of each env (None: it has none).

@@ -73,7 +73,7 @@ OTHER_VALUES = {
     "net.detach_encoder": (False, []),
     "net.head_input": ("both", ["net.head_stack=1"]),
     "net.head_stack": (3, ["net.head_input=projection"]),
-    "net.critic_input": ("state", []),
+    "net.critic_input": ("state", ["model=naturecnn"]),
     "ppo.num_envs": (16, []),
     "ppo.num_steps": (64, []),
     "ppo.lr": (0.0005, []),

@@ -1,20 +1,16 @@
 env: cartpole
 model: ceril
 preset: best
-seed: 1
-seeds: []
+seed: 0
 total_steps: 720000
-out: results/variants/cartpole_ceril_critic_state/seed1
+out: results/runs/cartpole/ceril/seed0
 resume: ''
 updates_per_chunk: 10
-eval_points: 20
+eval_every: 2
 eval_episodes: 20
 eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
-init_encoder: ''
-cache: true
-cache_dir: ''
 sim:
   substeps: 3
   height: 40
@@ -25,10 +21,6 @@ sim:
   - 0.2
   - 0.8
   physics_index: []
-  disturbance:
-    rate: 0.0
-    magnitude: 0.0
-    target: ''
 events:
   threshold_pos: 0.1
   threshold_neg: 0.1
@@ -68,7 +60,6 @@ net:
   detach_encoder: null
   head_input: projection
   head_stack: 2
-  critic_input: state
 ppo:
   num_envs: 64
   num_steps: 32
@@ -82,7 +73,6 @@ ppo:
   proj_fraction: 1.0
   proj_minibatch_size: 0
   warmup_updates: 0
-  heads_gate: 0.0
   proj_sequence: 1
   minibatch_size: 512
   clip: 0.2
@@ -96,12 +86,7 @@ ppo:
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
-  time_weighting: false
 distributed:
   coordinator: ''
   num_processes: 0
   process_id: -1
-provenance:
-- version: 0.1.0
-  commit: 38f7b86db547f715554e60b1b2dc99b0d4fd7c04
-  dirty: true

@@ -1,9 +1,9 @@
 env: cartpole
 model: ceril
 preset: best
-seed: 0
+seed: 1
 total_steps: 720000
-out: results/time_to_solve/runs/cartpole/ceril/seed0
+out: results/runs/cartpole/ceril/seed1
 resume: ''
 updates_per_chunk: 10
 eval_every: 2
