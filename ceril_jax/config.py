@@ -301,7 +301,7 @@ class TrainConfig:
     preset: str = "best"
     """`best`: the best recipe measured per env and model; `paper`: the authors' PPO table"""
     seed: int = 0
-    """PRNG seed (the same seed gives the same numbers on CPU)"""
+    """PRNG seed (the same seed gives the same numbers on the same CPU)"""
     seeds: tuple[int, ...] = ()
     """train these seeds (e.g. `seeds=0,1,2`, instead of `seed`) in one program, vmapped, each into `out/seed<S>/` (pure-JAX envs, one device); each seed's folder resumes on its own"""
     total_steps: int = 300_000

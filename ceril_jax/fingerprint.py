@@ -1,13 +1,16 @@
 """Whether this checkout's code computes what a run computed: its first update, again.
 
 A run's first metrics row (update 1: its losses, episode statistics and counters) is a
-function of its config, its seed and the training code alone. `first_row` trains that
-update again here, at the run's saved config, in the program it ran in (one run, or the
-seeds of `seeds=` vmapped together), and `same_numbers` compares the two rows exactly. A
-change to the numbers (a constant in a loss, an initialiser, the order of a sum) shows;
-one that leaves them alone (docs, logging, the table's code) does not. What it cannot
-see: code that only later updates reach (a warm-up's end, evaluations), and a run
-resumed on other code than it started on (its eval.json lists each commit).
+function of its config, its seed, the training code and the CPU it ran on. `first_row`
+trains that update again here, at the run's saved config, in the program it ran in (one
+run, or the seeds of `seeds=` vmapped together), and `same_numbers` compares the two
+rows: exactly on the CPU the run started on, where a change to the numbers (a constant
+in a loss, an initialiser, the order of a sum) shows and one that leaves them alone
+(docs, logging, the table's code) does not. On another CPU the same code rounds
+differently, so there the rows need only agree to float rounding (`ROUNDING`), and a
+change that only reorders sums does not show. What it cannot see: code that only later updates reach
+(a warm-up's end, evaluations), and a run resumed on other code than it started on (its
+eval.json lists each commit).
 """
 
 from __future__ import annotations
@@ -64,11 +67,32 @@ def first_row(folder: Path) -> dict[str, float]:
     return row | {"update": 1.0, "env_steps": int(metrics["substeps"][0]) / cfg.sim.substeps}
 
 
+# How far apart the first update's numbers may be where the run started on another CPU
+# (relative): XLA compiles for the host's CPU, whose instructions round differently (on
+# CartPole `ceril`, 2e-7 to 3e-6 between two x86-64 CPUs; one loss weight 2% off moves the
+# loss by 1e-2).
+ROUNDING = 1e-4
+
+
+def started_cpu(folder: Path) -> str | None:
+    """The CPU the run's first process trained on (config.yaml's provenance), or None
+    where the run does not say (runs before it was recorded)."""
+    from omegaconf import OmegaConf
+
+    provenance = OmegaConf.to_container(OmegaConf.load(Path(folder) / "config.yaml")).get("provenance") or [{}]
+    return provenance[0].get("cpu")
+
+
 def same_numbers(folder: Path) -> bool:
-    """Whether this code trains the run's first update to its recorded numbers, exactly."""
+    """Whether this code trains the run's first update to its recorded numbers: exactly on
+    the CPU the run started on, to within `ROUNDING` on another (or one it did not
+    record), which compiles the same code to other instructions."""
+    from ceril_jax import provenance
+
     recorded = recorded_row(folder)
     if recorded is None:
         return False
     again = first_row(folder)
-    same = lambda a, b: a == b or (np.isnan(a) and np.isnan(b))  # noqa: E731
+    rtol = 0.0 if started_cpu(folder) == provenance.cpu() else ROUNDING
+    same = lambda a, b: abs(a - b) <= rtol * abs(a) or (np.isnan(a) and np.isnan(b))  # noqa: E731
     return recorded.keys() == again.keys() and all(same(recorded[k], again[k]) for k in recorded)

@@ -1,10 +1,11 @@
-"""The code that trains a run: the package version and, from a git checkout, its commit
-and whether tracked files differ from it (recorded in config.yaml and eval.json)."""
+"""What trains a run: the package version and, from a git checkout, its commit and whether
+tracked files differ from it, and the CPU (recorded in config.yaml and eval.json)."""
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import platform
 import subprocess
 from pathlib import Path
 
@@ -22,12 +23,31 @@ def _git(*args: str) -> str | None:
 
 
 @functools.cache
-def code_version() -> dict:
-    """{"version", "commit", "dirty"}: commit and dirty are None outside a git checkout
-    (an installed copy); dirty is whether a tracked file differs from the commit."""
+def cpu() -> str:
+    """This machine's processor: vendor, family, model and name from /proc/cpuinfo (the
+    machine name where there is none). XLA compiles for the host's CPU, so the same code
+    rounds differently on another one: the same seed gives the same numbers only on the
+    same CPU."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    fields = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    parts = [fields.get(k, "") for k in ("vendor_id", "cpu family", "model", "model name")]
+    return " / ".join(parts) if any(parts) else platform.machine()
+
+
+@functools.cache
+def trained_by() -> dict:
+    """{"version", "commit", "dirty", "cpu"}: commit and dirty are None outside a git
+    checkout (an installed copy); dirty is whether a tracked file differs from the commit;
+    cpu is `cpu()`."""
     commit = _git("rev-parse", "HEAD") if (ROOT / ".git").exists() else None
     status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
-    return {"version": __version__, "commit": commit, "dirty": None if status is None else bool(status)}
+    return {"version": __version__, "commit": commit, "dirty": None if status is None else bool(status), "cpu": cpu()}
 
 
 # The package's modules that only report runs: a change to them changes no run's numbers.

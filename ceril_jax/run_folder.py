@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from ceril_jax import config as C
-from ceril_jax.provenance import code_version
+from ceril_jax.provenance import trained_by
 
 # Files whose presence means a folder holds a run.
 RUN_FILES = ("config.yaml", "metrics.csv", "evals.json", "eval.json", "checkpoints", "best")
@@ -363,10 +363,10 @@ class RunRecord:
         self.out.mkdir(parents=True, exist_ok=True)
         for leftover in remove_temporaries(self.out) if self.primary else ():
             print(f"warning: removed {leftover}, left by an interrupted write", file=sys.stderr)
-        # The code of every process that trained the run, oldest first (a resume adds one).
+        # The code and CPU of every process that trained the run, oldest first (a resume adds one).
         path = self.out / "config.yaml"
         before = OmegaConf.to_container(OmegaConf.load(path)).get("provenance", []) if self.cfg.resume else []
-        self.provenance = before + [code_version()]
+        self.provenance = before + [trained_by()]
         folders = {k: recorded_folder(getattr(self.cfg, k)) for k in ("out", "resume")}
         saved = {**C.to_dict(self.cfg), **folders, "provenance": self.provenance}
         self.write(path, OmegaConf.to_yaml(OmegaConf.create(saved)))

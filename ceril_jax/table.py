@@ -371,9 +371,9 @@ FINGERPRINTS = "fingerprints.json"
 def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
     """The run folders whose numbers this checkout's code computes: each run's first
     update trained again and compared with its record (`fingerprint.same_numbers`), one
-    run per group of a row's runs that started on the same commit, unmodified (they
-    share its config but the seed: the same program; a run started on modified files is
-    its own group). The verdicts are kept in out/fingerprints.json
+    run per group of a row's runs that started on the same commit, unmodified, and CPU
+    (they share its config but the seed: the same program; a run started on modified
+    files is its own group). The verdicts are kept in out/fingerprints.json
     under the training code's digest, so that a rebuild trains nothing until the code
     changes. A run with no record of its first update is not current."""
     from ceril_jax import fingerprint
@@ -455,8 +455,9 @@ def markdown(rows: list[dict]) -> str:
         lines += [
             "",
             "n by older code: this checkout's code does not train n of the row's runs to their numbers: "
-            "the first update of one run per group that started on the same code, trained again, differs "
-            "from its record, or the run has no record of it (ceril_jax/fingerprint.py; "
+            "the first update of one run per group that started on the same code and CPU, trained again, "
+            "differs from its record (exactly on the CPU the run started on, beyond float rounding on "
+            "another), or the run has no record of it (ceril_jax/fingerprint.py; "
             "out/fingerprints.json keeps the verdicts).",
         ]
     return "\n".join(lines) + "\n"

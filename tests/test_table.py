@@ -218,6 +218,30 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
     assert not fingerprint.same_numbers(first)
 
 
+def test_the_first_update_is_compared_exactly_on_its_cpu_and_to_rounding_on_another(tmp_path, monkeypatch):
+    """XLA compiles for the host's CPU: on the CPU the run started on its first update
+    must come back exactly; on another (or an unrecorded) one, to float rounding, and a
+    changed number beyond rounding still shows."""
+    from omegaconf import OmegaConf
+
+    from ceril_jax import fingerprint
+
+    recorded = {"update": 1.0, "loss": 12.343714714050293, "value_loss": 24.700597763061523, "approx_kl": 0.0057361}
+    (tmp_path / "eval.json").write_text(json.dumps({"first_update": recorded}))
+
+    def verdict(cpu, factor):
+        code = {"version": "0.1.0", "commit": "c0ffee", "dirty": False} | ({} if cpu is None else {"cpu": cpu})
+        OmegaConf.save(OmegaConf.create({"seed": 0, "provenance": [code]}), tmp_path / "config.yaml")
+        again = dict(recorded, value_loss=recorded["value_loss"] * factor)
+        monkeypatch.setattr(fingerprint, "first_row", lambda folder: again)
+        return fingerprint.same_numbers(tmp_path)
+
+    here = provenance.cpu()
+    assert verdict(here, 1.0) and not verdict(here, 1 + 1e-6)  # its own CPU: exactly
+    assert verdict("another CPU", 1 + 1e-6) and verdict(None, 1 - 1e-6)  # another: to rounding
+    assert not verdict("another CPU", 1.01) and not verdict(None, 0.99)
+
+
 def test_pong_milestones_answer_the_papers_statements(tmp_path):
     """The return at the first evaluation at or past 0.6M and 1.0M decisions, per model
     over its runs (finished or in flight), and the two statements answered from the

@@ -116,6 +116,10 @@ def test_smoke_run_writes_every_output(model, tmp_path):
     code = _yaml(out / "config.yaml")["provenance"]
     assert code == summary["code"] and len(code) == 1 and code[0]["version"] == ceril_jax.__version__
     assert code[0]["commit"] == _git_head()  # None for an installed copy
+    cpuinfo = Path("/proc/cpuinfo")  # the CPU it ran on: the same code rounds differently on another
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+    name = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), None)
+    assert code[0]["cpu"] and (name is None or code[0]["cpu"].endswith(name))
     if model == "ceril":  # stopped halfway and resumed: both optimiser states come back, bitwise
         halves = tmp_path / "halves"
         assert main(args + ["total_steps=32", f"out={halves}"]) == 0

@@ -4,7 +4,7 @@ preset: best
 seed: 0
 seeds: []
 total_steps: 720000
-out: results/variants/cartpole_ceril_critic_state/seed0
+out: results/time_to_solve/runs/cartpole/ceril/seed0
 resume: ''
 updates_per_chunk: 10
 eval_points: 20
@@ -103,5 +103,5 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: e363ffa8cb20dfb8ee162b9b42fb583671a18e98
+  commit: 5cc7993532e580564c879201d413982542b9994e
   dirty: true

@@ -4,7 +4,7 @@ preset: best
 seed: 1
 seeds: []
 total_steps: 720000
-out: results/variants/cartpole_ceril_critic_state/seed1
+out: results/time_to_solve/runs/cartpole/ceril/seed1
 resume: ''
 updates_per_chunk: 10
 eval_points: 20
@@ -103,5 +103,5 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 38f7b86db547f715554e60b1b2dc99b0d4fd7c04
+  commit: 5cc7993532e580564c879201d413982542b9994e
   dirty: true

@@ -108,3 +108,6 @@ provenance:
 - version: 0.1.0
   commit: 76b936e6b39bb4bf8473debdf41a6af140ddbb8b
   dirty: true
+- version: 0.1.0
+  commit: ecb70528abf63e19181c7e8fb1eec69b3594f563
+  dirty: true
