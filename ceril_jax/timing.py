@@ -19,7 +19,12 @@ import numpy as np
 
 
 def machine() -> str:
-    return f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}"
+    """The line a benchmark's output starts with: the CPU (`provenance.cpu`), cores, JAX and backend."""
+    from ceril_jax.provenance import cpu
+
+    return (
+        f"# {platform.machine()} {cpu()}, {os.cpu_count()} cores, jax {jax.__version__} on {jax.devices()[0].platform}"
+    )
 
 
 def median_seconds(fn, *args, repeats: int, warmup: bool = True) -> float:
