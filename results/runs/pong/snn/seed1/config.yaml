@@ -108,3 +108,10 @@ provenance:
 - version: 0.1.0
   commit: 76b936e6b39bb4bf8473debdf41a6af140ddbb8b
   dirty: false
+- version: 0.1.0
+  commit: ecb70528abf63e19181c7e8fb1eec69b3594f563
+  dirty: false
+- version: 0.1.0
+  commit: 5cc7993532e580564c879201d413982542b9994e
+  dirty: true
+  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
