@@ -83,16 +83,32 @@ def started_cpu(folder: Path) -> str | None:
     return provenance[0].get("cpu")
 
 
-def same_numbers(folder: Path) -> bool:
-    """Whether this code trains the run's first update to its recorded numbers: exactly on
-    the CPU the run started on, to within `ROUNDING` on another (or one it did not
-    record), which compiles the same code to other instructions."""
+SAME, OLDER, ANOTHER_CPU = "same", "older code", "another CPU"  # `verdict`'s answers
+
+
+def verdict(folder: Path) -> str:
+    """Whether this code trains the run's first update to its recorded numbers: `SAME`
+    (exactly, on the CPU the run started on; to within `ROUNDING` on another, or on one
+    it did not record), `OLDER` (they differ on its own CPU, or the run has no record),
+    or `ANOTHER_CPU` (they differ beyond rounding, and the run started on another CPU,
+    where a long first rollout parts by rounding alone: this CPU cannot tell)."""
     from ceril_jax import provenance
 
     recorded = recorded_row(folder)
     if recorded is None:
-        return False
+        return OLDER
     again = first_row(folder)
-    rtol = 0.0 if started_cpu(folder) == provenance.cpu() else ROUNDING
-    same = lambda a, b: abs(a - b) <= rtol * abs(a) or (np.isnan(a) and np.isnan(b))  # noqa: E731
-    return recorded.keys() == again.keys() and all(same(recorded[k], again[k]) for k in recorded)
+    here = started_cpu(folder) == provenance.cpu()
+
+    def agree(rtol):
+        same = lambda a, b: abs(a - b) <= rtol * abs(a) or (np.isnan(a) and np.isnan(b))  # noqa: E731
+        return recorded.keys() == again.keys() and all(same(recorded[k], again[k]) for k in recorded)
+
+    if agree(0.0 if here else ROUNDING):
+        return SAME
+    return OLDER if here else ANOTHER_CPU
+
+
+def same_numbers(folder: Path) -> bool:
+    """Whether this code trains the run's first update to its recorded numbers (`verdict`)."""
+    return verdict(folder) == SAME

@@ -291,12 +291,15 @@ def in_flight(cell: Cell) -> float | None:
     return float(rows[-1]["env_steps"]) if rows else 0.0
 
 
-def collect(cells: list[Cell], stale: dict, current: set[Path] = frozenset()) -> list[dict]:
+def collect(cells: list[Cell], stale: dict, verdicts: dict | None = None) -> list[dict]:
     """One row per (env, model, seed set): the finished seeds' results at the current
     preset, with the aggregates of `ceril_jax.stats`, and how many of them this code
-    would not compute (`current`: the folders it would, `current_runs`). A seed set
-    other than the first one asked for gets a row only where some of its seeds have a
-    run folder."""
+    would not compute or cannot check on this CPU (`verdicts`: `code_verdicts`; a run
+    without one counts as older code). A seed set other than the first one asked for
+    gets a row only where some of its seeds have a run folder."""
+    from ceril_jax import fingerprint
+
+    verdicts = verdicts or {}
     rows = []
     sets = list(dict.fromkeys(c.seed_set for c in cells))
     for env in dict.fromkeys(c.env for c in cells):
@@ -306,7 +309,7 @@ def collect(cells: list[Cell], stale: dict, current: set[Path] = frozenset()) ->
                 if not mine or (seed_set != sets[0] and not any(c.folder.exists() for c in mine)):
                     continue
                 results = [
-                    r | {"current": c.folder in current}
+                    r | {"verdict": verdicts.get(c.folder, fingerprint.OLDER)}
                     for c in mine
                     if c not in stale and (r := _run_result(c)) is not None
                 ]
@@ -315,6 +318,8 @@ def collect(cells: list[Cell], stale: dict, current: set[Path] = frozenset()) ->
 
 
 def _row(env: str, model: str, seed_set: str, cells: list[Cell], results: list[dict]) -> dict:
+    from ceril_jax import fingerprint
+
     final = np.array([r["mean_return"] for r in results])
     none = dict.fromkeys(("final_mean", "ci_low", "ci_high", "final_std", "iqm", "best_mean", "env_steps", "wall_s"))
     numbers = none
@@ -344,7 +349,9 @@ def _row(env: str, model: str, seed_set: str, cells: list[Cell], results: list[d
         # seeds trained in one program each report the program's wall time
         program_seeds=max((len(r.get("program_seeds", [])) for r in results), default=0),
         paper=PAPER_TABLE.get(env, {}).get(row_model(model)),
-        older_code=sum(not r["current"] for r in results),
+        older_code=sum(r["verdict"] == fingerprint.OLDER for r in results),
+        # runs started on another CPU whose first update parts beyond rounding here
+        other_cpu=sum(r["verdict"] == fingerprint.ANOTHER_CPU for r in results),
         # finished runs that stopped short of the table's budget (a `budget=` below 1)
         short=sum(r["env_steps"] < r["budget"] for r in results),
         in_flight=", ".join(f"{v / 1e3:,.0f}k" for c in cells if (v := in_flight(c)) is not None),
@@ -368,14 +375,14 @@ def seed_ranges(seeds) -> str:
 FINGERPRINTS = "fingerprints.json"
 
 
-def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
-    """The run folders whose numbers this checkout's code computes: each run's first
-    update trained again and compared with its record (`fingerprint.same_numbers`), one
+def code_verdicts(cells: list[Cell], stale: dict, out: Path) -> dict[Path, str]:
+    """Whether this checkout's code computes each run's numbers (`fingerprint.verdict`,
+    by run folder): its first update trained again and compared with its record, one
     run per group of a row's runs that started on the same commit, unmodified, and CPU
     (they share its config but the seed: the same program; a run started on modified
     files is its own group). The verdicts are kept in out/fingerprints.json
     under the training code's digest, so that a rebuild trains nothing until the code
-    changes. A run with no record of its first update is not current."""
+    changes. A run with no record of its first update has no verdict (older code)."""
     from ceril_jax import fingerprint
 
     path, digest = out / FINGERPRINTS, provenance.training_code_digest()
@@ -392,21 +399,22 @@ def current_runs(cells: list[Cell], stale: dict, out: Path) -> set[Path]:
         # a run started on modified files shares its code with no other run for certain
         same_code = json.dumps(started, sort_keys=True) if started.get("dirty") is False else str(cell.folder)
         groups.setdefault((cell.env, cell.model, same_code), []).append(cell)
-    verdicts, current = {}, set()
+    verdicts, by_folder = {}, {}
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
         name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(recorded[probe], sort_keys=True)}"
         if name not in kept:
             print(f"[table] {probe.folder}: its first update trained again on this code", flush=True)
-        verdicts[name] = kept[name] if name in kept else fingerprint.same_numbers(probe.folder)
-        if verdicts[name]:
-            current.update(c.folder for c in members)
+        verdicts[name] = kept[name] if name in kept else fingerprint.verdict(probe.folder)
+        if isinstance(verdicts[name], bool):  # kept before verdicts had three answers
+            verdicts[name] = fingerprint.SAME if verdicts[name] else fingerprint.OLDER
+        by_folder.update((c.folder, verdicts[name]) for c in members)
     if verdicts.keys() - kept.keys():  # the other envs' and rows' verdicts kept too
         from ceril_jax.run_folder import atomic_write
 
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(path, json.dumps({digest: kept | verdicts}, indent=1, sort_keys=True) + "\n")
-    return current
+    return by_folder
 
 
 def markdown(rows: list[dict]) -> str:
@@ -426,6 +434,8 @@ def markdown(rows: list[dict]) -> str:
             seeds += f"; in flight at {r['in_flight']}"
         if r["older_code"]:
             seeds += f"; {r['older_code']} by older code"
+        if r.get("other_cpu"):
+            seeds += f"; {r['other_cpu']} not checked on this CPU"
         if r["final_mean"] is None:
             final = "not run"
         else:
@@ -451,14 +461,16 @@ def markdown(rows: list[dict]) -> str:
         + "), the mean over seeds ('of n': runs evaluated less often, read at fewer points). Held-out seeds "
         f"{'-'.join(str(s) for s in SEED_SETS['held-out'][::4])}: no preset was chosen on them.",
     ]
-    if any(r["older_code"] for r in rows):
+    if any(r["older_code"] or r.get("other_cpu") for r in rows):
         lines += [
             "",
             "n by older code: this checkout's code does not train n of the row's runs to their numbers: "
-            "the first update of one run per group that started on the same code and CPU, trained again, "
-            "differs from its record (exactly on the CPU the run started on, beyond float rounding on "
-            "another), or the run has no record of it (ceril_jax/fingerprint.py; "
-            "out/fingerprints.json keeps the verdicts).",
+            "the first update of one run per group that started on the same code and CPU, trained again "
+            "on the CPU the run started on, differs from its record, or the run has no record of it. "
+            "n not checked on this CPU: the runs started on another CPU, which rounds the same code "
+            "differently, and their first update, trained again here, differs beyond float rounding "
+            "(a long first rollout parts by rounding alone), so this CPU cannot tell "
+            "(ceril_jax/fingerprint.py; out/fingerprints.json keeps the verdicts).",
         ]
     return "\n".join(lines) + "\n"
 
@@ -637,7 +649,7 @@ def build(opts: Options) -> int:
 
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = collect(cells, stale, current_runs(cells, stale, out))
+    rows = collect(cells, stale, code_verdicts(cells, stale, out))
     text = markdown(rows)
     for env in (e for e in dict.fromkeys(c.env for c in cells) if e in MILESTONES):
         text += "\n" + milestone_markdown(env, milestone_rows(cells, stale, env))

@@ -199,19 +199,22 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
     (unrecorded / "eval.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "first_update"}))
     (unrecorded / "metrics.csv").unlink()
 
-    assert table.current_runs(cells, {}, tmp_path) == {first, twin}
+    same = {first: fingerprint.SAME, twin: fingerprint.SAME}
+    assert table.code_verdicts(cells, {}, tmp_path) == same
     kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())
     digest = provenance.training_code_digest()
-    assert list(kept) == [digest] and list(kept[digest].values()) == [True]
-    (row,) = table.collect(cells, {}, {first, twin})
+    assert list(kept) == [digest] and list(kept[digest].values()) == [fingerprint.SAME]
+    (row,) = table.collect(cells, {}, same)
     assert row["older_code"] == 1 and "| other 10-12; 3 short of the budget; 1 by older code |" in table.markdown([row])
+    (row,) = table.collect(cells, {}, {first: fingerprint.SAME, twin: fingerprint.ANOTHER_CPU})
+    assert "; 1 by older code; 1 not checked on this CPU |" in table.markdown([row])
 
     def refuse(folder):
         raise AssertionError("trained again although the verdict is kept")
 
     with monkeypatch.context() as patch:  # a rebuild on the same code trains nothing
         patch.setattr(fingerprint, "same_numbers", refuse)
-        assert table.current_runs(cells, {}, tmp_path) == {first, twin}
+        assert table.code_verdicts(cells, {}, tmp_path) == same
 
     terms = losses.ppo_terms  # one constant of the loss changed: the numbers change
     monkeypatch.setattr(losses, "ppo_terms", lambda *a: terms(*a[:5], dataclasses.replace(a[5], vf_coef=0.51)))
@@ -220,8 +223,8 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
 
 def test_the_first_update_is_compared_exactly_on_its_cpu_and_to_rounding_on_another(tmp_path, monkeypatch):
     """XLA compiles for the host's CPU: on the CPU the run started on its first update
-    must come back exactly; on another (or an unrecorded) one, to float rounding, and a
-    changed number beyond rounding still shows."""
+    must come back exactly (else older code); on another (or an unrecorded) one, to
+    float rounding, and beyond it this CPU cannot tell."""
     from omegaconf import OmegaConf
 
     from ceril_jax import fingerprint
@@ -234,12 +237,12 @@ def test_the_first_update_is_compared_exactly_on_its_cpu_and_to_rounding_on_anot
         OmegaConf.save(OmegaConf.create({"seed": 0, "provenance": [code]}), tmp_path / "config.yaml")
         again = dict(recorded, value_loss=recorded["value_loss"] * factor)
         monkeypatch.setattr(fingerprint, "first_row", lambda folder: again)
-        return fingerprint.same_numbers(tmp_path)
+        return fingerprint.verdict(tmp_path)
 
     here = provenance.cpu()
-    assert verdict(here, 1.0) and not verdict(here, 1 + 1e-6)  # its own CPU: exactly
-    assert verdict("another CPU", 1 + 1e-6) and verdict(None, 1 - 1e-6)  # another: to rounding
-    assert not verdict("another CPU", 1.01) and not verdict(None, 0.99)
+    assert verdict(here, 1.0) == "same" and verdict(here, 1 + 1e-6) == "older code"  # its own CPU: exactly
+    assert verdict("another CPU", 1 + 1e-6) == verdict(None, 1 - 1e-6) == "same"  # another: to rounding
+    assert verdict("another CPU", 1.01) == verdict(None, 0.99) == "another CPU"
 
 
 def test_pong_milestones_answer_the_papers_statements(tmp_path):
