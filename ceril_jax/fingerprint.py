@@ -3,14 +3,14 @@
 A run's first metrics row (update 1: its losses, episode statistics and counters) is a
 function of its config, its seed, the training code and the CPU it ran on. `first_row`
 trains that update again here, at the run's saved config, in the program it ran in (one
-run, or the seeds of `seeds=` vmapped together), and `same_numbers` compares the two
-rows: exactly on the CPU the run started on, where a change to the numbers (a constant
-in a loss, an initialiser, the order of a sum) shows and one that leaves them alone
-(docs, logging, the table's code) does not. On another CPU the same code rounds
-differently, so there the rows need only agree to float rounding (`ROUNDING`), and a
-change that only reorders sums does not show. What it cannot see: code that only later updates reach
-(a warm-up's end, evaluations), and a run resumed on other code than it started on (its
-eval.json lists each commit).
+run, or the seeds of `seeds=` vmapped together), and `verdict` compares the two rows:
+exactly on the CPU the run started on, where a change to the numbers (a constant in a
+loss, an initialiser, the order of a sum) shows and one that leaves them alone (docs,
+logging, the table's code) does not. On another CPU the same code rounds differently,
+so there the rows need only agree to float rounding (`ROUNDING`; a change that only
+reorders sums does not show), and where they part further this CPU cannot tell. What
+it cannot see: code that only later updates reach (a warm-up's end, evaluations), and a
+run resumed on other code than it started on (its eval.json lists each commit).
 """
 
 from __future__ import annotations

@@ -213,7 +213,7 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
         raise AssertionError("trained again although the verdict is kept")
 
     with monkeypatch.context() as patch:  # a rebuild on the same code trains nothing
-        patch.setattr(fingerprint, "same_numbers", refuse)
+        patch.setattr(fingerprint, "verdict", refuse)
         assert table.code_verdicts(cells, {}, tmp_path) == same
 
     terms = losses.ppo_terms  # one constant of the loss changed: the numbers change
