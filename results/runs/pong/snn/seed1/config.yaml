@@ -115,3 +115,7 @@ provenance:
   commit: 5cc7993532e580564c879201d413982542b9994e
   dirty: true
   cpu: AuthenticAMD / 25 / 17 / AMD EPYC
+- version: 0.1.0
+  commit: 1a65e66458da3a76a75477722e90ec9925e14083
+  dirty: true
+  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
