@@ -99,14 +99,15 @@ def verdict(folder: Path) -> str:
         return OLDER
     again = first_row(folder)
     here = started_cpu(folder) == provenance.cpu()
-
-    def agree(rtol):
-        same = lambda a, b: abs(a - b) <= rtol * abs(a) or (np.isnan(a) and np.isnan(b))  # noqa: E731
-        return recorded.keys() == again.keys() and all(same(recorded[k], again[k]) for k in recorded)
-
-    if agree(0.0 if here else ROUNDING):
+    if _agree(recorded, again, 0.0 if here else ROUNDING):
         return SAME
     return OLDER if here else ANOTHER_CPU
+
+
+def _agree(recorded: dict, again: dict, rtol: float) -> bool:
+    """The same keys, each value within `rtol` of the recorded one (NaN equal to NaN)."""
+    close = lambda a, b: abs(a - b) <= rtol * abs(a) or (np.isnan(a) and np.isnan(b))  # noqa: E731
+    return recorded.keys() == again.keys() and all(close(recorded[k], again[k]) for k in recorded)
 
 
 def same_numbers(folder: Path) -> bool:
