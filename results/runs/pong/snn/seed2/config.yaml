@@ -5,7 +5,7 @@ seed: 2
 seeds: []
 total_steps: 1200000
 out: results/runs/pong/snn/seed2
-resume: ''
+resume: results/runs/pong/snn/seed2
 updates_per_chunk: 10
 eval_points: 12
 eval_episodes: 8
@@ -104,5 +104,9 @@ distributed:
 provenance:
 - version: 0.1.0
   commit: e18d9402204c05eead2067614cb03c4d44b7f708
+  dirty: false
+  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
+- version: 0.1.0
+  commit: 5ad8259cde15b47971274ca6c200c9cf9e0ef634
   dirty: false
   cpu: AuthenticAMD / 25 / 17 / AMD EPYC
