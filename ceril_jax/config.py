@@ -199,6 +199,8 @@ class PPOConfig:
     """value loss weight"""
     proj_coef: float = 1.0
     """projection loss weight"""
+    teacher_coef: float = 1.0
+    """with `teacher=`: the weight of KL(teacher || actor) in the actor's loss"""
     proj_normalize: bool = False
     """projection L1 per component in units of its minibatch std"""
     normalize_obs: bool = False
@@ -268,7 +270,7 @@ class PPOConfig:
         for name in ("gamma", "gae_lambda"):
             v = getattr(self, name)
             _check(0 <= v <= 1, f"ppo.{name}", v, "in [0, 1]")
-        for name in ("ent_coef", "vf_coef", "proj_coef"):
+        for name in ("ent_coef", "vf_coef", "proj_coef", "teacher_coef"):
             v = getattr(self, name)
             _check(math.isfinite(v) and v >= 0, f"ppo.{name}", v, ">= 0")
         _check(self.value_loss in ("mse", "l1"), "ppo.value_loss", self.value_loss, "['mse', 'l1']")
@@ -324,6 +326,8 @@ class TrainConfig:
     """local devices the env batch is split over (0: all); `ppo.num_envs` must divide by the devices of all processes"""
     init_encoder: str = ""
     """a file of encoder parameters (`experiments/pretrain_encoder.py` writes one; a name without a folder: a file shipped in `ceril_jax/assets/`) that a new run starts its encoder and projection head from instead of a random init; the heads start at init. Empty: none"""
+    teacher: str = ""
+    """a `model=state` run folder on the same env whose policy (its best checkpoint), reading the true state mu, labels each decision: the actor's loss adds `ppo.teacher_coef` times KL(teacher || actor) (policy distillation; the teacher's own env steps are not in this run's count). Empty: none"""
     cache: bool = True
     """keep the compiled programs on disk (JAX's persistent compilation cache), and the traced ones (`cache_dir/traced/`): a second run of the same program loads them instead of tracing and compiling"""
     cache_dir: str = ""

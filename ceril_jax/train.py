@@ -53,11 +53,12 @@ def load_config(argv: list[str]) -> C.TrainConfig:
     """The CLI config, or for `resume=DIR` the saved one with the `C.RESUMABLE` overrides;
     without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (one process only)."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]  # the last one wins, as for any key
-    from ceril_jax.ppo.trainer import env_options
+    from ceril_jax.ppo.trainer import check_teacher, env_options
 
     if not resume or not resume[-1]:
         cfg = C.parse(argv)
         env_options(cfg)  # the checks that need the env, before anything is written
+        check_teacher(cfg)
         if not cfg.out and not _coordinated(cfg):
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
@@ -80,6 +81,7 @@ def load_config(argv: list[str]) -> C.TrainConfig:
             )
     cfg = C.parse(extra, base=saved)
     env_options(cfg)
+    check_teacher(cfg)
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
@@ -288,13 +290,15 @@ class _Program:
         the folders it names, and the seeds), for `compile_cache.compile_program`; None
         where a traced program is not kept: a caller from Python (`run_seeds`), `cache=false`,
         host callbacks (jax.export cannot serialize them), an observation transform (code of
-        no digest), several processes or devices."""
+        no digest), a teacher (its parameters are constants of the trace), several processes
+        or devices."""
         cfg, trainer = self.cfg, self.trainer
         if (
             not (self.traced_from_disk and cfg.cache)
             or trainer.env.host_backed
             or trainer.eval_env.host_backed
             or self.observation_transform is not None
+            or cfg.teacher
             or jax.process_count() > 1
             or len(mesh_devices(cfg.devices)) > 1
         ):

@@ -217,6 +217,21 @@ def test_distributions_against_closed_forms():
     np.testing.assert_allclose(g.entropy(), [0.5 * np.log(2 * np.pi * np.e * 4.0)], rtol=1e-6)
 
 
+def test_kl_divergences_against_sums_and_integrals():
+    """KL(p || q) of the distillation loss: a sum over the categories, and the Gaussian's
+    as a numerical integral of p log(p / q) on a fine grid."""
+    p, q = np.array([0.25, 0.75]), np.array([0.6, 0.4])
+    cat = lambda probs: nets.Categorical(jnp.log(jnp.asarray(probs))[None])  # noqa: E731
+    np.testing.assert_allclose(cat(p).kl(cat(q)), [np.sum(p * np.log(p / q))], rtol=1e-5)
+    assert float(cat(p).kl(cat(p))[0]) == 0.0
+    x = np.linspace(-30, 30, 600_001)
+    log_density = lambda m, s: -0.5 * ((x - m) / s) ** 2 - np.log(s * np.sqrt(2 * np.pi))  # noqa: E731
+    log_a, log_b = log_density(1.0, 2.0), log_density(-0.5, 0.7)
+    integral = np.sum(np.exp(log_a) * (log_a - log_b)) * (x[1] - x[0])
+    gauss = lambda m, s: nets.Gaussian(mean=jnp.array([[m]]), log_std=jnp.array([np.log(s)]))  # noqa: E731
+    np.testing.assert_allclose(gauss(1.0, 2.0).kl(gauss(-0.5, 0.7)), [integral], rtol=1e-4)
+
+
 SHAPES = {
     "ceril": (3, 36, 36, 2),
     "naturecnn": (36, 36, 3),

@@ -1,5 +1,7 @@
 """Continuous-time GAE against NumPy loops, and the trainer's data alignment."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -393,6 +395,61 @@ def test_an_asymmetric_critic_reads_the_true_state():
     want_loss = np.mean(np.abs(err)) if p.value_loss == "l1" else 0.5 * np.mean(err**2)
     np.testing.assert_allclose(float(metrics["value_loss"]), want_loss, rtol=1e-4)
     assert abs(float(metrics["approx_kl"])) < 1e-6
+
+
+def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_path):
+    """teacher=: the rollout stores, at each decision, the teacher's action distribution
+    at the true state mu (its actor in NumPy, from its saved parameters and input
+    statistics); the heads' loss adds ppo.teacher_coef times the mean KL(teacher ||
+    actor), summed in NumPy from the two actors' logits."""
+    from ceril_jax.evaluate import load_run
+    from ceril_jax.ppo import losses
+    from ceril_jax.ppo import normalize as running
+    from ceril_jax.ppo.trainer import make_train, split_params
+    from ceril_jax.train import load_config, main
+
+    teacher = tmp_path / "teacher"
+    args = [*TINY, "model=state", "ppo.normalize_obs=true", "total_steps=64", "eval_points=1", f"out={teacher}"]
+    assert main(args) == 0
+    events = tmp_path / "events"  # the teacher's config as a model that reads events
+    events.mkdir()
+    saved = (teacher / "config.yaml").read_text()
+    (events / "config.yaml").write_text(
+        saved.replace("model: state", "model: ceril").replace("_obs: true", "_obs: false")
+    )
+    for folder, why in ((tmp_path, "no run folder"), (events, "model=ceril run")):
+        with pytest.raises(ValueError, match=f"teacher=.*{why}"):
+            load_config([*TINY, f"teacher={folder}", f"out={tmp_path / 'never'}"])
+    assert not (tmp_path / "never").exists()
+    cfg = tiny(model="ceril", **{"net.head_input": "projection", "teacher": teacher, "ppo.teacher_coef": 2.0})
+    trainer = make_train(cfg)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = jax.jit(trainer.rollout)(runner)
+    _, saved = load_run(teacher)
+    weights = jax.tree.map(np.asarray, split_params(saved.params)[0])
+    stats = jax.tree.map(np.asarray, saved.normalizer[running.OBSERVATIONS])
+
+    def actor(x, heads, layers):
+        for i in range(layers):
+            x = np.tanh(x @ heads[f"actor_{i}"]["kernel"] + heads[f"actor_{i}"]["bias"])
+        return x @ heads["actor_out"]["kernel"] + heads["actor_out"]["bias"]
+
+    mu = np.asarray(traj.physics, np.float64)
+    mu = np.clip((mu - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
+    want = actor(mu, weights, len(cfg.net.hidden))
+    np.testing.assert_allclose(np.asarray(traj.teacher.logits), want, rtol=1e-4, atol=1e-5)
+
+    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj, *jax.jit(trainer.targets)(runner, traj)))
+    heads = split_params(runner.params)[0]
+    far = {**heads["actor_out"], "kernel": heads["actor_out"]["kernel"] * 300.0}
+    heads = {**heads, "actor_out": far}  # an actor far from the near-uniform teacher
+    loss, metrics = losses.heads_loss(trainer.model.module, cfg.ppo, heads, *flat)
+    student = actor(np.asarray(flat[0].head_input, np.float64), jax.tree.map(np.asarray, heads), len(cfg.net.hidden))
+    log_p, log_q = (x - np.log(np.exp(x).sum(-1, keepdims=True)) for x in (want.reshape(student.shape), student))
+    kl = np.mean(np.sum(np.exp(log_p) * (log_p - log_q), -1))
+    np.testing.assert_allclose(float(metrics["teacher_kl"]), kl, rtol=1e-4)
+    without, _ = losses.heads_loss(trainer.model.module, dataclasses.replace(cfg.ppo, teacher_coef=0.0), heads, *flat)
+    np.testing.assert_allclose(float(loss - without), 2.0 * kl, rtol=1e-4)
 
 
 def numpy_stats(stream, prior=1e-4):

@@ -32,6 +32,11 @@ class Categorical:
         logp = jax.nn.log_softmax(self.logits)
         return -jnp.sum(jnp.exp(logp) * logp, axis=-1)
 
+    def kl(self, other: Categorical):
+        """KL(self || other)."""
+        logp, logq = jax.nn.log_softmax(self.logits), jax.nn.log_softmax(other.logits)
+        return jnp.sum(jnp.exp(logp) * (logp - logq), axis=-1)
+
 
 @struct.dataclass
 class Gaussian:
@@ -52,3 +57,9 @@ class Gaussian:
 
     def entropy(self):
         return jnp.sum(jnp.broadcast_to(self.log_std + 0.5 * math.log(2 * math.pi * math.e), self.mean.shape), axis=-1)
+
+    def kl(self, other: Gaussian):
+        """KL(self || other)."""
+        var, other_var = jnp.exp(2 * self.log_std), jnp.exp(2 * other.log_std)
+        per_dim = other.log_std - self.log_std + (var + (self.mean - other.mean) ** 2) / (2 * other_var) - 0.5
+        return jnp.sum(jnp.broadcast_to(per_dim, self.mean.shape), axis=-1)

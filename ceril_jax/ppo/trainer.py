@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -18,6 +19,7 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
+from ceril_jax import config as C
 from ceril_jax import events as ev
 from ceril_jax import nets, sim
 from ceril_jax.config import TrainConfig
@@ -248,6 +250,7 @@ class Transition(NamedTuple):
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     head_input: jax.Array  # what the heads read in the rollout (cached for the heads' epochs)
     critic_state: jax.Array  # [state_size] what an asymmetric critic read (`net.critic_input=state`), else [0]
+    teacher: Any  # the teacher's action distribution at mu (`teacher=`), else an empty [0] array
 
 
 class EvalCarry(NamedTuple):
@@ -336,6 +339,7 @@ class Setup:
     vstep: Callable  # the batched env step (per device shard for bridged envs on a mesh)
     vreset: Callable
     max_decisions: int  # decisions that cover the longest episode
+    teacher: Callable | None = None  # mu [B, state] -> the teacher's action distribution (`teacher=`)
 
     @property
     def agent(self):
@@ -390,7 +394,47 @@ def make_setup(cfg: TrainConfig, observation_transform: Callable[[jax.Array], ja
         vstep=vstep,
         vreset=vreset,
         max_decisions=episode_decisions(cfg, env.max_steps),
+        teacher=load_teacher(cfg),
     )
+
+
+def check_teacher(cfg: TrainConfig) -> None:
+    """`teacher=` names a `model=state` run folder on the run's env (its saved config
+    read, nothing restored): a named error otherwise, before anything is written."""
+    if not cfg.teacher:
+        return
+    path = Path(cfg.teacher) / "config.yaml"
+    try:
+        saved = C.load_saved(path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"teacher={cfg.teacher!r} is invalid: no run folder's config at {path} ({e})") from None
+    if saved.model != "state" or saved.env != cfg.env:
+        raise ValueError(
+            f"teacher={cfg.teacher!r} is invalid: it is a model={saved.model} run on env={saved.env}; "
+            f"a teacher is a model=state run on env={cfg.env}"
+        )
+
+
+def load_teacher(cfg: TrainConfig) -> Callable | None:
+    """The teacher's policy (`teacher=`: the parameters of its best checkpoint, constants
+    of the traced program) as a function of a batch of true states mu [B, state] -> its
+    action distribution; None without a teacher."""
+    if not cfg.teacher:
+        return None
+    from ceril_jax.evaluate import load_run
+
+    check_teacher(cfg)
+    teacher_setup, teacher_runner = load_run(Path(cfg.teacher))
+    policy = make_policy(teacher_setup, teacher_runner.policy_params, deterministic=True)
+
+    def teacher(mu):
+        n = mu.shape[0]
+        _, out = policy(mu, None, teacher_setup.model.initial_carry(n), jnp.ones(n, bool), None)
+        # One distribution per decision (a Gaussian's log std is shared), so that the
+        # rollout stores it with each transition.
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape[-1:]), out.policy)
+
+    return teacher
 
 
 # ----------------------------------------------------------------------------- acting
@@ -601,6 +645,7 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
         events=info.get("n_events", jnp.zeros(n)).astype(jnp.float32),
         head_input=out.head_input,
         critic_state=jnp.zeros((n, 0)) if mu is None else mu,
+        teacher=jnp.zeros((n, 0)) if setup.teacher is None else setup.teacher(state.info["physics"]),
         dropped=info.get("n_dropped", jnp.zeros(n, jnp.int32)).astype(jnp.float32),
     )
     stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
