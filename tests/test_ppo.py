@@ -114,6 +114,11 @@ def test_interval_reward_integrates_with_continuous_discount():
     np.testing.assert_allclose(delta, [1.0, 0.6], rtol=1e-6)
 
 
+def decisions(x):
+    """A rollout's [T, E, ...] as [T * E, ...] (sizes named: its empty [T, E, 0] fields too)."""
+    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+
+
 def tiny(**overrides):
     """The tests' small CartPole run (tests/tiny.py), two updates a chunk, as a config."""
     args = TINY + ["updates_per_chunk=2"] + [f"{k}={v}" for k, v in overrides.items()]
@@ -389,7 +394,7 @@ def test_an_asymmetric_critic_reads_the_true_state():
     np.testing.assert_allclose(np.asarray(advantages), want, rtol=1e-4, atol=1e-4)
     # The heads' loss on the rollout: the values it reads are the rollout's (value loss
     # against its returns in NumPy), and so are the log-probs (approximate KL 0).
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj, advantages, returns))
+    flat = jax.tree.map(decisions, (traj, advantages, returns))
     _, metrics = losses.heads_loss(trainer.model.module, p, split_params(runner.params)[0], *flat)
     err = tr.value - np.asarray(returns)
     want_loss = np.mean(np.abs(err)) if p.value_loss == "l1" else 0.5 * np.mean(err**2)
@@ -439,7 +444,7 @@ def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_pa
     want = actor(mu, weights, len(cfg.net.hidden))
     np.testing.assert_allclose(np.asarray(traj.teacher.logits), want, rtol=1e-4, atol=1e-5)
 
-    flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (traj, *jax.jit(trainer.targets)(runner, traj)))
+    flat = jax.tree.map(decisions, (traj, *jax.jit(trainer.targets)(runner, traj)))
     heads = split_params(runner.params)[0]
     far = {**heads["actor_out"], "kernel": heads["actor_out"]["kernel"] * 300.0}
     heads = {**heads, "actor_out": far}  # an actor far from the near-uniform teacher
