@@ -5,7 +5,7 @@ seed: 0
 seeds: []
 total_steps: 720000
 out: results/ladder/cartpole/5-encoder_learning_rate/seed0
-resume: ''
+resume: results/ladder/cartpole/5-encoder_learning_rate/seed0
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20
@@ -107,4 +107,8 @@ provenance:
 - version: 0.1.0
   commit: 02cf763bbab54678e60211c9f42c3ea29474bbf9
   dirty: true
+  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
+- version: 0.1.0
+  commit: e84872c38ff06b9530591e12ea7178153cf4fe27
+  dirty: false
   cpu: AuthenticAMD / 25 / 17 / AMD EPYC
