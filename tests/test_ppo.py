@@ -115,8 +115,16 @@ def test_interval_reward_integrates_with_continuous_discount():
 
 
 def decisions(x):
-    """A rollout's [T, E, ...] as [T * E, ...] (sizes named: its empty [T, E, 0] fields too)."""
-    return x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
+    """A rollout's [T, E, ...] as [T * E, ...]."""
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def numpy_head(x, heads, name: str, layers: int):
+    """The tanh MLP `name` (actor, critic) of a model's head parameters, in NumPy."""
+    x = np.asarray(x, np.float64)
+    for i in range(layers):
+        x = np.tanh(x @ heads[f"{name}_{i}"]["kernel"] + heads[f"{name}_{i}"]["bias"])
+    return x @ heads[f"{name}_out"]["kernel"] + heads[f"{name}_out"]["bias"]
 
 
 def tiny(**overrides):
@@ -378,10 +386,7 @@ def test_an_asymmetric_critic_reads_the_true_state():
     heads = jax.tree.map(np.asarray, split_params(runner.params)[0])
 
     def critic(mu):
-        x = np.asarray(mu, np.float64)
-        for i in range(len(cfg.net.hidden)):
-            x = np.tanh(x @ heads[f"critic_{i}"]["kernel"] + heads[f"critic_{i}"]["bias"])
-        return (x @ heads["critic_out"]["kernel"] + heads["critic_out"]["bias"])[..., 0]
+        return numpy_head(mu, heads, "critic", len(cfg.net.hidden))[..., 0]
 
     tr = jax.tree.map(np.asarray, traj)
     np.testing.assert_array_equal(tr.critic_state, tr.physics)
@@ -434,14 +439,9 @@ def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_pa
     weights = jax.tree.map(np.asarray, split_params(saved.params)[0])
     stats = jax.tree.map(np.asarray, saved.normalizer[running.OBSERVATIONS])
 
-    def actor(x, heads, layers):
-        for i in range(layers):
-            x = np.tanh(x @ heads[f"actor_{i}"]["kernel"] + heads[f"actor_{i}"]["bias"])
-        return x @ heads["actor_out"]["kernel"] + heads["actor_out"]["bias"]
-
     mu = np.asarray(traj.physics, np.float64)
     mu = np.clip((mu - stats["mean"]) / np.sqrt(stats["var"] + 1e-8), -10, 10)
-    want = actor(mu, weights, len(cfg.net.hidden))
+    want = numpy_head(mu, weights, "actor", len(cfg.net.hidden))
     np.testing.assert_allclose(np.asarray(traj.teacher.logits), want, rtol=1e-4, atol=1e-5)
 
     flat = jax.tree.map(decisions, (traj, *jax.jit(trainer.targets)(runner, traj)))
@@ -449,7 +449,7 @@ def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_pa
     far = {**heads["actor_out"], "kernel": heads["actor_out"]["kernel"] * 300.0}
     heads = {**heads, "actor_out": far}  # an actor far from the near-uniform teacher
     loss, metrics = losses.heads_loss(trainer.model.module, cfg.ppo, heads, *flat)
-    student = actor(np.asarray(flat[0].head_input, np.float64), jax.tree.map(np.asarray, heads), len(cfg.net.hidden))
+    student = numpy_head(flat[0].head_input, jax.tree.map(np.asarray, heads), "actor", len(cfg.net.hidden))
     log_p, log_q = (x - np.log(np.exp(x).sum(-1, keepdims=True)) for x in (want.reshape(student.shape), student))
     kl = np.mean(np.sum(np.exp(log_p) * (log_p - log_q), -1))
     np.testing.assert_allclose(float(metrics["teacher_kl"]), kl, rtol=1e-4)

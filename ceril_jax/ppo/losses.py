@@ -85,8 +85,8 @@ def projection_error(projection, physics, target_stats, proj_normalize: bool):
 
 def with_teacher(loss, metrics, policy, mb, p: PPOConfig):
     """The PPO loss with `p.teacher_coef` times KL(teacher || actor) added, where the
-    rollout recorded a teacher's distributions (`teacher=`; else an empty array)."""
-    if isinstance(mb.teacher, jax.Array):
+    rollout recorded a teacher's distributions (`teacher=`; else None)."""
+    if mb.teacher is None:
         return loss, metrics
     kl = jnp.mean(mb.teacher.kl(policy))
     return loss + p.teacher_coef * kl, dict(metrics, teacher_kl=kl)
@@ -95,7 +95,8 @@ def with_teacher(loss, metrics, policy, mb, p: PPOConfig):
 def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stats):
     """End to end: the PPO loss and the weighted projection loss, through the encoder."""
     out = agent.apply(params, mb.obs, mb.carry, mb.reset, mb.valid, critic_state=mb.critic_state)
-    loss, metrics = with_teacher(*ppo_terms(out.policy, out.value, mb, advantages, returns, p), out.policy, mb, p)
+    loss, metrics = ppo_terms(out.policy, out.value, mb, advantages, returns, p)
+    loss, metrics = with_teacher(loss, metrics, out.policy, mb, p)
     proj = projection_error(out.projection, mb.physics, target_stats, p.proj_normalize)
     total = loss + p.proj_coef * proj
     return total, dict(metrics, projection_loss=proj, loss=total)
@@ -104,7 +105,8 @@ def joint_loss(agent, p: PPOConfig, params, mb, advantages, returns, target_stat
 def heads_loss(agent, p: PPOConfig, heads, mb, advantages, returns):
     """Detached encoder: the PPO loss of the heads on the inputs the rollout computed."""
     policy, value = agent.apply({"params": {"heads": heads}}, mb.head_input, mb.critic_state, method=agent.heads_only)
-    loss, metrics = with_teacher(*ppo_terms(policy, value, mb, advantages, returns, p), policy, mb, p)
+    loss, metrics = ppo_terms(policy, value, mb, advantages, returns, p)
+    loss, metrics = with_teacher(loss, metrics, policy, mb, p)
     return loss, dict(metrics, loss=loss)
 
 

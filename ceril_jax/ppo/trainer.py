@@ -250,7 +250,7 @@ class Transition(NamedTuple):
     dropped: jax.Array  # events an event list could not hold (0 without a list: volumes are exact)
     head_input: jax.Array  # what the heads read in the rollout (cached for the heads' epochs)
     critic_state: jax.Array  # [state_size] what an asymmetric critic read (`net.critic_input=state`), else [0]
-    teacher: Any  # the teacher's action distribution at mu (`teacher=`), else an empty [0] array
+    teacher: Any  # the teacher's action distribution at mu (`teacher=`), else None
 
 
 class EvalCarry(NamedTuple):
@@ -645,7 +645,7 @@ def rollout_step(setup: Setup, runner: Runner, _=None) -> tuple[Runner, Transiti
         events=info.get("n_events", jnp.zeros(n)).astype(jnp.float32),
         head_input=out.head_input,
         critic_state=jnp.zeros((n, 0)) if mu is None else mu,
-        teacher=jnp.zeros((n, 0)) if setup.teacher is None else setup.teacher(state.info["physics"]),
+        teacher=None if setup.teacher is None else setup.teacher(state.info["physics"]),
         dropped=info.get("n_dropped", jnp.zeros(n, jnp.int32)).astype(jnp.float32),
     )
     stats = Stats(ep_return * (1 - done), ep_length * (1 - done), discounted * (1 - done))
