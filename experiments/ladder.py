@@ -6,9 +6,9 @@
 Each rung applies one change of the recipe on top of every earlier one: normalised
 projection targets; the heads read the projection head's estimate; two estimates
 stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
-learning rates; N = 3 sub-steps; the critic on the true state; then the env's PPO
-settings instead of the authors' (whatever still differs, so that the last rung is the
-recipe itself; a test checks it).
+learning rates; N = 3 sub-steps; the critic on the true state; the event camera's
+contrast thresholds; then the env's PPO settings instead of the authors' (whatever still
+differs, so that the last rung is the recipe itself; a test checks both).
 A rung that changes nothing on an env is left out there. Each run trains at the env's
 budget into `out/<env>/<k>-<rung>/seed<S>/` (a finished run is kept, a killed one
 resumed, as the table does), on tuning seeds only. Prints, per rung, the final and best
@@ -43,8 +43,9 @@ CHANGES = (
     ("annealing", ("ppo.anneal_lr",)),
     ("N = 3", ("sim.substeps",)),
     ("critic on the state", ("net.critic_input",)),
+    ("event thresholds", ("events.threshold_pos", "events.threshold_neg")),
 )
-REST = "the env's PPO settings"  # the last rung: whatever else the recipe sets
+REST = "the env's PPO settings"  # the last rung: whatever else the recipe sets (`ppo.*` alone: a test checks it)
 # gymnasium's reward_threshold of each env (None: it has none).
 SOLVED = {"cartpole": 475.0, "pendulum": None, "mountaincar": -110.0}
 

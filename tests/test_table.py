@@ -145,7 +145,8 @@ def test_the_committed_paper_ceril_runs_are_the_paper_preset():
 @pytest.mark.parametrize("env", ["cartpole", "pendulum", "mountaincar"])
 def test_the_ladder_climbs_from_the_papers_model_to_the_recipe(env, monkeypatch):
     """experiments/ladder.py: the first rung is `ceril:paper`'s config, each rung adds
-    words to the one before it, and the last one is the recipe (`preset=best`) itself."""
+    words to the one before it, and the last one is the recipe (`preset=best`) itself,
+    reached from the one before it by PPO settings alone."""
     from pathlib import Path
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
@@ -162,6 +163,7 @@ def test_the_ladder_climbs_from_the_papers_model_to_the_recipe(env, monkeypatch)
         assert after[: len(before)] == before and len(after) > len(before)
     assert config(["preset=paper", *rungs[-1][1]]) == config(["preset=best"])
     assert rungs[-1][0] == ladder.REST and len(rungs) >= 6
+    assert all(word.startswith("ppo.") for word in rungs[-1][1][len(rungs[-2][1]) :])  # as REST's name says
 
 
 def test_table_names_a_bad_option(capsys, tmp_path):
