@@ -5,7 +5,7 @@ seed: 102
 seeds: []
 total_steps: 1000000
 out: results/runs/mountaincar/ceril_paper/seed102
-resume: ''
+resume: results/runs/mountaincar/ceril_paper/seed102
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20
@@ -107,4 +107,8 @@ provenance:
 - version: 0.1.0
   commit: 11051bea72a0dc292b7b1681245d8de836f9ba60
   dirty: true
+  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
+- version: 0.1.0
+  commit: 02916b6312811e9cf8c6d79e69f05d793384eb4f
+  dirty: false
   cpu: AuthenticAMD / 25 / 17 / AMD EPYC
