@@ -53,12 +53,11 @@ def load_config(argv: list[str]) -> C.TrainConfig:
     """The CLI config, or for `resume=DIR` the saved one with the `C.RESUMABLE` overrides;
     without `out=`, a new numbered folder `runs/<env>_<model>_<n>` (one process only)."""
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]  # the last one wins, as for any key
-    from ceril_jax.ppo.trainer import check_teacher, env_options
+    from ceril_jax.ppo.trainer import check_run_options
 
     if not resume or not resume[-1]:
         cfg = C.parse(argv)
-        env_options(cfg)  # the checks that need the env, before anything is written
-        check_teacher(cfg)
+        check_run_options(cfg)  # before anything is written
         if not cfg.out and not _coordinated(cfg):
             cfg = dataclasses.replace(cfg, out=str(numbered_folder(Path("runs"), f"{cfg.env}_{cfg.model}")))
         return cfg
@@ -80,8 +79,7 @@ def load_config(argv: list[str]) -> C.TrainConfig:
                 f"allowed keys on resume are {list(C.RESUMABLE)}; start a new run with a new out= instead"
             )
     cfg = C.parse(extra, base=saved)
-    env_options(cfg)
-    check_teacher(cfg)
+    check_run_options(cfg)
     return dataclasses.replace(cfg, resume=folder, out=folder)
 
 
@@ -525,9 +523,9 @@ def seed_configs(argv: list[str]) -> list[C.TrainConfig] | None:
     base = C.parse(argv)
     if not base.seeds:
         return None
-    from ceril_jax.ppo.trainer import env_options
+    from ceril_jax.ppo.trainer import check_run_options
 
-    env_options(base)  # the checks that need the env, as for one run
+    check_run_options(base)  # as for one run
     if any(a.startswith("seed=") for a in argv) or base.resume:
         raise ValueError("seed= cannot be given with seeds=, nor resume= (resume each seed's folder on its own)")
     if _coordinated(base):

@@ -411,12 +411,13 @@ def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_pa
     """teacher=: the rollout stores, at each decision, the teacher's action distribution
     at the true state mu (its actor in NumPy, from its saved parameters and input
     statistics); the heads' loss adds ppo.teacher_coef times the mean KL(teacher ||
-    actor), summed in NumPy from the two actors' logits."""
+    actor), summed in NumPy from the two actors' logits. A bad teacher is a named error
+    before anything is written, for one run and for seeds in one program."""
     from ceril_jax.evaluate import load_run
     from ceril_jax.ppo import losses
     from ceril_jax.ppo import normalize as running
     from ceril_jax.ppo.trainer import make_train, split_params
-    from ceril_jax.train import load_config, main
+    from ceril_jax.train import load_config, main, seed_configs
 
     teacher = tmp_path / "teacher"
     args = [*TINY, "model=state", "ppo.normalize_obs=true", "total_steps=64", "eval_points=1", f"out={teacher}"]
@@ -428,8 +429,9 @@ def test_a_teacher_labels_each_decision_and_its_kl_enters_the_actors_loss(tmp_pa
         saved.replace("model: state", "model: ceril").replace("_obs: true", "_obs: false")
     )
     for folder, why in ((tmp_path, "no run folder"), (events, "model=ceril run")):
-        with pytest.raises(ValueError, match=f"teacher=.*{why}"):
-            load_config([*TINY, f"teacher={folder}", f"out={tmp_path / 'never'}"])
+        for start in (load_config, seed_configs):  # one run, and seeds in one program
+            with pytest.raises(ValueError, match=f"teacher=.*{why}"):
+                start([*TINY, "seeds=10,11", f"teacher={folder}", f"out={tmp_path / 'never'}"])
     assert not (tmp_path / "never").exists()
     cfg = tiny(model="ceril", **{"net.head_input": "projection", "teacher": teacher, "ppo.teacher_coef": 2.0})
     trainer = make_train(cfg)

@@ -58,8 +58,8 @@ def event_camera(cfg: TrainConfig) -> ev.EventConfig:
 def env_options(cfg: TrainConfig) -> dict:
     """`sim.make`'s options for the config's env, checked as the env and the event camera
     check them (named errors, nothing built): the checks that need the env itself, which
-    `config.parse` leaves to where the env is built (`train.load_config` calls this
-    before anything is written)."""
+    `config.parse` leaves to where the env is built (`check_run_options` runs them before
+    anything is written)."""
     s = cfg.sim
     event_camera(cfg)  # it names its own bad fields
     options = dict(substeps=s.substeps, resolution=(s.height, s.width), crop=s.crop)
@@ -413,6 +413,14 @@ def check_teacher(cfg: TrainConfig) -> None:
             f"teacher={cfg.teacher!r} is invalid: it is a model={saved.model} run on env={saved.env}; "
             f"a teacher is a model=state run on env={cfg.env}"
         )
+
+
+def check_run_options(cfg: TrainConfig) -> None:
+    """The checks that need more than the config: the env's and the event camera's
+    (`env_options`) and a teacher's run folder (`check_teacher`). Named errors, nothing
+    built; `train` calls this for every way a run starts, before anything is written."""
+    env_options(cfg)
+    check_teacher(cfg)
 
 
 def load_teacher(cfg: TrainConfig) -> Callable | None:
