@@ -452,10 +452,12 @@ BEST: dict[Any, dict[str, Any]] = {
     # event bins) per decision instead of five: as good a final policy, in less wall time.
     # The critic reads the true state (acting still needs only events): first 475 at
     # 288k / 182k / 288k env steps instead of 450k / 409k / 368k, finals 500.0 on all three.
+    # The heads read the last four estimates, not two: first 475 at 169k / 133k / 182k env
+    # steps instead of 278k / 194k / 300k (evaluations every 12k, docs/RESULTS.md).
     ("cartpole", "ceril"): {
         "sim": {"substeps": 3},
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
-        "net": {"head_input": "projection", "head_stack": 2, "integrate": 1.0, "critic_input": "state"},
+        "net": {"head_input": "projection", "head_stack": 4, "integrate": 1.0, "critic_input": "state"},
     },
     ("cartpole", "state"): {"ppo": {"num_envs": 8, "epochs": 20, "minibatch_size": 256, "anneal_lr": True}},
     "pendulum": {

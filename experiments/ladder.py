@@ -4,8 +4,8 @@
     python experiments/ladder.py [envs=cartpole,pendulum] [seeds=0] [out=results/ladder] [train=true]
 
 Each rung applies one change of the recipe on top of every earlier one: normalised
-projection targets; the heads read the projection head's estimate; two estimates
-stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
+projection targets; the heads read the projection head's estimate; the estimates of
+the last decisions stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
 learning rates; N = 3 sub-steps; the critic on the true state; the event camera's
 contrast thresholds; then the env's PPO settings instead of the authors' (whatever still
 differs, so that the last rung is the recipe itself; a test checks both).
@@ -102,8 +102,8 @@ def cells(opts: Options) -> list[tuple[int, str, table.Cell]]:
     return out
 
 
-def summary_row(env: str, name: str, runs: list[table.Cell]) -> str:
-    done = [c for c in runs if table.status(c, {}) == "done"]
+def summary_row(env: str, name: str, runs: list[table.Cell], stale: dict) -> str:
+    done = [c for c in runs if table.status(c, stale) == "done"]
     finals = [json.loads((c.folder / "eval.json").read_text())["mean_return"] for c in done]
     evals = [json.loads((c.folder / "evals.json").read_text()) for c in done]
     bests = [max(e["mean_return"] for e in ev) for ev in evals]
@@ -132,10 +132,19 @@ def summary_row(env: str, name: str, runs: list[table.Cell]) -> str:
 
 def ladder(opts: Options) -> int:
     todo = cells(opts)
+    # A rung's folder trained at other settings (a recipe changed since) is neither
+    # counted nor trained over: what it holds is kept.
+    stale = table.stale_cells([cell for _, _, cell in todo])
+    for cell, keys in stale.items():
+        print(
+            f"[ladder] {cell.folder}: trained with other settings than its rung ({', '.join(keys)}); "
+            "left as it is and out of the ladder: move it away to rerun it",
+            flush=True,
+        )
     failed = []
     if opts.train:
         for _, _, cell in todo:
-            state = table.status(cell, {})
+            state = table.status(cell, stale)
             if state in ("new", "resume", "extend"):
                 code, log = table.train(cell, state)
                 failed += [log] if code else []
@@ -145,7 +154,7 @@ def ladder(opts: Options) -> int:
     ]
     for env in opts.envs:
         for k, (name, _) in enumerate(rungs(env)):
-            lines.append(summary_row(env, name, [c for i, _, c in todo if c.env == env and i == k]))
+            lines.append(summary_row(env, name, [c for i, _, c in todo if c.env == env and i == k], stale))
     text = "\n".join(lines) + "\n"
     Path(opts.out).mkdir(parents=True, exist_ok=True)
     (Path(opts.out) / "ladder.md").write_text(text)

@@ -166,6 +166,32 @@ def test_the_ladder_climbs_from_the_papers_model_to_the_recipe(env, monkeypatch)
     assert all(word.startswith("ppo.") for word in rungs[-1][1][len(rungs[-2][1]) :])  # as REST's name says
 
 
+def test_the_ladder_leaves_out_a_rung_trained_at_other_settings(tmp_path, monkeypatch, capsys):
+    """A rung's folder whose run was trained at other settings than the rung's (a recipe
+    changed since) is neither counted in the ladder nor trained over."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
+    import ladder
+
+    argv = ["envs=cartpole", "seeds=0", f"out={tmp_path}", "train=false"]
+    (_, _, current), (_, _, changed) = ladder.cells(cli.parse(ladder.Options, argv))[:2]
+    for cell, extra, final in ((current, [], 100.0), (changed, ["ppo.epochs=3"], 200.0)):
+        cell.folder.mkdir(parents=True)
+        OmegaConf.save(OmegaConf.create(C.to_dict(C.parse([*cell.argv, *extra]))), cell.folder / "config.yaml")
+        (cell.folder / "eval.json").write_text(json.dumps({"status": "finished", "mean_return": final}))
+        (cell.folder / "evals.json").write_text(json.dumps([{"mean_return": final, "env_steps": 1000.0}]))
+    saved = (changed.folder / "config.yaml").read_text()
+    assert ladder.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| cartpole | the paper's model | 1 of 1 | 100.0 |" in printed
+    assert "| cartpole | normalised targets | 0 of 1 | not run |" in printed
+    assert f"{changed.folder}: trained with other settings than its rung (ppo.epochs)" in printed
+    assert (changed.folder / "config.yaml").read_text() == saved
+
+
 def test_table_names_a_bad_option(capsys, tmp_path):
     assert table.main(["models=resnet", f"out={tmp_path}"]) == 2
     assert "models" in capsys.readouterr().err

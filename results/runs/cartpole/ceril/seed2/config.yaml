@@ -4,7 +4,7 @@ preset: best
 seed: 2
 seeds: []
 total_steps: 720000
-out: results/time_to_solve/runs/cartpole/ceril/seed2
+out: results/runs/cartpole/ceril/seed2
 resume: ''
 updates_per_chunk: 10
 eval_points: 20
@@ -13,6 +13,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 init_encoder: ''
+teacher: ''
 cache: true
 cache_dir: ''
 sim:
@@ -67,7 +68,7 @@ net:
   sparse_blocks: 16
   detach_encoder: null
   head_input: projection
-  head_stack: 2
+  head_stack: 4
   critic_input: state
 ppo:
   num_envs: 64
@@ -89,6 +90,7 @@ ppo:
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: true
   normalize_obs: false
   normalize_targets: false
@@ -103,6 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 5cc7993532e580564c879201d413982542b9994e
+  commit: 3215918d7f8f861f9866dc871f15d97c0357c5e9
   dirty: true
   cpu: AuthenticAMD / 25 / 17 / AMD EPYC
