@@ -193,6 +193,17 @@ def stale_cells(cells: list[Cell]) -> dict:
     return {cell: keys for cell in cells if (keys := differences(cell, wanted[cell]))}
 
 
+def name_stale(stale: dict, report: str, settings: str) -> None:
+    """Print each folder of `stale` (`stale_cells`), whose run trained at other settings
+    than `settings`: kept as it is, out of `report` (the table, the ladder)."""
+    for cell, keys in stale.items():
+        print(
+            f"[{report}] {cell.folder}: trained with other settings than {settings} ({', '.join(keys)}); "
+            f"left as it is and out of the {report}: move it away to rerun it",
+            flush=True,
+        )
+
+
 def status(cell: Cell, stale: dict) -> str:
     """'done', 'stale', 'extend', 'short' (finished at a smaller budget, annealed over it),
     'resume' or 'new' (`stale`: the cells whose folder holds a run at other settings)."""
@@ -617,14 +628,9 @@ def build(opts: Options) -> int:
     except ValueError as e:
         raise cli.UsageError(e) from None
     states = {cell: status(cell, stale) for cell in cells}
+    name_stale(stale, "table", "the current preset")
     for cell in cells:
-        if states[cell] == "stale":
-            print(
-                f"[table] {cell.folder}: trained with other settings than the current preset ({', '.join(stale[cell])}); "
-                "left as it is and out of the table: move it away to rerun it",
-                flush=True,
-            )
-        elif states[cell] == "short":
+        if states[cell] == "short":
             print(
                 f"[table] {cell.folder}: finished at total_steps={_saved_config(cell.folder)['total_steps']} with "
                 "the learning rate annealed over it; extending it would not follow the larger budget's schedule: "

@@ -135,12 +135,7 @@ def ladder(opts: Options) -> int:
     # A rung's folder trained at other settings (a recipe changed since) is neither
     # counted nor trained over: what it holds is kept.
     stale = table.stale_cells([cell for _, _, cell in todo])
-    for cell, keys in stale.items():
-        print(
-            f"[ladder] {cell.folder}: trained with other settings than its rung ({', '.join(keys)}); "
-            "left as it is and out of the ladder: move it away to rerun it",
-            flush=True,
-        )
+    table.name_stale(stale, "ladder", "its rung")
     failed = []
     if opts.train:
         for _, _, cell in todo:
