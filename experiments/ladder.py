@@ -81,6 +81,8 @@ class Options:
     """the ladder's folder"""
     train: bool = True
     """train the missing runs (false: report the finished ones)"""
+    table: str = "results"
+    """the table's folder (`python -m ceril_jax.table out=`), whose `ceril` runs are the last rung's"""
 
     def __post_init__(self):
         for env in self.envs:
@@ -96,6 +98,9 @@ def cells(opts: Options) -> list[tuple[int, str, table.Cell]]:
         for k, (name, words) in enumerate(rungs(env)):
             slug = f"{k}-" + "".join(c if c.isalnum() else "_" for c in name).strip("_")
             for seed in opts.seeds:
+                if name == REST:  # the recipe: the table's run (its words give `preset=best`, a test checks)
+                    out.append((k, name, table.grid([env], ["ceril"], [seed], 1.0, Path(opts.table))[0]))
+                    continue
                 folder = Path(opts.out) / env / slug / f"seed{seed}"
                 argv = (f"env={env}", "model=ceril", "preset=paper", *words, f"seed={seed}", f"out={folder}")
                 out.append((k, name, table.Cell(env, "ceril", seed, folder, argv, steps)))

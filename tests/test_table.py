@@ -190,6 +190,9 @@ def test_the_ladder_leaves_out_a_rung_trained_at_other_settings(tmp_path, monkey
     assert "| cartpole | normalised targets | 0 of 1 | not run |" in printed
     assert f"{changed.folder}: trained with other settings than its rung (ppo.epochs)" in printed
     assert (changed.folder / "config.yaml").read_text() == saved
+    # the last rung, the recipe itself, is the table's run of that seed, not a copy of it
+    *_, (_, name, last) = ladder.cells(cli.parse(ladder.Options, [*argv, f"table={tmp_path}"]))
+    assert name == ladder.REST and last.folder == tmp_path / "runs" / "cartpole" / "ceril" / "seed0"
 
 
 def test_table_names_a_bad_option(capsys, tmp_path):
