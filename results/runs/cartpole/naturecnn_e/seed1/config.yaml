@@ -2,15 +2,20 @@ env: cartpole
 model: naturecnn_e
 preset: best
 seed: 1
+seeds: []
 total_steps: 720000
 out: results/runs/cartpole/naturecnn_e/seed1
 resume: ''
 updates_per_chunk: 10
-eval_every: 2
+eval_points: 20
 eval_episodes: 20
 eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
+init_encoder: ''
+teacher: ''
+cache: true
+cache_dir: ''
 sim:
   substeps: 5
   height: 40
@@ -21,6 +26,10 @@ sim:
   - 0.2
   - 0.8
   physics_index: []
+  disturbance:
+    rate: 0.0
+    magnitude: 0.0
+    target: ''
 events:
   threshold_pos: 0.1
   threshold_neg: 0.1
@@ -60,6 +69,7 @@ net:
   detach_encoder: null
   head_input: features
   head_stack: 1
+  critic_input: heads
 ppo:
   num_envs: 64
   num_steps: 32
@@ -73,12 +83,14 @@ ppo:
   proj_fraction: 1.0
   proj_minibatch_size: 0
   warmup_updates: 0
+  heads_gate: 0.0
   proj_sequence: 1
   minibatch_size: 512
   clip: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: false
   normalize_targets: false
@@ -86,7 +98,13 @@ ppo:
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
+  time_weighting: false
 distributed:
   coordinator: ''
   num_processes: 0
   process_id: -1
+provenance:
+- version: 0.1.0
+  commit: 26cd423467cbcfb1f69b91fba7b6741aa50af8a7
+  dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC
