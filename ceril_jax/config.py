@@ -498,8 +498,11 @@ BEST: dict[Any, dict[str, Any]] = {
     # Forty epochs and both learning rates annealed (the heads read four numbers, so their
     # epochs cost little beside the encoder's pass): finals -104.1 / -99.4 / -101.5; twenty
     # gave -107.3 / -109.8 / -112.5, the zoo's four unannealed -112.8 / -126.5 / -118.1.
+    # An entropy bonus keeps the policy exploring until an episode first reaches the flag:
+    # without it one tuning seed in three never did (finals -200.0 / -113.9 / -101.2; with
+    # it -99.9 / -106.2 / -103.5).
     ("mountaincar", "ceril"): {
-        "ppo": {"normalize_targets": True, "encoder_lr": 1e-3, "epochs": 40, "anneal_lr": True},
+        "ppo": {"normalize_targets": True, "encoder_lr": 1e-3, "epochs": 40, "anneal_lr": True, "ent_coef": 0.01},
         "net": {"head_input": "projection", "head_stack": 2},
     },
     "pong": {"ppo": PAPER_PPO["pong"]},

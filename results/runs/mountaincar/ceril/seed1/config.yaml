@@ -4,7 +4,7 @@ preset: best
 seed: 1
 seeds: []
 total_steps: 1000000
-out: results/runs/mountaincar/ceril/seed1
+out: results/variants/mountaincar_ceril_ent001/seed1
 resume: ''
 updates_per_chunk: 10
 eval_points: 20
@@ -87,7 +87,7 @@ ppo:
   proj_sequence: 1
   minibatch_size: 64
   clip: 0.2
-  ent_coef: 0.0
+  ent_coef: 0.01
   vf_coef: 0.5
   proj_coef: 1.0
   teacher_coef: 1.0
@@ -105,6 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 26cd423467cbcfb1f69b91fba7b6741aa50af8a7
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
   dirty: true
   cpu: AuthenticAMD / 26 / 2 / AMD EPYC
