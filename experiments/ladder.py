@@ -7,7 +7,7 @@ Each rung applies one change of the recipe on top of every earlier one: normalis
 projection targets; the heads read the projection head's estimate; the estimates of
 the last decisions stacked; the event-integral channel; the encoder's own learning rate; the epochs; annealed
 learning rates; N = 3 sub-steps; the critic on the true state; the event camera's
-contrast thresholds; then the env's PPO settings instead of the authors' (whatever still
+contrast thresholds; an entropy bonus; then the env's PPO settings instead of the authors' (whatever still
 differs, so that the last rung is the recipe itself; a test checks both).
 A rung that changes nothing on an env is left out there. Each run trains at the env's
 budget into `out/<env>/<k>-<rung>/seed<S>/` (a finished run is kept, a killed one
@@ -44,6 +44,7 @@ CHANGES = (
     ("N = 3", ("sim.substeps",)),
     ("critic on the state", ("net.critic_input",)),
     ("event thresholds", ("events.threshold_pos", "events.threshold_neg")),
+    ("entropy bonus", ("ppo.ent_coef",)),
 )
 REST = "the env's PPO settings"  # the last rung: whatever else the recipe sets (`ppo.*` alone: a test checks it)
 # gymnasium's reward_threshold of each env (None: it has none).
