@@ -393,8 +393,10 @@ def code_verdicts(cells: list[Cell], stale: dict, out: Path) -> dict[Path, str]:
     (they share its config but the seed: the same program; a run started on modified
     files is its own group). The verdicts are kept in out/fingerprints.json
     under the training code's digest, so that a rebuild trains nothing until the code
-    changes. A run with no record of its first update has no verdict (older code)."""
+    changes; each as it comes, so that a rebuild stopped part way keeps the ones it
+    reached. A run with no record of its first update has no verdict (older code)."""
     from ceril_jax import fingerprint
+    from ceril_jax.run_folder import atomic_write
 
     path, digest = out / FINGERPRINTS, provenance.training_code_digest()
     kept = json.loads(path.read_text()).get(digest, {}) if path.exists() else {}
@@ -414,17 +416,16 @@ def code_verdicts(cells: list[Cell], stale: dict, out: Path) -> dict[Path, str]:
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
         name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(recorded[probe], sort_keys=True)}"
-        if name not in kept:
+        if name in kept:
+            verdicts[name] = kept[name]
+        else:
             print(f"[table] {probe.folder}: its first update trained again on this code", flush=True)
-        verdicts[name] = kept[name] if name in kept else fingerprint.verdict(probe.folder)
+            kept[name] = verdicts[name] = fingerprint.verdict(probe.folder)
+            out.mkdir(parents=True, exist_ok=True)  # the other envs' and rows' verdicts kept too
+            atomic_write(path, json.dumps({digest: kept}, indent=1, sort_keys=True) + "\n")
         if isinstance(verdicts[name], bool):  # kept before verdicts had three answers
             verdicts[name] = fingerprint.SAME if verdicts[name] else fingerprint.OLDER
         by_folder.update((c.folder, verdicts[name]) for c in members)
-    if verdicts.keys() - kept.keys():  # the other envs' and rows' verdicts kept too
-        from ceril_jax.run_folder import atomic_write
-
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, json.dumps({digest: kept | verdicts}, indent=1, sort_keys=True) + "\n")
     return by_folder
 
 

@@ -252,6 +252,41 @@ def test_rows_count_the_runs_this_code_would_not_train_to_their_numbers(tmp_path
     assert not fingerprint.same_numbers(first)
 
 
+def test_a_rebuild_stopped_while_it_checks_keeps_the_verdicts_it_reached(tmp_path, monkeypatch):
+    """Each run's first update is trained again in turn (a minute or more each): a rebuild
+    stopped part way keeps the verdicts it had, and the next one checks only the rest."""
+    from omegaconf import OmegaConf
+
+    from ceril_jax import fingerprint
+
+    cells = table.grid(["cartpole"], ["state"], [10, 11], 1.0, tmp_path)
+    for cell in cells:  # two runs started on modified files: each checked on its own
+        cell.folder.mkdir(parents=True)
+        OmegaConf.save(
+            OmegaConf.create({"provenance": [{"commit": "c0ffee", "dirty": True}]}), cell.folder / "config.yaml"
+        )
+        (cell.folder / "eval.json").write_text(json.dumps({"first_update": {"update": 1.0, "loss": 0.5 + cell.seed}}))
+    first, second = (c.folder for c in cells)
+    checked = []
+
+    def stopped_at_the_second(folder):
+        checked.append(folder)
+        if folder == second:
+            raise KeyboardInterrupt
+        return fingerprint.SAME
+
+    monkeypatch.setattr(fingerprint, "verdict", stopped_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        table.code_verdicts(cells, {}, tmp_path)
+    kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())[provenance.training_code_digest()]
+    assert [name.split()[0] for name in kept] == ["runs/cartpole/state/seed10"] and list(kept.values()) == ["same"]
+
+    checked.clear()
+    monkeypatch.setattr(fingerprint, "verdict", lambda folder: checked.append(folder) or fingerprint.OLDER)
+    assert table.code_verdicts(cells, {}, tmp_path) == {first: fingerprint.SAME, second: fingerprint.OLDER}
+    assert checked == [second]
+
+
 def test_the_first_update_is_compared_exactly_on_its_cpu_and_to_rounding_on_another(tmp_path, monkeypatch):
     """XLA compiles for the host's CPU: on the CPU the run started on its first update
     must come back exactly (else older code); on another (or an unrecorded) one, to
