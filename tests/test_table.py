@@ -269,14 +269,17 @@ def test_a_rebuild_stopped_while_it_checks_keeps_the_verdicts_it_reached(tmp_pat
     first, second = (c.folder for c in cells)
     checked = []
 
+    class Stopped(Exception):  # the rebuild stopped (a kill, Ctrl-C) while it checks the second
+        pass
+
     def stopped_at_the_second(folder):
         checked.append(folder)
         if folder == second:
-            raise KeyboardInterrupt
+            raise Stopped
         return fingerprint.SAME
 
     monkeypatch.setattr(fingerprint, "verdict", stopped_at_the_second)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Stopped):
         table.code_verdicts(cells, {}, tmp_path)
     kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())[provenance.training_code_digest()]
     assert [name.split()[0] for name in kept] == ["runs/cartpole/state/seed10"] and list(kept.values()) == ["same"]

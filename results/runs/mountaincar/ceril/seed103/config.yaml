@@ -2,6 +2,7 @@ env: mountaincar
 model: ceril
 preset: best
 seed: 103
+seeds: []
 total_steps: 1000000
 out: results/runs/mountaincar/ceril/seed103
 resume: ''
@@ -11,6 +12,10 @@ eval_episodes: 20
 eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
+init_encoder: ''
+teacher: ''
+cache: true
+cache_dir: ''
 sim:
   substeps: 5
   height: 40
@@ -64,6 +69,7 @@ net:
   detach_encoder: null
   head_input: projection
   head_stack: 2
+  critic_input: heads
 ppo:
   num_envs: 16
   num_steps: 16
@@ -77,12 +83,14 @@ ppo:
   proj_fraction: 1.0
   proj_minibatch_size: 0
   warmup_updates: 0
+  heads_gate: 0.0
   proj_sequence: 1
   minibatch_size: 64
   clip: 0.2
-  ent_coef: 0.0
+  ent_coef: 0.01
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: false
   normalize_targets: true
@@ -97,5 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: e9e08ad57dbdc66ae3172397e40aea6c6fad9cb9
-  dirty: false
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
+  dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC

@@ -2,15 +2,20 @@ env: mountaincar
 model: state
 preset: best
 seed: 0
+seeds: []
 total_steps: 1000000
 out: results/runs/mountaincar/state/seed0
 resume: ''
 updates_per_chunk: 10
-eval_every: 2
+eval_points: 20
 eval_episodes: 20
 eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
+init_encoder: ''
+teacher: ''
+cache: true
+cache_dir: ''
 sim:
   substeps: 5
   height: 40
@@ -21,6 +26,10 @@ sim:
   - 0.0
   - 1.0
   physics_index: []
+  disturbance:
+    rate: 0.0
+    magnitude: 0.0
+    target: ''
 events:
   threshold_pos: 0.2
   threshold_neg: 0.2
@@ -56,10 +65,11 @@ net:
   - 1.0
   padding: valid
   integrate: 0.0
-  sparse_blocks: 32
+  sparse_blocks: 16
   detach_encoder: null
   head_input: features
   head_stack: 1
+  critic_input: heads
 ppo:
   num_envs: 16
   num_steps: 16
@@ -73,12 +83,14 @@ ppo:
   proj_fraction: 1.0
   proj_minibatch_size: 0
   warmup_updates: 0
+  heads_gate: 0.0
   proj_sequence: 1
   minibatch_size: 64
   clip: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: true
   normalize_targets: false
@@ -86,7 +98,13 @@ ppo:
   max_grad_norm: 0.5
   value_loss: mse
   normalize_advantages: true
+  time_weighting: false
 distributed:
   coordinator: ''
   num_processes: 0
   process_id: -1
+provenance:
+- version: 0.1.0
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
+  dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC
