@@ -13,6 +13,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 init_encoder: ''
+teacher: ''
 cache: true
 cache_dir: ''
 sim:
@@ -68,6 +69,7 @@ net:
   detach_encoder: null
   head_input: features
   head_stack: 1
+  critic_input: heads
 ppo:
   num_envs: 4
   num_steps: 1024
@@ -88,6 +90,7 @@ ppo:
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: false
   normalize_targets: false
@@ -102,5 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: cacc12f650e86137c9f02f60617a9cfbfd060c3b
-  dirty: false
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
+  dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC

@@ -5,7 +5,7 @@ seed: 102
 seeds: []
 total_steps: 400000
 out: results/runs/pendulum/ceril_paper/seed102
-resume: results/runs/pendulum/ceril_paper/seed102
+resume: ''
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20
@@ -13,6 +13,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 init_encoder: ''
+teacher: ''
 cache: true
 cache_dir: ''
 sim:
@@ -68,6 +69,7 @@ net:
   detach_encoder: null
   head_input: features
   head_stack: 1
+  critic_input: heads
 ppo:
   num_envs: 4
   num_steps: 1024
@@ -88,6 +90,7 @@ ppo:
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: false
   normalize_targets: false
@@ -102,11 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 7dc20be08b1f9b6fc31b611247a65b4c29d29b29
-  dirty: false
-- version: 0.1.0
-  commit: fe2b497fdb0e738a8bd5e988c324c6d31c3d92e1
-  dirty: false
-- version: 0.1.0
-  commit: 0489d16fa69dc34d23372625946a3a2895f1d867
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
   dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC

@@ -5,7 +5,7 @@ seed: 103
 seeds: []
 total_steps: 400000
 out: results/runs/pendulum/ceril_paper/seed103
-resume: results/runs/pendulum/ceril_paper/seed103
+resume: ''
 updates_per_chunk: 10
 eval_points: 20
 eval_episodes: 20
@@ -13,6 +13,7 @@ eval_deterministic: true
 tb_video_decisions: 50
 devices: 0
 init_encoder: ''
+teacher: ''
 cache: true
 cache_dir: ''
 sim:
@@ -89,6 +90,7 @@ ppo:
   ent_coef: 0.0
   vf_coef: 0.5
   proj_coef: 1.0
+  teacher_coef: 1.0
   proj_normalize: false
   normalize_obs: false
   normalize_targets: false
@@ -103,11 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: c3d17ac7c10e2e9b987440c96206d526dde1a476
+  commit: c4ae967bcde83d47b3e33fa74e79f9be0b536b46
   dirty: true
-- version: 0.1.0
-  commit: 76b936e6b39bb4bf8473debdf41a6af140ddbb8b
-  dirty: true
-- version: 0.1.0
-  commit: ecb70528abf63e19181c7e8fb1eec69b3594f563
-  dirty: true
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC
