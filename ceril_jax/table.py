@@ -412,20 +412,19 @@ def code_verdicts(cells: list[Cell], stale: dict, out: Path) -> dict[Path, str]:
         # a run started on modified files shares its code with no other run for certain
         same_code = json.dumps(started, sort_keys=True) if started.get("dirty") is False else str(cell.folder)
         groups.setdefault((cell.env, cell.model, same_code), []).append(cell)
-    verdicts, by_folder = {}, {}
+    by_folder = {}
     for members in groups.values():
         probe = min(members, key=lambda c: c.seed)
         name = f"{probe.folder.relative_to(out).as_posix()} {json.dumps(recorded[probe], sort_keys=True)}"
-        if name in kept:
-            verdicts[name] = kept[name]
-        else:
+        if name not in kept:
             print(f"[table] {probe.folder}: its first update trained again on this code", flush=True)
-            kept[name] = verdicts[name] = fingerprint.verdict(probe.folder)
+            kept[name] = fingerprint.verdict(probe.folder)
             out.mkdir(parents=True, exist_ok=True)  # the other envs' and rows' verdicts kept too
             atomic_write(path, json.dumps({digest: kept}, indent=1, sort_keys=True) + "\n")
-        if isinstance(verdicts[name], bool):  # kept before verdicts had three answers
-            verdicts[name] = fingerprint.SAME if verdicts[name] else fingerprint.OLDER
-        by_folder.update((c.folder, verdicts[name]) for c in members)
+        verdict = kept[name]
+        if isinstance(verdict, bool):  # kept before verdicts had three answers
+            verdict = fingerprint.SAME if verdict else fingerprint.OLDER
+        by_folder.update((c.folder, verdict) for c in members)
     return by_folder
 
 

@@ -281,6 +281,7 @@ def test_a_rebuild_stopped_while_it_checks_keeps_the_verdicts_it_reached(tmp_pat
     monkeypatch.setattr(fingerprint, "verdict", stopped_at_the_second)
     with pytest.raises(Stopped):
         table.code_verdicts(cells, {}, tmp_path)
+    assert checked == [first, second]
     kept = json.loads((tmp_path / table.FINGERPRINTS).read_text())[provenance.training_code_digest()]
     assert [name.split()[0] for name in kept] == ["runs/cartpole/state/seed10"] and list(kept.values()) == ["same"]
 
