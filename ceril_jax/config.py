@@ -454,7 +454,11 @@ BEST: dict[Any, dict[str, Any]] = {
     # 288k / 182k / 288k env steps instead of 450k / 409k / 368k, finals 500.0 on all three.
     # The heads read the last four estimates, not two: first 475 at 169k / 133k / 182k env
     # steps instead of 278k / 194k / 300k (evaluations every 12k, docs/RESULTS.md).
+    # A contrast threshold of 0.02, not 0.1 (about five times the events, the pole's small
+    # moves resolved): first 475 at 98k / 157k / 108k env steps instead of 157k / 157k /
+    # 182k, at the same cost per update.
     ("cartpole", "ceril"): {
+        "events": {"threshold_pos": 0.02, "threshold_neg": 0.02},
         "sim": {"substeps": 3},
         "ppo": {"epochs": 10, "proj_epochs": 1, "encoder_lr": 6e-3, "proj_normalize": True, "anneal_lr": True},
         "net": {"head_input": "projection", "head_stack": 4, "integrate": 1.0, "critic_input": "state"},

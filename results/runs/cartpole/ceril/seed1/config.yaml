@@ -4,7 +4,7 @@ preset: best
 seed: 1
 seeds: []
 total_steps: 720000
-out: results/runs/cartpole/ceril/seed1
+out: results/variants/cartpole_ceril_c002/seed1
 resume: ''
 updates_per_chunk: 10
 eval_points: 20
@@ -15,7 +15,7 @@ devices: 0
 init_encoder: ''
 teacher: ''
 cache: true
-cache_dir: ''
+cache_dir: /tmp/cache_c002
 sim:
   substeps: 3
   height: 40
@@ -31,8 +31,8 @@ sim:
     magnitude: 0.0
     target: ''
 events:
-  threshold_pos: 0.1
-  threshold_neg: 0.1
+  threshold_pos: 0.02
+  threshold_neg: 0.02
   refractory: 0.0
   mismatch_sigma: 0.0
   threshold_noise: 0.0
@@ -105,6 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 3215918d7f8f861f9866dc871f15d97c0357c5e9
-  dirty: true
-  cpu: AuthenticAMD / 25 / 17 / AMD EPYC
+  commit: 6b84280c179a63cad795c7c7b9804d74c0edebb3
+  dirty: false
+  cpu: AuthenticAMD / 26 / 2 / AMD EPYC
