@@ -20,7 +20,9 @@ and second command would be: into an empty compilation cache of its own (cold), 
 again into a new folder with the programs the first left there (warm), both as
 `python -m ceril_jax.train env=cartpole seed=S` (the README's main command, its default
 preset), under `out/time_to_solve_starts/<cold|warm>/seed<S>/`; their times count from
-each command's start. A finished pair is reused; an unfinished one is trained again.
+each command's start. A finished pair is reused; an unfinished one is trained again; a
+pair trained at other settings than the command's (a preset changed since) is named and
+left as it is: move it away to train the pair again.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ceril_jax import cli, table
+from ceril_jax import config as C
 from ceril_jax.timing import machine
 
 SOLVED = 475.0
@@ -99,10 +102,27 @@ def main(argv: list[str]) -> int:
 STARTS = ("cold", "warm")
 
 
+def start_cells(out: Path, seed: int) -> list[table.Cell]:
+    """One seed's cold- and warm-cache runs of the README's main command, in `STARTS` order."""
+    argv = ("env=cartpole", f"seed={seed}")
+    steps = C.parse(list(argv)).total_steps
+    return [
+        table.Cell("cartpole", "ceril", seed, out / "time_to_solve_starts" / start / f"seed{seed}", argv, steps)
+        for start in STARTS
+    ]
+
+
 def cold_and_warm(out: Path, seed: int, train: bool) -> dict[str, Path]:
     """The folders of one seed's cold- and warm-cache runs of the README's main command,
-    trained (both, the cold one first, into a cache of their own) unless both finished."""
-    folders = {start: out / "time_to_solve_starts" / start / f"seed{seed}" for start in STARTS}
+    trained (both, the cold one first, into a cache of their own) unless both finished;
+    none where a folder holds a run at other settings than the command's (a preset
+    changed since): it is named and kept, as the table keeps its stale runs."""
+    cells = start_cells(out, seed)
+    stale = table.stale_cells(cells)
+    if stale:
+        table.name_stale(stale, "time_to_solve", "the README's main command")
+        return {}
+    folders = {start: cell.folder for start, cell in zip(STARTS, cells)}
     if not train or all((f / "eval.json").exists() for f in folders.values()):
         return folders
     cache = Path(tempfile.mkdtemp(prefix="ceril_jax_cache_"))

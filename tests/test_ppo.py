@@ -305,8 +305,9 @@ def test_sequence_projection_loss_matches_single_decisions():
     _, traj = jax.jit(single.rollout)(runner)
     assert np.asarray(traj.reset)[1:][np.arange(1, 60) % 4 != 0].any()  # an episode starts inside a sequence
     want = single.projection_loss(runner.params, runner.normalizer, traj)
-    # The rollout keeps the event counts as bytes: the encoder reads the same numbers.
-    assert traj.obs.dtype == jnp.uint8 and float(traj.obs.max()) > 1
+    # The rollout keeps the event counts as small unsigned integers (uint16 at the CartPole
+    # preset's C = 0.02, whose counts can pass 255): the encoder reads the same numbers.
+    assert traj.obs.dtype in (jnp.uint8, jnp.uint16) and float(traj.obs.max()) > 1
     as_float = single.projection_loss(runner.params, {}, traj._replace(obs=traj.obs.astype(jnp.float32)))
     np.testing.assert_array_equal(as_float, want)
     got = make_train(tiny(**steps, **{"ppo.proj_sequence": 4})).projection_loss(runner.params, {}, traj)

@@ -195,6 +195,37 @@ def test_the_ladder_leaves_out_a_rung_trained_at_other_settings(tmp_path, monkey
     assert name == ladder.REST and last.folder == tmp_path / "runs" / "cartpole" / "ceril" / "seed0"
 
 
+def test_time_to_solve_keeps_a_start_pair_trained_at_other_settings(tmp_path, monkeypatch, capsys):
+    """A finished cold/warm pair of the README's command is reused only while its runs
+    are at the command's settings: after a preset change the pair is named and kept, not
+    reported as the new preset's times (and not trained over)."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import time_to_solve
+
+    def write(folder, extra):
+        folder.mkdir(parents=True)
+        OmegaConf.save(OmegaConf.create(C.to_dict(C.parse(["env=cartpole", "seed=0", *extra]))), folder / "config.yaml")
+        (folder / "eval.json").write_text(json.dumps({"status": "finished", "mean_return": 500.0}))
+
+    pair = {start: tmp_path / "time_to_solve_starts" / start / "seed0" for start in ("cold", "warm")}
+    write(pair["cold"], [])
+    write(pair["warm"], [])
+    assert time_to_solve.cold_and_warm(tmp_path, 0, train=True) == pair  # current and finished: reused
+    other = tmp_path / "other"
+    write(other / "time_to_solve_starts" / "cold" / "seed0", ["events.threshold_pos=0.3"])
+    write(other / "time_to_solve_starts" / "warm" / "seed0", ["events.threshold_pos=0.3"])
+    saved = (other / "time_to_solve_starts" / "cold" / "seed0" / "config.yaml").read_text()
+    assert time_to_solve.cold_and_warm(other, 0, train=True) == {}
+    printed = capsys.readouterr().out
+    assert "time_to_solve_starts/cold/seed0: trained with other settings than the README's main command" in printed
+    assert "(events.threshold_pos)" in printed
+    assert (other / "time_to_solve_starts" / "cold" / "seed0" / "config.yaml").read_text() == saved
+
+
 def test_table_names_a_bad_option(capsys, tmp_path):
     assert table.main(["models=resnet", f"out={tmp_path}"]) == 2
     assert "models" in capsys.readouterr().err

@@ -31,8 +31,8 @@ sim:
     magnitude: 0.0
     target: ''
 events:
-  threshold_pos: 0.1
-  threshold_neg: 0.1
+  threshold_pos: 0.02
+  threshold_neg: 0.02
   refractory: 0.0
   mismatch_sigma: 0.0
   threshold_noise: 0.0
@@ -105,6 +105,6 @@ distributed:
   process_id: -1
 provenance:
 - version: 0.1.0
-  commit: 26cd423467cbcfb1f69b91fba7b6741aa50af8a7
+  commit: 7a0ee738916a1f2a5447b63294ccf1d93254ab86
   dirty: true
   cpu: AuthenticAMD / 26 / 2 / AMD EPYC
