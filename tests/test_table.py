@@ -19,6 +19,16 @@ AUTHORS = {
 }
 
 
+def write_finished_run(folder, argv, final: float) -> None:
+    """A finished run's folder as the trainer leaves it, trained at `argv`'s settings."""
+    from omegaconf import OmegaConf
+
+    folder.mkdir(parents=True)
+    OmegaConf.save(OmegaConf.create(C.to_dict(C.parse(list(argv)))), folder / "config.yaml")
+    (folder / "eval.json").write_text(json.dumps({"status": "finished", "mean_return": final}))
+    (folder / "evals.json").write_text(json.dumps([{"mean_return": final, "env_steps": 1000.0}]))
+
+
 @pytest.mark.parametrize("env", sorted(AUTHORS))
 @pytest.mark.parametrize("model", ["ceril", "state"])
 def test_paper_preset_is_the_authors_table(env, model):
@@ -171,18 +181,13 @@ def test_the_ladder_leaves_out_a_rung_trained_at_other_settings(tmp_path, monkey
     changed since) is neither counted in the ladder nor trained over."""
     from pathlib import Path
 
-    from omegaconf import OmegaConf
-
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
     import ladder
 
     argv = ["envs=cartpole", "seeds=0", f"out={tmp_path}", "train=false"]
     (_, _, current), (_, _, changed) = ladder.cells(cli.parse(ladder.Options, argv))[:2]
     for cell, extra, final in ((current, [], 100.0), (changed, ["ppo.epochs=3"], 200.0)):
-        cell.folder.mkdir(parents=True)
-        OmegaConf.save(OmegaConf.create(C.to_dict(C.parse([*cell.argv, *extra]))), cell.folder / "config.yaml")
-        (cell.folder / "eval.json").write_text(json.dumps({"status": "finished", "mean_return": final}))
-        (cell.folder / "evals.json").write_text(json.dumps([{"mean_return": final, "env_steps": 1000.0}]))
+        write_finished_run(cell.folder, [*cell.argv, *extra], final)
     saved = (changed.folder / "config.yaml").read_text()
     assert ladder.main(argv) == 0
     printed = capsys.readouterr().out
@@ -201,29 +206,24 @@ def test_time_to_solve_keeps_a_start_pair_trained_at_other_settings(tmp_path, mo
     reported as the new preset's times (and not trained over)."""
     from pathlib import Path
 
-    from omegaconf import OmegaConf
-
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "benchmarks"))
     import time_to_solve
 
-    def write(folder, extra):
-        folder.mkdir(parents=True)
-        OmegaConf.save(OmegaConf.create(C.to_dict(C.parse(["env=cartpole", "seed=0", *extra]))), folder / "config.yaml")
-        (folder / "eval.json").write_text(json.dumps({"status": "finished", "mean_return": 500.0}))
+    def pair(out, *extra):
+        folders = {start: out / "time_to_solve_starts" / start / "seed0" for start in ("cold", "warm")}
+        for folder in folders.values():
+            write_finished_run(folder, ["env=cartpole", "seed=0", *extra], 500.0)
+        return folders
 
-    pair = {start: tmp_path / "time_to_solve_starts" / start / "seed0" for start in ("cold", "warm")}
-    write(pair["cold"], [])
-    write(pair["warm"], [])
-    assert time_to_solve.cold_and_warm(tmp_path, 0, train=True) == pair  # current and finished: reused
-    other = tmp_path / "other"
-    write(other / "time_to_solve_starts" / "cold" / "seed0", ["events.threshold_pos=0.3"])
-    write(other / "time_to_solve_starts" / "warm" / "seed0", ["events.threshold_pos=0.3"])
-    saved = (other / "time_to_solve_starts" / "cold" / "seed0" / "config.yaml").read_text()
-    assert time_to_solve.cold_and_warm(other, 0, train=True) == {}
+    current = pair(tmp_path / "current")
+    assert time_to_solve.cold_and_warm(tmp_path / "current", 0, train=True) == current  # finished: reused
+    changed = pair(tmp_path / "changed", "events.threshold_pos=0.3")
+    saved = (changed["cold"] / "config.yaml").read_text()
+    assert time_to_solve.cold_and_warm(tmp_path / "changed", 0, train=True) == {}
     printed = capsys.readouterr().out
     assert "time_to_solve_starts/cold/seed0: trained with other settings than the README's main command" in printed
     assert "(events.threshold_pos)" in printed
-    assert (other / "time_to_solve_starts" / "cold" / "seed0" / "config.yaml").read_text() == saved
+    assert (changed["cold"] / "config.yaml").read_text() == saved
 
 
 def test_table_names_a_bad_option(capsys, tmp_path):
